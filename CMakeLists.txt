@@ -1,0 +1,34 @@
+cmake_minimum_required(VERSION 3.18)
+project(sdfbake_renderer LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+
+find_package(Python 3.10 COMPONENTS Interpreter Development.Module REQUIRED)
+execute_process(
+  COMMAND "${Python_EXECUTABLE}" -m nanobind --cmake_dir
+  OUTPUT_STRIP_TRAILING_WHITESPACE OUTPUT_VARIABLE nanobind_ROOT)
+find_package(nanobind CONFIG REQUIRED)
+
+# Debian ships FindOpenVDB.cmake under lib/<arch>/cmake/OpenVDB.
+file(GLOB _openvdb_module_dirs /usr/lib/*/cmake/OpenVDB /usr/local/lib/cmake/OpenVDB)
+list(APPEND CMAKE_MODULE_PATH ${_openvdb_module_dirs})
+find_package(OpenVDB REQUIRED)
+find_package(TBB REQUIRED)
+
+# The C++ core: no Python in it, testable on its own.
+add_library(sdfbake_core STATIC
+  renderer/src/grid.cpp
+  renderer/src/vdb_io.cpp
+)
+target_include_directories(sdfbake_core PUBLIC renderer/include)
+target_link_libraries(sdfbake_core PUBLIC OpenVDB::openvdb TBB::tbb)
+target_compile_options(sdfbake_core PRIVATE -O3 -Wall -Wextra)
+
+nanobind_add_module(_core NB_STATIC renderer/bindings.cpp)
+target_link_libraries(_core PRIVATE sdfbake_core)
+install(TARGETS _core LIBRARY DESTINATION sdfbake/renderer)
+# The top-level package's __init__ (scikit-build-core's package table cannot map a parent
+# package onto a folder nested in one of its children).
+install(FILES pipeline/sdfbake/__init__.py DESTINATION sdfbake)

@@ -1,0 +1,49 @@
+# Two commands do everything on a fresh Debian machine: `make demo` and `make test`.
+# Both run `make setup` first (idempotent: apt packages, .venv, the package built and installed).
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+APT_PACKAGES := g++ cmake make libopenvdb-dev libtbb-dev libboost-iostreams-dev \
+                libegl1 libgl1-mesa-dri libglx-mesa0 libosmesa6 chromium
+JOBS ?= 2
+
+.PHONY: setup apt venv install demo test bench lint clean
+
+setup: apt venv install
+
+apt:
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing apt packages: $$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+
+venv: $(VENV)/.deps-stamp
+
+$(VENV)/.deps-stamp: pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q scikit-build-core nanobind
+	$(PIP) install -q --no-build-isolation '.[test]'
+	touch $@
+
+# Rebuilds only what changed (persistent build/ dir), reinstalls the Python files.
+install: venv
+	$(PIP) install -q --no-build-isolation --no-deps .
+
+demo: setup
+	$(VENV)/bin/sdfbake bake --config configs/default.yaml -o results -j $(JOBS)
+
+test: setup
+	$(VENV)/bin/pytest -q
+
+bench: setup
+	$(PY) bench/run_all.py
+
+lint:
+	$(VENV)/bin/ruff check pipeline renderer tests bench
+
+clean:
+	rm -rf build results .snakemake

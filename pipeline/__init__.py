@@ -1,0 +1,1 @@
+"""Baking stages: repair → exact signed distance → quantize & tile (one module per stage)."""

@@ -1,0 +1,158 @@
+"""Configuration: the JSON Schema (configs/schema.yaml) validates, frozen dataclasses carry it.
+
+``load_config`` is the single entry: YAML file (or dict) → schema validation with defaults
+filled in → :class:`Config`. The Snakefile validates with the same schema.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+SCHEMA_PATH = Path(__file__).with_name("schema.yaml")
+
+
+class ConfigError(ValueError):
+    """A configuration that does not match the schema; the message says which key and why."""
+
+
+@dataclass(frozen=True)
+class RepairConfig:
+    padding: float = 0.05
+    merge_tolerance: float = 1.0e-6
+    max_hole_edges: int = 200
+    tetwild: bool = True
+    tetwild_timeout_s: float = 300
+    tetwild_edge_length: float = 0.02
+
+
+@dataclass(frozen=True)
+class SdfConfig:
+    resolution: int = 256
+    band_voxels: float = 3.0
+    far_min_step_voxels: float = 8.0
+    workers: int = 0
+    mem_budget_mb: int = 8192
+
+
+@dataclass(frozen=True)
+class TileConfig:
+    bits: int = 8
+    vdb: bool = True
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    frames: int = 36
+    size: int = 512
+    elevation: float = 20.0
+    fov: float = 35.0
+    mode: str = "frustum"
+    ambient_occlusion: bool = True
+
+
+@dataclass(frozen=True)
+class ValidateConfig:
+    min_iou: float = 0.98
+    max_depth_p99_voxels: float = 1.0
+    max_field_error_voxels: float = 0.5
+    max_sign_error_rate: float = 0.001
+    samples: int = 20000
+
+
+@dataclass(frozen=True)
+class Config:
+    inputs: tuple[str, ...] = ()
+    output: str = "results"
+    repair: RepairConfig = field(default_factory=RepairConfig)
+    sdf: SdfConfig = field(default_factory=SdfConfig)
+    tile: TileConfig = field(default_factory=TileConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    validate: ValidateConfig = field(default_factory=ValidateConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["inputs"] = list(self.inputs)
+        return d
+
+
+_SECTIONS = {
+    "repair": RepairConfig,
+    "sdf": SdfConfig,
+    "tile": TileConfig,
+    "render": RenderConfig,
+    "validate": ValidateConfig,
+}
+
+
+def load_schema() -> dict[str, Any]:
+    with open(SCHEMA_PATH) as f:
+        return yaml.safe_load(f)
+
+
+def _fill_defaults(schema: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+    """Defaults from the schema, recursively (what snakemake's ``validate(set_default=True)`` does)."""
+    out = copy.deepcopy(data)
+    for key, sub in schema.get("properties", {}).items():
+        if key not in out and "default" in sub:
+            out[key] = copy.deepcopy(sub["default"])
+        if sub.get("type") == "object" and isinstance(out.get(key), dict):
+            out[key] = _fill_defaults(sub, out[key])
+    return out
+
+
+def validate_dict(data: dict[str, Any], source: str = "config") -> dict[str, Any]:
+    """Validate against the schema and return a copy with every default filled in."""
+    import jsonschema
+
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: the configuration must be a mapping, got {type(data).__name__}")
+    schema = load_schema()
+    filled = _fill_defaults(schema, data)
+    errors = sorted(jsonschema.Draft202012Validator(schema).iter_errors(filled), key=str)
+    if errors:
+        e = errors[0]
+        where = ".".join(str(p) for p in e.absolute_path) or "(top level)"
+        raise ConfigError(f"{source}: {where}: {e.message}")
+    return filled
+
+
+def from_dict(data: dict[str, Any], source: str = "config") -> Config:
+    filled = validate_dict(data, source)
+    kwargs: dict[str, Any] = {name: cls(**filled[name]) for name, cls in _SECTIONS.items()}
+    return Config(inputs=tuple(filled["inputs"]), output=filled["output"], **kwargs)
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Read a YAML config (or the defaults when ``path`` is None), apply ``overrides``, validate."""
+    data: dict[str, Any] = {}
+    source = "defaults"
+    if path is not None:
+        source = str(path)
+        try:
+            with open(path) as f:
+                data = yaml.safe_load(f) or {}
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read the config: {exc.strerror}") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if overrides:
+        data = _merge(data, overrides)
+    return from_dict(data, source)
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out

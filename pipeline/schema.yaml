@@ -1,0 +1,157 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: sdfbake configuration
+description: Every key of a bake. Defaults here and in sdfbake.pipeline.config must agree (tested).
+type: object
+additionalProperties: false
+properties:
+  inputs:
+    description: >
+      Meshes to bake: files, folders, globs, manifests (a .txt file, one path a line), or
+      package resources written "pkg:<package>/<path inside it>" (e.g. pkg:pymeshlab/tests/sample_meshes/bunny.obj).
+    type: array
+    items: {type: string}
+    default: []
+  output:
+    description: Folder that receives results/<name>/... and summary.csv.
+    type: string
+    default: results
+  repair:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      padding:
+        description: Empty margin kept on each side when fitting the mesh into the unit cube (fraction of the cube).
+        type: number
+        minimum: 0.0
+        maximum: 0.4
+        default: 0.05
+      merge_tolerance:
+        description: Vertices closer than this fraction of the bounding-box diagonal are merged.
+        type: number
+        minimum: 0.0
+        default: 1.0e-6
+      max_hole_edges:
+        description: Holes whose boundary has at most this many edges are closed by pymeshlab.
+        type: integer
+        minimum: 0
+        default: 200
+      tetwild:
+        description: Wrap with fTetWild (pytetwild) when cleaning does not give a watertight manifold.
+        type: boolean
+        default: true
+      tetwild_timeout_s:
+        description: Wall-clock limit for the fTetWild fallback, seconds.
+        type: number
+        exclusiveMinimum: 0
+        default: 300
+      tetwild_edge_length:
+        description: fTetWild target edge length, fraction of the bounding-box diagonal.
+        type: number
+        exclusiveMinimum: 0
+        default: 0.02
+  sdf:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      resolution:
+        description: Cells per axis of the canonical unit cube (a multiple of 8, 64 … 4096).
+        type: integer
+        minimum: 64
+        maximum: 4096
+        multipleOf: 8
+        default: 256
+      band_voxels:
+        description: Half-width of the stored narrow band, in voxels.
+        type: number
+        exclusiveMinimum: 0
+        default: 3.0
+      far_min_step_voxels:
+        description: A 64³ tile is kept as one far-field value only if its bound is at least this many voxels.
+        type: number
+        minimum: 0
+        default: 8.0
+      workers:
+        description: Worker processes for the exact distance queries (libigl holds the GIL); 0 = all cores.
+        type: integer
+        minimum: 0
+        default: 0
+      mem_budget_mb:
+        description: A bake whose estimated peak memory exceeds this fails before it starts.
+        type: integer
+        minimum: 16
+        default: 8192
+  tile:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      bits:
+        description: Quantization bits per stored sample.
+        enum: [8, 16]
+        default: 8
+      vdb:
+        description: Also write sdf.vdb through OpenVDB.
+        type: boolean
+        default: true
+  render:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      frames:
+        description: Turntable frames.
+        type: integer
+        minimum: 1
+        default: 36
+      size:
+        description: Image width and height, pixels.
+        type: integer
+        minimum: 8
+        maximum: 8192
+        default: 512
+      elevation:
+        description: Camera elevation above the equator, degrees.
+        type: number
+        default: 20.0
+      fov:
+        description: Vertical field of view, degrees (perspective camera).
+        type: number
+        exclusiveMinimum: 0
+        exclusiveMaximum: 180
+        default: 35.0
+      mode:
+        description: frustum (recursive frustum tracing) or pixel (per-pixel sphere tracing).
+        enum: [frustum, pixel]
+        default: frustum
+      ambient_occlusion:
+        description: Shade with ambient occlusion sampled from the field.
+        type: boolean
+        default: true
+  validate:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      min_iou:
+        description: Minimum silhouette IoU against the reference mesh render, per frame.
+        type: number
+        default: 0.98
+      max_depth_p99_voxels:
+        description: Largest allowed 99th percentile of depth error where both hit, voxels.
+        type: number
+        default: 1.0
+      max_field_error_voxels:
+        description: Largest allowed field error in the stored band, voxels.
+        type: number
+        default: 0.5
+      max_sign_error_rate:
+        description: Largest allowed fraction of sign errors beyond one voxel from the surface.
+        type: number
+        default: 0.001
+      samples:
+        description: Field-check sample points per mesh.
+        type: integer
+        minimum: 100
+        default: 20000

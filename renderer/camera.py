@@ -1,0 +1,91 @@
+"""Cameras shared by the tracer and the reference ray caster (validation), so both see the same rays.
+
+Conventions (world units, right-handed, y up):
+- A camera looks from ``eye`` towards ``target``; ``forward = normalize(target - eye)``,
+  ``right = normalize(cross(forward, up))``, ``true_up = cross(right, forward)``.
+- Pixel (px, py), px to the right, py **down**, is sampled at its centre. With
+  ``sx = (2 (px + 0.5) / W - 1) * aspect`` and ``sy = 1 - 2 (py + 0.5) / H`` (aspect = W / H):
+  - perspective: origin = eye, direction = normalize(forward + tan(fov/2) (sx right + sy true_up));
+  - orthographic: origin = eye + (ortho_height / 2) (sx right + sy true_up), direction = forward.
+- Depth is the ray parameter ``t`` along the unit direction (distance from the ray origin).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Camera:
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    up: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    fov_deg: float = 35.0  # vertical field of view (perspective)
+    width: int = 512
+    height: int = 512
+    orthographic: bool = False
+    ortho_height: float = 1.0  # world height of the view (orthographic)
+
+    def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(forward, right, true_up), each (3,) float64 unit vectors."""
+        eye, target, up = (np.asarray(v, dtype=np.float64) for v in (self.eye, self.target, self.up))
+        forward = target - eye
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, up)
+        n = np.linalg.norm(right)
+        if n < 1e-12:  # looking along `up`: pick any perpendicular
+            right = np.cross(forward, [1.0, 0.0, 0.0] if abs(forward[0]) < 0.9 else [0.0, 0.0, 1.0])
+            n = np.linalg.norm(right)
+        right /= n
+        return forward, right, np.cross(right, forward)
+
+    def pixel_angle(self) -> float:
+        """Angle subtended by one pixel at the image centre, radians (perspective)."""
+        return 2.0 * math.tan(math.radians(self.fov_deg) / 2.0) / self.height
+
+    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and unit directions, each (H, W, 3) float64, pixel centres, row py = 0 at the top."""
+        forward, right, true_up = self.basis()
+        aspect = self.width / self.height
+        px = (np.arange(self.width) + 0.5) / self.width * 2.0 - 1.0
+        py = 1.0 - (np.arange(self.height) + 0.5) / self.height * 2.0
+        sx, sy = np.meshgrid(px * aspect, py)  # (H, W)
+        eye = np.asarray(self.eye, dtype=np.float64)
+        if self.orthographic:
+            half = self.ortho_height / 2.0
+            origins = eye + half * (sx[..., None] * right + sy[..., None] * true_up)
+            dirs = np.broadcast_to(forward, origins.shape).copy()
+        else:
+            k = math.tan(math.radians(self.fov_deg) / 2.0)
+            dirs = forward + k * (sx[..., None] * right + sy[..., None] * true_up)
+            dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+            origins = np.broadcast_to(eye, dirs.shape).copy()
+        return origins, dirs
+
+
+def turntable(
+    center: np.ndarray | tuple[float, float, float],
+    radius: float,
+    frames: int,
+    elevation_deg: float = 20.0,
+    fov_deg: float = 35.0,
+    size: int = 512,
+) -> list[Camera]:
+    """``frames`` cameras circling ``center`` about +y, framing a sphere of ``radius``.
+
+    Frame 0 looks along −z; azimuth grows by 360°/frames. The distance is chosen so the
+    bounding sphere fills the vertical field of view with a 10% margin.
+    """
+    center = np.asarray(center, dtype=np.float64)
+    dist = 1.1 * radius / math.sin(math.radians(fov_deg) / 2.0)
+    el = math.radians(elevation_deg)
+    cams = []
+    for f in range(frames):
+        az = 2.0 * math.pi * f / frames
+        offset = dist * np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        eye = center + offset
+        cams.append(Camera(tuple(eye), tuple(center), (0.0, 1.0, 0.0), fov_deg, size, size))
+    return cams
