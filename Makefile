@@ -8,7 +8,7 @@ APT_PACKAGES := g++ cmake make libopenvdb-dev libtbb-dev libboost-iostreams-dev 
                 libegl1 libgl1-mesa-dri libglx-mesa0 libosmesa6 chromium
 JOBS ?= 2
 
-.PHONY: setup apt venv install demo test bench lint clean
+.PHONY: setup apt venv install demo test bench lint clean dev dev-build
 
 setup: apt venv install
 
@@ -47,3 +47,21 @@ lint:
 
 clean:
 	rm -rf build results .snakemake
+
+# Developer overlay: the source tree itself is imported (no reinstall after a Python edit);
+# the extension is built in build/dev (serialised by a lock) and copied into renderer/.
+# `make install` goes back to a normal install.
+DEV_PKG := build/devpkg
+dev: venv
+	@$(PIP) uninstall -q -y sdfbake 2>/dev/null || true
+	@mkdir -p $(DEV_PKG)/sdfbake
+	@ln -sfn $(CURDIR)/pipeline/sdfbake/__init__.py $(DEV_PKG)/sdfbake/__init__.py
+	@ln -sfn $(CURDIR)/pipeline $(DEV_PKG)/sdfbake/pipeline
+	@ln -sfn $(CURDIR)/renderer $(DEV_PKG)/sdfbake/renderer
+	@echo $(CURDIR)/$(DEV_PKG) > $$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/sdfbake_dev.pth
+	@printf '#!%s\nfrom sdfbake.pipeline.cli import main\nraise SystemExit(main())\n' $(CURDIR)/$(PY) > $(VENV)/bin/sdfbake && chmod +x $(VENV)/bin/sdfbake
+	@$(MAKE) --no-print-directory dev-build
+
+dev-build:
+	@mkdir -p build
+	flock build/.dev.lock sh -c 'cmake -S . -B build/dev -G Ninja -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE=$(CURDIR)/$(PY) >/dev/null && cmake --build build/dev && cp build/dev/_core*.so renderer/'
