@@ -32,3 +32,5 @@ install(TARGETS _core LIBRARY DESTINATION sdfbake/renderer)
 # The top-level package's __init__ (scikit-build-core's package table cannot map a parent
 # package onto a folder nested in one of its children).
 install(FILES pipeline/sdfbake/__init__.py DESTINATION sdfbake)
+# The workflow travels with the package so `sdfbake bake` works from any folder.
+install(FILES Snakefile DESTINATION sdfbake/pipeline)

@@ -69,6 +69,7 @@ class ValidateConfig:
 class Config:
     inputs: tuple[str, ...] = ()
     output: str = "results"
+    stop_after: str = "validate"
     repair: RepairConfig = field(default_factory=RepairConfig)
     sdf: SdfConfig = field(default_factory=SdfConfig)
     tile: TileConfig = field(default_factory=TileConfig)
@@ -127,7 +128,12 @@ def validate_dict(data: dict[str, Any], source: str = "config") -> dict[str, Any
 def from_dict(data: dict[str, Any], source: str = "config") -> Config:
     filled = validate_dict(data, source)
     kwargs: dict[str, Any] = {name: cls(**filled[name]) for name, cls in _SECTIONS.items()}
-    return Config(inputs=tuple(filled["inputs"]), output=filled["output"], **kwargs)
+    return Config(
+        inputs=tuple(filled["inputs"]),
+        output=filled["output"],
+        stop_after=filled["stop_after"],
+        **kwargs,
+    )
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:

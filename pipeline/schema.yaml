@@ -15,6 +15,10 @@ properties:
     description: Folder that receives results/<name>/... and summary.csv.
     type: string
     default: results
+  stop_after:
+    description: Last stage of the chain repair → sdf → tile → turntable → validate (the report is always written).
+    enum: [repair, sdf, tile, turntable, validate]
+    default: validate
   repair:
     type: object
     additionalProperties: false

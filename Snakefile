@@ -1,0 +1,36 @@
+# sdfbake workflow: repair → exact signed distance → quantize & tile → turntable → validate.
+# `snakemake -c2` here bakes configs/default.yaml; `sdfbake bake` runs this same file.
+from pathlib import Path
+
+import sdfbake.pipeline
+from snakemake.utils import min_version, validate
+
+min_version("8.0")
+
+PIPELINE = Path(sdfbake.pipeline.__file__).resolve().parent
+if not config and Path("configs/default.yaml").exists():
+
+    configfile: "configs/default.yaml"
+
+
+validate(config, str(PIPELINE / "schema.yaml"))
+
+
+include: str(PIPELINE / "rules" / "common.smk")
+include: str(PIPELINE / "rules" / "repair.smk")
+include: str(PIPELINE / "rules" / "sdf.smk")
+include: str(PIPELINE / "rules" / "tile.smk")
+
+
+rule all:
+    input:
+        final_targets(),
+    default_target: True
+
+
+onsuccess:
+    finish_batch()
+
+
+onerror:
+    finish_batch()

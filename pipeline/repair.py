@@ -1,0 +1,372 @@
+"""Stage 1, repair: any triangle mesh → a watertight, manifold, outward-oriented surface in the
+canonical frame (the unit cube, with a margin).
+
+Pure core: :func:`mesh_stats`, :func:`canonical_transform`, :func:`repair` (arrays + config →
+arrays + :class:`RepairReport`). Thin adapter: :func:`repair_file` (file → ``repaired.ply`` +
+``repair.json``). The cheap path cleans with pymeshlab; when that does not give a closed
+manifold, fTetWild (pytetwild) wraps the mesh in a separate process that a wall-clock limit
+can kill, and the boundary of its tet mesh is cleaned again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sdfbake.pipeline.atomic import write_json
+from sdfbake.pipeline.config import RepairConfig
+from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.meshio import load_mesh, save_ply
+
+log = logging.getLogger(__name__)
+
+STAGE = "repair"
+FLAT_RATIO = 1e-9  # smallest / largest principal extent below this: the mesh lies in a plane
+MIN_VOLUME = 1e-9  # canonical units³ (the unit cube has volume 1)
+
+
+# --- statistics ---------------------------------------------------------------------------------
+
+
+def _half_edges(F: np.ndarray) -> np.ndarray:
+    """F (m, 3) → directed half-edges (3m, 2); half-edge 3f + k runs F[f, k] → F[f, k + 1]."""
+    return np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)
+
+
+def _corner_fans(F: np.ndarray, H: np.ndarray, key: np.ndarray, n: int) -> np.ndarray:
+    """Number of separate face fans around each vertex (n,): 1 for a manifold vertex.
+
+    Corners (3m nodes, corner 3f + k is F[f, k]) are joined across each manifold edge; the fans
+    of a vertex are the connected groups of its corners.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m3 = len(H)
+    order = np.argsort(key, kind="stable")
+    _, start, count = np.unique(key[order], return_index=True, return_counts=True)
+    pair = start[count == 2]
+    h1, h2 = order[pair], order[pair + 1]  # the two half-edges of each manifold edge
+    nxt = np.where(np.arange(m3) % 3 == 2, np.arange(m3) - 2, np.arange(m3) + 1)  # corner of H[:, 1]
+    # the corner at the edge's smaller vertex in face 1 joins the same vertex's corner in face 2
+    lo1 = np.where(H[h1, 0] < H[h1, 1], h1, nxt[h1])
+    hi1 = np.where(H[h1, 0] < H[h1, 1], nxt[h1], h1)
+    lo2 = np.where(H[h2, 0] < H[h2, 1], h2, nxt[h2])
+    hi2 = np.where(H[h2, 0] < H[h2, 1], nxt[h2], h2)
+    rows, cols = np.concatenate([lo1, hi1]), np.concatenate([lo2, hi2])
+    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(m3, m3))
+    _, label = connected_components(graph, directed=False)
+    vertex_label = np.unique(np.stack([F.reshape(-1), label], axis=1), axis=0)  # (fans, 2)
+    return np.bincount(vertex_label[:, 0], minlength=n)
+
+
+def mesh_stats(V: np.ndarray, F: np.ndarray) -> dict[str, Any]:
+    """Topology and geometry of V (n, 3) float, F (m, 3) int: counts, manifoldness,
+    orientation, signed volume (divergence theorem), area, bbox. Vectorised."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
+    n, m = len(V), len(F)
+    H = _half_edges(F)  # (3m, 2)
+    lo, hi = H.min(axis=1), H.max(axis=1)
+    key = lo * max(n, 1) + hi  # one int64 per undirected edge
+    uniq, inverse, count = np.unique(key, return_inverse=True, return_counts=True)
+    loops = np.bincount(inverse, weights=(lo == hi), minlength=len(uniq)) > 0  # edges a→a
+    forward = np.bincount(inverse, weights=(H[:, 0] < H[:, 1]), minlength=len(uniq))
+    manifold = (count == 2) & ~loops
+    # a manifold edge is consistently oriented when its two faces traverse it in opposite ways
+    orientation_consistent = bool(np.all(forward[manifold] == 1))
+    boundary = int(np.sum((count == 1) & ~loops))
+    non_manifold_edges = int(np.sum((count > 2) & ~loops))
+
+    fans = _corner_fans(F, H, key, n) if m else np.zeros(n, np.int64)
+    referenced = np.bincount(F.reshape(-1), minlength=n) > 0
+    graph = coo_matrix((np.ones(len(H), np.int8), (H[:, 0], H[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    components = len(np.unique(comp[referenced]))
+
+    v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]  # (m, 3) each
+    cross = np.cross(v1 - v0, v2 - v0)  # (m, 3), twice the area-weighted normal
+    twice_area = np.linalg.norm(cross, axis=1)
+    bbox = [V.min(axis=0).tolist(), V.max(axis=0).tolist()] if n else [[0.0] * 3, [0.0] * 3]
+    diag = float(np.linalg.norm(np.subtract(bbox[1], bbox[0])))
+    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
+    degenerate = repeated | (twice_area <= 1e-12 * diag * diag)
+    return {
+        "vertices": n,
+        "faces": m,
+        "boundary_edges": boundary,
+        "non_manifold_edges": non_manifold_edges,
+        "non_manifold_vertices": int(np.sum(fans > 1)),
+        "components": components,
+        "degenerate_faces": int(degenerate.sum()),
+        "orientation_consistent": orientation_consistent,
+        "watertight": bool(m > 0 and boundary == 0 and non_manifold_edges == 0),
+        "volume": float(np.einsum("ij,ij->", v0, cross) / 6.0),
+        "area": float(twice_area.sum() / 2.0),
+        "bbox": bbox,
+    }
+
+
+def is_closed_manifold(stats: dict[str, Any]) -> bool:
+    """What the stage promises: watertight, manifold at every vertex, coherently oriented."""
+    return bool(
+        stats["watertight"] and stats["non_manifold_vertices"] == 0 and stats["orientation_consistent"]
+    )
+
+
+# --- canonical frame ----------------------------------------------------------------------------
+
+
+def canonical_transform(V: np.ndarray, padding: float) -> tuple[float, np.ndarray]:
+    """Uniform scale s and translation t (3,) mapping V's bbox, centred, into
+    [padding, 1 − padding]³: canonical = V * s + t. Raises ValueError for a single point."""
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    extent = float((hi - lo).max())
+    if not extent > 0 or not 0 <= padding < 0.5:
+        raise ValueError(f"cannot fit extent {extent} with padding {padding} into the unit cube")
+    scale = (1.0 - 2.0 * padding) / extent
+    translation = 0.5 - scale * (lo + hi) / 2.0
+    return scale, translation
+
+
+def world_from_canonical(scale: float, translation: np.ndarray) -> np.ndarray:
+    """The 4 × 4 matrix taking canonical points (homogeneous column vectors) back to world."""
+    M = np.eye(4)
+    M[:3, :3] /= scale
+    M[:3, 3] = -np.asarray(translation) / scale
+    return M
+
+
+# --- report -------------------------------------------------------------------------------------
+
+
+@dataclass
+class RepairReport:
+    path: str  # "clean" or "tetwild": which route produced the output
+    reason: str  # why that route
+    before: dict[str, Any]  # mesh_stats of the input, world frame
+    after: dict[str, Any]  # mesh_stats of the output, canonical frame
+    scale: float
+    translation: list[float]
+    world_from_canonical: list[list[float]]
+    after_clean: dict[str, Any] | None = None  # when tetwild ran: what cleaning alone gave
+    flipped_components: int = 0
+    timings: dict[str, float] = field(default_factory=dict)  # seconds
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# --- cleaning -----------------------------------------------------------------------------------
+
+
+def _pymeshlab_clean(V: np.ndarray, F: np.ndarray, cfg: RepairConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Weld, drop duplicate/null faces and unreferenced vertices, cut non-manifold edges and
+    vertices, close holes of up to ``cfg.max_hole_edges`` edges, orient coherently."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=V, face_matrix=F.astype(np.int32)))
+    ms.meshing_merge_close_vertices(threshold=pymeshlab.PercentageValue(100.0 * cfg.merge_tolerance))
+    ms.meshing_remove_duplicate_faces()
+    ms.meshing_remove_null_faces()
+    ms.meshing_remove_unreferenced_vertices()
+    for _ in range(2):  # cutting non-manifold edges can leave non-manifold vertices behind
+        ms.meshing_repair_non_manifold_edges(method="Remove Faces")
+        ms.meshing_repair_non_manifold_vertices()
+        ms.meshing_remove_unreferenced_vertices()
+    if ms.current_mesh().face_number():
+        try:
+            ms.meshing_close_holes(maxholesize=int(cfg.max_hole_edges), selfintersection=False)
+        except pymeshlab.PyMeshLabException as exc:  # refuses non-manifold input; tetwild follows
+            log.info("close holes skipped: %s", exc)
+        ms.meshing_re_orient_faces_coherently()
+    m = ms.current_mesh()
+    return m.vertex_matrix().copy(), m.face_matrix().astype(np.int64)
+
+
+def orient_outward(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, int]:
+    """Flip every connected component of F (m, 3) whose signed volume is negative; returns
+    (F (m, 3), number of components flipped). Assumes each component is coherently oriented."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if len(F) == 0:
+        return F, 0
+    H = _half_edges(F)
+    graph = coo_matrix((np.ones(len(H), np.int8), (H[:, 0], H[:, 1])), shape=(len(V), len(V)))
+    ncomp, comp = connected_components(graph, directed=False)
+    face_comp = comp[F[:, 0]]  # (m,)
+    v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    six_vol = np.einsum("ij,ij->i", v0, np.cross(v1 - v0, v2 - v0))  # per face, about the origin
+    comp_vol = np.bincount(face_comp, weights=six_vol, minlength=ncomp)
+    flip = comp_vol[face_comp] < 0
+    F = F.copy()
+    F[flip] = F[flip][:, ::-1]
+    return F, int(np.sum(comp_vol < 0))
+
+
+# --- tetwild, in a child process ----------------------------------------------------------------
+
+_TETWILD_CHILD = """
+import sys, numpy as np, pytetwild
+d = np.load(sys.argv[1])
+V, T = pytetwild.tetrahedralize(d["V"], d["F"].astype(np.int32), edge_length_fac=float(d["edge"]), quiet=True)
+np.savez(sys.argv[2], V=np.asarray(V, np.float64), T=np.asarray(T, np.int64))
+"""
+
+
+def tet_boundary(V: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Boundary triangles (k, 3) of a tet mesh V (n, 3), T (t, 4): the tet faces that appear
+    once, wound so their normals point out of their tet."""
+    if len(T) == 0:
+        return np.empty((0, 3), np.int64)
+    T = T.copy()
+    p0, p1, p2, p3 = (V[T[:, i]] for i in range(4))
+    negative = np.einsum("ij,ij->i", np.cross(p1 - p0, p2 - p0), p3 - p0) < 0
+    T[negative] = T[negative][:, [1, 0, 2, 3]]  # every tet positively oriented
+    faces = T[:, [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]].reshape(-1, 3)  # outward per tet
+    _, inverse, count = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True)
+    return faces[count[inverse.reshape(-1)] == 1]
+
+
+def run_tetwild(V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str) -> tuple[np.ndarray, np.ndarray]:
+    """fTetWild wrap of V (n, 3), F (m, 3) in a child process killed after
+    ``cfg.tetwild_timeout_s``; returns the boundary surface (V (k, 3), F (l, 3))."""
+    with tempfile.TemporaryDirectory(prefix="sdfbake-tetwild-") as tmp:
+        src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
+        np.savez(src, V=V, F=F, edge=cfg.tetwild_edge_length)
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-c", _TETWILD_CHILD, str(src), str(dst)],
+                capture_output=True, text=True, timeout=cfg.tetwild_timeout_s,
+            )  # fmt: skip
+        except subprocess.TimeoutExpired:
+            raise BakeError(
+                path, STAGE, f"tetwild timed out after {cfg.tetwild_timeout_s:g} s",
+                "raise repair.tetwild_timeout_s or repair.tetwild_edge_length",
+            ) from None  # fmt: skip
+        if proc.returncode != 0 or not dst.exists():
+            tail = (proc.stderr or "").strip().splitlines()[-1:] or [f"exit status {proc.returncode}"]
+            raise BakeError(path, STAGE, f"tetwild failed: {tail[0]}")
+        out = np.load(dst)
+        TV, T = out["V"], out["T"]
+    BF = tet_boundary(TV, T)
+    used = np.unique(BF)
+    remap = np.full(len(TV), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return TV[used], remap[BF]
+
+
+# --- the stage ----------------------------------------------------------------------------------
+
+
+def _check_solid(path: str, V: np.ndarray) -> None:
+    """A mesh without thickness in some direction cannot enclose a volume."""
+    centred = V - V.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False) if len(V) >= 3 else np.zeros(3)
+    if len(sv) < 3 or not sv[0] > 0 or sv[2] <= FLAT_RATIO * sv[0]:
+        raise BakeError(path, STAGE, "flat: zero volume (all vertices lie in one plane or line)")
+
+
+def _clean_and_orient(V: np.ndarray, F: np.ndarray, cfg: RepairConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    V2, F2 = _pymeshlab_clean(V, F, cfg)
+    F2, flipped = orient_outward(V2, F2)
+    return V2, F2, flipped
+
+
+def repair(
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str = "<mesh>"
+) -> tuple[np.ndarray, np.ndarray, RepairReport]:
+    """Repair V (n, 3) float64, F (m, 3) int64 into the canonical frame. Returns the repaired
+    V2 (k, 3) float64 (canonical), F2 (l, 3) int64 and a :class:`RepairReport`."""
+    t0 = time.perf_counter()
+    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
+    before = mesh_stats(V, F)
+    _check_solid(path, V[np.unique(F)] if len(F) else V)
+    scale, translation = canonical_transform(V, cfg.padding)
+    Vc = V * scale + translation  # (n, 3) canonical
+    timings: dict[str, float] = {"stats_s": time.perf_counter() - t0}
+
+    t = time.perf_counter()
+    V2, F2, flipped = _clean_and_orient(Vc, F, cfg)
+    timings["clean_s"] = time.perf_counter() - t
+    after = mesh_stats(V2, F2)
+    route, reason, after_clean = "clean", "pymeshlab cleaning gave a closed, oriented manifold", None
+    if not is_closed_manifold(after):
+        problem = _describe(after)
+        if not cfg.tetwild:
+            raise BakeError(path, STAGE, f"not watertight after cleaning ({problem})", "enable repair.tetwild")
+        log.info("%s: cleaning left %s; wrapping with tetwild", path, problem)
+        t = time.perf_counter()
+        TV, TF = run_tetwild(V2 if len(F2) else Vc, F2 if len(F2) else F, cfg, path)
+        timings["tetwild_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        V2, F2, flipped = _clean_and_orient(TV, TF, cfg) if len(TF) else (TV, TF, 0)
+        timings["clean2_s"] = time.perf_counter() - t
+        route, reason, after_clean = "tetwild", f"cleaning left {problem}", after
+        after = mesh_stats(V2, F2)
+        if len(F2) and not is_closed_manifold(after):
+            raise BakeError(path, STAGE, f"not watertight even after tetwild ({_describe(after)})")
+    if len(F2) == 0:
+        raise BakeError(path, STAGE, "repair removed every face (nothing solid left)")
+    if after["volume"] < MIN_VOLUME:
+        raise BakeError(path, STAGE, f"flat: zero volume after repair ({after['volume']:.3g})")
+    timings["total_s"] = time.perf_counter() - t0
+    report = RepairReport(
+        path=route, reason=reason, before=before, after=after, after_clean=after_clean,
+        scale=float(scale), translation=[float(x) for x in translation],
+        world_from_canonical=world_from_canonical(scale, translation).tolist(),
+        flipped_components=flipped, timings=timings,
+    )  # fmt: skip
+    log.info("%s: repaired via %s in %.2f s: %d → %d faces", path, route, timings["total_s"], len(F), len(F2))
+    return V2, F2, report
+
+
+def _describe(stats: dict[str, Any]) -> str:
+    parts = [
+        f"{stats[k]} {k.replace('_', ' ')}"
+        for k in ("boundary_edges", "non_manifold_edges", "non_manifold_vertices")
+        if stats[k]
+    ]
+    if not stats["orientation_consistent"]:
+        parts.append("inconsistent orientation")
+    return ", ".join(parts) or "an empty mesh"
+
+
+# --- file adapter -------------------------------------------------------------------------------
+
+
+def repair_file(src: str | Path, out_ply: str | Path, out_json: str | Path, cfg: RepairConfig) -> RepairReport:
+    """Load ``src``, repair it, write ``out_ply`` (canonical frame) and ``out_json``, both
+    atomically. On :class:`BakeError` nothing is written."""
+    src = Path(src)
+    log.info("repair %s", src)
+    V, F = load_mesh(src)
+    source_sha256 = hashlib.sha256(src.read_bytes()).hexdigest()
+    V2, F2, report = repair(V, F, cfg, path=str(src))
+    save_ply(out_ply, V2, F2)
+    write_json(
+        out_json,
+        {
+            "source": str(src),
+            "source_sha256": source_sha256,
+            "world_from_canonical": report.world_from_canonical,
+            "report": report.to_dict(),
+        },
+    )
+    return report

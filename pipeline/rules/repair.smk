@@ -1,0 +1,18 @@
+rule repair:
+    """Stage 1: load, clean with pymeshlab (fTetWild fallback), fit into the unit cube."""
+    input:
+        source_input,
+    output:
+        ply=f"{OUT}/{{name}}/repaired.ply",
+        report=f"{OUT}/{{name}}/repair.json",
+    log:
+        f"{OUT}/{{name}}/logs/repair.log",
+    params:
+        src=lambda wc: str(SOURCES[wc.name]),
+        out_dir=lambda wc: mesh_dir(wc.name),
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=lambda wc: int(CFG.repair.tetwild_timeout_s / 60) + 10,
+    shell:
+        stage_cmd("repair", "repair")

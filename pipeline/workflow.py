@@ -1,0 +1,140 @@
+"""The batch around the stages: the Snakemake command, resource estimates, and summary.csv."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from sdfbake.pipeline.atomic import write_bytes
+
+log = logging.getLogger("sdfbake.workflow")
+
+SUMMARY_COLUMNS = [
+    "name", "status", "failed_stage", "reason", "source",
+    "repair_path", "watertight_before", "faces_before", "faces_after",
+    "resolution", "bricks", "grid_bytes", "bytes_per_brick_voxel", "bytes_per_dense_voxel",
+    "quant_max_error_voxels", "quant_rms_error_voxels",
+    "repair_s", "sdf_s", "tile_s", "render_s", "validate_s",
+    "iou_min", "depth_p99_voxels", "field_max_error_voxels", "validation",
+]
+
+
+def snakefile_path() -> Path:
+    """The workflow's Snakefile: installed beside the stages, or the source checkout's."""
+    import sdfbake.pipeline
+
+    here = Path(sdfbake.pipeline.__file__).resolve().parent
+    for candidate in (here / "Snakefile", here.parent / "Snakefile"):
+        if candidate.exists():
+            return candidate
+    raise FileNotFoundError(f"no Snakefile found beside {here}")
+
+
+def snakemake_command(configfile: Path, workdir: Path, cores: int, extra: list[str] = ()) -> list[str]:
+    return [
+        sys.executable, "-m", "snakemake",
+        "--snakefile", str(snakefile_path()),
+        "--configfile", str(configfile),
+        "--directory", str(workdir),
+        "--cores", str(cores),
+        "--keep-going",          # one bad mesh never stops the batch
+        "--rerun-incomplete",    # after a crash, redo what was unfinished
+        "--printshellcmds",
+        *extra,
+    ]
+
+
+def sdf_mem_mb(resolution: int) -> int:
+    """Declared memory of an sdf/tile job (what a cluster scheduler reserves), MB."""
+    # Stored bricks grow with the surface (N²); exact float32 samples of a dense-ish surface
+    # band, the mesh trees and the worker processes dominate.
+    return int(1000 + 2.0e-3 * resolution**2)
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def summary_row(name: str, source: str | Path, mesh_dir: Path) -> dict[str, Any]:
+    row: dict[str, Any] = {c: "" for c in SUMMARY_COLUMNS}
+    row.update(name=name, source=str(source))
+    err = _read_json(mesh_dir / "error.json")
+    repair = _read_json(mesh_dir / "repair.json") or {}
+    bake = _read_json(mesh_dir / "bake.json") or {}
+    render = _read_json(mesh_dir / "turntable" / "render.json") or {}
+    validation = _read_json(mesh_dir / "validation.json") or {}
+    rep = repair.get("report", {})
+    before, after = rep.get("before", {}), rep.get("after", {})
+    row.update(
+        repair_path=rep.get("path", ""),
+        watertight_before=before.get("watertight", ""),
+        faces_before=before.get("faces", ""),
+        faces_after=after.get("faces", ""),
+        repair_s=_fmt(rep.get("seconds")),
+    )
+    if bake:
+        sizes, secs, errs = bake.get("sizes", {}), bake.get("seconds", {}), bake.get("errors", {})
+        row.update(
+            resolution=bake.get("resolution", ""),
+            bricks=bake.get("counts", {}).get("bricks", ""),
+            grid_bytes=sizes.get("grid_bytes", ""),
+            bytes_per_brick_voxel=_fmt(sizes.get("bytes_per_brick_voxel")),
+            bytes_per_dense_voxel=_fmt(sizes.get("bytes_per_dense_voxel")),
+            quant_max_error_voxels=_fmt(errs.get("quant_max_error_voxels")),
+            quant_rms_error_voxels=_fmt(errs.get("quant_rms_error_voxels")),
+            sdf_s=_fmt(secs.get("sdf")),
+            tile_s=_fmt(secs.get("tile")),
+        )
+    if render:
+        row["render_s"] = _fmt(render.get("seconds"))
+    if validation:
+        row.update(
+            iou_min=_fmt(validation.get("iou_min")),
+            depth_p99_voxels=_fmt(validation.get("depth_p99_voxels")),
+            field_max_error_voxels=_fmt(validation.get("field_max_error_voxels")),
+            validation="pass" if validation.get("passed") else "fail",
+            validate_s=_fmt(validation.get("seconds")),
+        )
+    if err:
+        row.update(status="failed", failed_stage=err.get("stage", ""), reason=err.get("message", ""))
+    elif bake:
+        row["status"] = "ok" if not validation or validation.get("passed") else "invalid"
+        if validation and not validation.get("passed"):
+            row["reason"] = "; ".join(validation.get("reasons", []))
+    else:
+        row.update(status="incomplete", reason="not finished (interrupted, or stopped earlier)")
+    return row
+
+
+def write_summary(out_dir: str | Path, sources: dict[str, Path]) -> Path:
+    """``<out_dir>/summary.csv``: one row a mesh, the failed ones with their reason."""
+    out_dir = Path(out_dir)
+    rows = [summary_row(name, src, out_dir / name) for name, src in sorted(sources.items())]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS)
+    w.writeheader()
+    w.writerows(rows)
+    path = out_dir / "summary.csv"
+    write_bytes(path, buf.getvalue().encode())
+    failed = [r for r in rows if r["status"] != "ok"]
+    log.info("summary: %d meshes, %d not ok → %s", len(rows), len(failed), path)
+    return path
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return "" if v is None else v
+
+
+def cpu_count() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

@@ -1,0 +1,86 @@
+"""Small analytic test meshes as numpy arrays: V (n, 3) float64, F (m, 3) int64, outward-wound.
+
+Import them in any test: ``from meshes import icosphere, box_mesh`` (tests/ is on sys.path).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def icosphere(subdivisions: int = 2, radius: float = 1.0, center=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesic sphere: 12 vertices and 20 faces, ×4 faces per subdivision; outward normals."""
+    t = (1.0 + 5**0.5) / 2.0
+    V = np.array(
+        [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+         [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], dtype=np.float64,
+    )  # fmt: skip
+    F = np.array(
+        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64,
+    )  # fmt: skip
+    for _ in range(subdivisions):
+        V, F = _subdivide(V, F)
+    V = V / np.linalg.norm(V, axis=1, keepdims=True)
+    return V * radius + np.asarray(center, dtype=np.float64), F
+
+
+def _subdivide(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split each triangle into 4 through its edge midpoints (shared midpoints welded)."""
+    edges = np.sort(F[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)  # (3m, 2)
+    uniq, inverse = np.unique(edges, axis=0, return_inverse=True)
+    mid = len(V) + inverse.reshape(-1, 3)  # (m, 3): midpoint of edges 01, 12, 20
+    V = np.vstack([V, (V[uniq[:, 0]] + V[uniq[:, 1]]) / 2.0])
+    a, b, c = F.T
+    ab, bc, ca = mid.T
+    F = np.concatenate([np.stack(f, axis=1) for f in ([a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca])])
+    return V, F
+
+
+def box_mesh(lo=(0.0, 0.0, 0.0), hi=(1.0, 1.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box: 8 vertices, 12 outward triangles; volume = prod(hi − lo)."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64)
+    V = lo + corners * (hi - lo)  # vertex index = 4i + 2j + k
+    F = np.array(
+        [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5],  # x = lo, x = hi
+         [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6],  # y = lo, y = hi
+         [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]],  # z = lo, z = hi
+        dtype=np.int64,
+    )  # fmt: skip
+    return V, F
+
+
+def open_box() -> tuple[np.ndarray, np.ndarray]:
+    """Unit box without its z = 1 lid: 10 faces, 4 boundary edges."""
+    V, F = box_mesh()
+    return V, F[:10]
+
+
+def sphere_with_hole(subdivisions: int = 3, cap: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """Unit icosphere without the faces whose centroid has z > cap (one hole around the pole)."""
+    V, F = icosphere(subdivisions)
+    keep = V[F].mean(axis=1)[:, 2] <= cap
+    return V, F[keep]
+
+
+def sphere_flipped(fraction: float = 0.2, subdivisions: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Unit icosphere with a random ``fraction`` of its faces wound inward."""
+    V, F = icosphere(subdivisions)
+    rng = np.random.default_rng(seed)
+    flip = rng.random(len(F)) < fraction
+    F = F.copy()
+    F[flip] = F[flip][:, ::-1]
+    return V, F
+
+
+def triangle_soup(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same surface with every triangle owning its three corners (nothing welded)."""
+    return V[F].reshape(-1, 3), np.arange(3 * len(F), dtype=np.int64).reshape(-1, 3)
+
+
+def flat_square() -> tuple[np.ndarray, np.ndarray]:
+    """A unit square in the z = 0 plane, two triangles: loadable, but encloses no volume."""
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float64)
+    return V, np.array([[0, 1, 2], [0, 2, 3]], np.int64)
