@@ -21,6 +21,7 @@ find_package(TBB REQUIRED)
 add_library(sdfbake_core STATIC
   renderer/src/grid.cpp
   renderer/src/vdb_io.cpp
+  renderer/src/tracer.cpp
 )
 target_include_directories(sdfbake_core PUBLIC renderer/include)
 target_link_libraries(sdfbake_core PUBLIC OpenVDB::openvdb TBB::tbb)

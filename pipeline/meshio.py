@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,9 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         ".glb": _read_gltf,
     }
     if suffix not in readers:
-        raise BakeError(path, STAGE, f"unsupported file type {suffix!r}", f"use one of {', '.join(SUFFIXES)}")
+        raise BakeError(
+            path, STAGE, f"unsupported file type {suffix!r}", f"use one of {', '.join(SUFFIXES)}"
+        )
     V, F = readers[suffix](path, data)
     V = np.ascontiguousarray(V, dtype=np.float64).reshape(-1, 3)
     F = np.ascontiguousarray(F, dtype=np.int64).reshape(-1, 3)
@@ -49,23 +52,40 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
-def validate_mesh(path: str | Path, V: np.ndarray, F: np.ndarray) -> None:
-    """Raise ``BakeError`` unless V (n, 3) is finite and sane and F (m, 3) indexes it and has at
-    least one non-degenerate triangle."""
+def validate_coordinates(path: str | Path, V: np.ndarray) -> None:
+    """Raise ``BakeError`` unless V (n, 3) is non-empty, finite and of sane magnitude."""
     if len(V) == 0:
         raise BakeError(path, STAGE, "no vertices")
     bad = ~np.isfinite(V).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise BakeError(path, STAGE, f"NaN/Inf coordinates ({int(bad.sum())} vertices, first at vertex {i})")
+        raise BakeError(
+            path,
+            STAGE,
+            f"NaN/Inf coordinates at vertex {i} ({int(bad.sum())} of {len(V)} vertices)",
+        )
     if np.abs(V).max() > MAX_ABS_COORD:
-        raise BakeError(path, STAGE, f"absurd coordinates (|x| up to {np.abs(V).max():.3g} > {MAX_ABS_COORD:g})")
+        raise BakeError(
+            path, STAGE, f"absurd coordinates (|x| up to {np.abs(V).max():.3g} > {MAX_ABS_COORD:g})"
+        )
+
+
+def validate_mesh(path: str | Path, V: np.ndarray, F: np.ndarray) -> None:
+    """Raise ``BakeError`` unless V (n, 3) is finite and sane and F (m, 3) indexes it and has at
+    least one non-degenerate triangle."""
+    validate_coordinates(path, V)
     if len(F) == 0:
-        raise BakeError(path, STAGE, "no faces (a point cloud?)", "the baker needs a closed triangle surface")
+        raise BakeError(
+            path, STAGE, "no faces (a point cloud?)", "the baker needs a closed triangle surface"
+        )
     if F.min() < 0:
         raise BakeError(path, STAGE, f"negative vertex index {int(F.min())} in a face")
     if F.max() >= len(V):
-        raise BakeError(path, STAGE, f"a face references missing vertex {int(F.max())} (the file has {len(V)} vertices)")
+        raise BakeError(
+            path,
+            STAGE,
+            f"a face references missing vertex {int(F.max())} (the file has {len(V)} vertices)",
+        )
     e1 = V[F[:, 1]] - V[F[:, 0]]  # (m, 3)
     e2 = V[F[:, 2]] - V[F[:, 0]]
     twice_area = np.linalg.norm(np.cross(e1, e2), axis=1)  # (m,)
@@ -149,13 +169,19 @@ def _read_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
                 try:
                     idx = int(tok.split("/", 1)[0])
                 except ValueError:
-                    raise BakeError(path, STAGE, f"line {lineno}: malformed face index {tok!r}") from None
+                    raise BakeError(
+                        path, STAGE, f"line {lineno}: malformed face index {tok!r}"
+                    ) from None
                 if idx == 0:
                     raise BakeError(path, STAGE, f"line {lineno}: face index 0 (OBJ counts from 1)")
                 # negative = relative to the vertices read so far; -1 is the last one
                 poly.append(idx - 1 if idx > 0 else len(verts) + idx)
                 if poly[-1] < 0:
-                    raise BakeError(path, STAGE, f"line {lineno}: negative index {idx} points before the first vertex")
+                    raise BakeError(
+                        path,
+                        STAGE,
+                        f"line {lineno}: negative index {idx} points before the first vertex",
+                    )
             if len(poly) < 3:
                 raise BakeError(path, STAGE, f"line {lineno}: a face needs at least 3 vertices")
             tris.extend(_fan(poly))
@@ -179,7 +205,12 @@ def _read_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     except (IndexError, ValueError):
         raise BakeError(path, STAGE, "malformed OFF counts line") from None
     if nv < 0 or nf < 0 or len(body) < nv + nf:
-        raise BakeError(path, STAGE, f"truncated OFF: header declares {nv} vertices and {nf} faces, file has {len(body)} data lines")
+        raise BakeError(
+            path,
+            STAGE,
+            f"truncated OFF: header declares {nv} vertices and {nf} faces, "
+            f"file has {len(body)} data lines",
+        )
     verts = [_floats(path, ln[:3], f"vertex {i}") for i, ln in enumerate(body[:nv])]
     if any(len(v) < 3 for v in verts):
         raise BakeError(path, STAGE, "an OFF vertex needs 3 coordinates")
@@ -193,7 +224,9 @@ def _read_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
         if k < 3 or len(poly) < k:
             raise BakeError(path, STAGE, f"OFF face {i} has fewer than 3 vertices")
         tris.extend(_fan(poly))
-    return np.array(verts, dtype=np.float64).reshape(-1, 3), np.array(tris, dtype=np.int64).reshape(-1, 3)
+    return np.array(verts, dtype=np.float64).reshape(-1, 3), np.array(tris, dtype=np.int64).reshape(
+        -1, 3
+    )
 
 
 _STL_VERTEX = re.compile(rb"vertex\s+(\S+)\s+(\S+)\s+(\S+)")
@@ -206,16 +239,31 @@ def _read_stl(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     if looks_ascii and len(data) != binary_size:
         coords = _STL_VERTEX.findall(data)
         if not coords or len(coords) % 3:
-            raise BakeError(path, STAGE, f"malformed ASCII STL ({len(coords)} vertices, not a multiple of 3)")
+            raise BakeError(
+                path, STAGE, f"malformed ASCII STL ({len(coords)} vertices, not a multiple of 3)"
+            )
         try:
             soup = np.array(coords, dtype=np.float64)  # (3m, 3)
         except ValueError:
             raise BakeError(path, STAGE, "malformed number in ASCII STL") from None
     else:
         if n < 0 or len(data) < binary_size:
-            declared = f"header declares {n} triangles ({binary_size} bytes)" if n >= 0 else "no 84-byte header"
-            raise BakeError(path, STAGE, f"truncated or corrupt binary STL: {declared}, file has {len(data)} bytes")
-        rec = np.frombuffer(data, dtype=[("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")], count=n, offset=84)
+            declared = (
+                f"header declares {n} triangles ({binary_size} bytes)"
+                if n >= 0
+                else "no 84-byte header"
+            )
+            raise BakeError(
+                path,
+                STAGE,
+                f"truncated or corrupt binary STL: {declared}, file has {len(data)} bytes",
+            )
+        rec = np.frombuffer(
+            data,
+            dtype=[("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")],
+            count=n,
+            offset=84,
+        )
         soup = rec["v"].reshape(-1, 3).astype(np.float64)  # (3m, 3)
     if len(soup) == 0:
         raise BakeError(path, STAGE, "no faces (STL with 0 triangles)")
@@ -224,27 +272,86 @@ def _read_stl(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     return V, inverse.reshape(-1, 3)
 
 
-_PLY_SIZES = {
-    "char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-    "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
+_PLY_TYPES = {
+    "char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2", "ushort": "u2",
+    "int16": "i2", "uint16": "u2", "int": "i4", "uint": "u4", "int32": "i4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }  # fmt: skip
 
 
-def _ply_min_body_size(path: Path, header: list[str]) -> int:
-    """Smallest body a binary PLY with this header can have (every list holds triangles for
-    ``face`` elements, zero items otherwise), so a shorter file is certainly truncated."""
-    total, count, name = 0, 0, ""
+def _ply_elements(path: Path, header: list[str]) -> list[tuple[str, int, list[list[str]]]]:
+    """Header lines → [(element name, count, [property fields...])] in file order."""
+    elements: list[tuple[str, int, list[list[str]]]] = []
     for line in header:
         parts = line.split()
-        if parts[0] == "element" and len(parts) == 3:
-            name, count = parts[1], int(parts[2])
-        elif parts[0] == "property" and len(parts) >= 3:
-            if parts[1] == "list" and len(parts) == 5:
+        try:
+            if parts[0] == "element":
+                elements.append((parts[1], int(parts[2]), []))
+            elif parts[0] == "property":
+                props = parts[1:]
+                types = props[1:3] if props[0] == "list" else props[:1]
+                if (
+                    not elements
+                    or any(t not in _PLY_TYPES for t in types)
+                    or len(props) < (4 if props[0] == "list" else 2)
+                ):
+                    raise ValueError(line)
+                elements[-1][2].append(props)
+        except (IndexError, ValueError):
+            raise BakeError(path, STAGE, f"corrupt PLY header line {line[:40]!r}") from None
+        if elements and elements[-1][1] < 0:
+            raise BakeError(
+                path, STAGE, f"corrupt PLY header: negative count for {elements[-1][0]!r}"
+            )
+    return elements
+
+
+def _ply_min_body_size(elements: list[tuple[str, int, list[list[str]]]]) -> int:
+    """Smallest body a binary PLY with these elements can have (lists of ``face`` elements
+    hold at least a triangle, others may be empty): a shorter file is certainly truncated."""
+    total = 0
+    for name, count, props in elements:
+        for p in props:
+            if p[0] == "list":
                 items = 3 if name == "face" else 0
-                total += count * (_PLY_SIZES[parts[2]] + items * _PLY_SIZES[parts[3]])
+                total += count * (int(_PLY_TYPES[p[1]][1]) + items * int(_PLY_TYPES[p[2]][1]))
             else:
-                total += count * _PLY_SIZES[parts[1]]
+                total += count * int(_PLY_TYPES[p[0]][1])
     return total
+
+
+def _ply_vertex_xyz(data: bytes, body_start: int, fmt: str, elements) -> np.ndarray | None:
+    """x, y, z of the vertex element (n, 3), read here because pymeshlab silently drops
+    NaN/Inf vertices. None when elements with lists come first (then only counts are checked)."""
+    offset, lines_before = body_start, 0
+    for name, count, props in elements:
+        names = [p[-1] for p in props]
+        if any(p[0] == "list" for p in props):
+            return None
+        if name == "vertex":
+            if not {"x", "y", "z"} <= set(names):
+                return None
+            cols = [names.index(c) for c in "xyz"]
+            if fmt == "ascii":
+                rows = (
+                    data[body_start:]
+                    .decode("ascii", "replace")
+                    .split("\n")[lines_before : lines_before + count]
+                )
+                table = [r.split() for r in rows]
+                try:
+                    return np.array(
+                        [[float(r[c]) for c in cols] for r in table], dtype=np.float64
+                    ).reshape(-1, 3)
+                except (IndexError, ValueError):
+                    return None  # let the parser report it
+            endian = "<" if fmt == "binary_little_endian" else ">"
+            dtype = np.dtype([(f"p{i}", endian + _PLY_TYPES[p[0]]) for i, p in enumerate(props)])
+            rec = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+            return np.stack([rec[f"p{c}"].astype(np.float64) for c in cols], axis=1)
+        offset += count * sum(int(_PLY_TYPES[p[0]][1]) for p in props)
+        lines_before += count
+    return None
 
 
 def _read_ply(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
@@ -253,20 +360,35 @@ def _read_ply(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     end = data.find(b"end_header")
     if end < 0:
         raise BakeError(path, STAGE, "corrupt PLY: no end_header")
-    body_start = data.index(b"\n", end) + 1 if b"\n" in data[end:] else len(data)
-    header = [ln.strip() for ln in data[:end].decode("ascii", "replace").splitlines()[1:] if ln.strip()]
+    newline = data.find(b"\n", end)
+    body_start = newline + 1 if newline >= 0 else len(data)
+    header = [
+        ln.strip() for ln in data[:end].decode("ascii", "replace").splitlines()[1:] if ln.strip()
+    ]
+    header = [ln for ln in header if not ln.startswith(("comment", "obj_info"))]
     formats = [ln.split()[1] for ln in header if ln.startswith("format") and len(ln.split()) > 1]
-    if not formats:
-        raise BakeError(path, STAGE, "corrupt PLY: no format line")
+    if not formats or formats[0] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise BakeError(path, STAGE, "corrupt PLY: missing or unknown format line")
+    elements = _ply_elements(path, [ln for ln in header if not ln.startswith("format")])
     if formats[0] != "ascii":
-        try:
-            need = _ply_min_body_size(path, header)
-        except (KeyError, ValueError):
-            raise BakeError(path, STAGE, "corrupt PLY header (unknown type or bad count)") from None
-        have = len(data) - body_start
+        need, have = _ply_min_body_size(elements), len(data) - body_start
         if have < need:
-            raise BakeError(path, STAGE, f"truncated binary PLY: the header needs at least {need} data bytes, the file has {have}")
-    return _read_with_pymeshlab(path)
+            raise BakeError(
+                path,
+                STAGE,
+                f"truncated binary PLY: the header needs at least {need} data bytes, "
+                f"the file has {have}",
+            )
+    xyz = _ply_vertex_xyz(data, body_start, formats[0], elements)
+    if xyz is not None:
+        validate_coordinates(path, xyz)
+    V, F = _read_with_pymeshlab(path)
+    declared = sum(count for name, count, _ in elements if name == "vertex")
+    if len(V) != declared:
+        raise BakeError(
+            path, STAGE, f"the PLY declares {declared} vertices but only {len(V)} could be read"
+        )
+    return V, F
 
 
 def _read_with_pymeshlab(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -287,14 +409,17 @@ def _read_gltf(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
         import pyvista as pv
     except ImportError:  # pragma: no cover - pyvista is a declared dependency
         raise BakeError(path, STAGE, "glTF needs pyvista, which is not installed") from None
-    try:
-        obj = pv.read(str(path))
-        if isinstance(obj, pv.MultiBlock):
-            obj = obj.combine()
-        surf = obj.extract_surface().triangulate()
-    except Exception as exc:  # VTK raises many types; any of them means an unreadable file
-        raise BakeError(path, STAGE, f"cannot parse the glTF file: {exc}") from None
-    if surf.n_points == 0:
-        raise BakeError(path, STAGE, "no geometry found in the glTF file")
-    faces = surf.faces.reshape(-1, 4) if surf.n_cells else np.empty((0, 4), np.int64)
+    with warnings.catch_warnings(record=True) as caught:  # pyvista turns VTK errors into warnings
+        warnings.simplefilter("always")
+        try:
+            obj = pv.read(str(path))
+            if isinstance(obj, pv.MultiBlock):
+                obj = obj.combine()
+            surf = obj.extract_surface().triangulate()
+        except Exception as exc:  # VTK raises many types; any of them means an unreadable file
+            raise BakeError(path, STAGE, f"cannot parse the glTF file: {exc}") from None
+    if surf.n_points == 0 or surf.n_cells == 0:
+        why = "cannot parse the glTF file" if caught else "no triangles found in the glTF file"
+        raise BakeError(path, STAGE, why)
+    faces = surf.faces.reshape(-1, 4)  # (m, 4): 3, i, j, k after triangulate()
     return np.asarray(surf.points, dtype=np.float64), faces[:, 1:]

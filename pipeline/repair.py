@@ -57,7 +57,9 @@ def _corner_fans(F: np.ndarray, H: np.ndarray, key: np.ndarray, n: int) -> np.nd
     _, start, count = np.unique(key[order], return_index=True, return_counts=True)
     pair = start[count == 2]
     h1, h2 = order[pair], order[pair + 1]  # the two half-edges of each manifold edge
-    nxt = np.where(np.arange(m3) % 3 == 2, np.arange(m3) - 2, np.arange(m3) + 1)  # corner of H[:, 1]
+    nxt = np.where(
+        np.arange(m3) % 3 == 2, np.arange(m3) - 2, np.arange(m3) + 1
+    )  # corner of H[:, 1]
     # the corner at the edge's smaller vertex in face 1 joins the same vertex's corner in face 2
     lo1 = np.where(H[h1, 0] < H[h1, 1], h1, nxt[h1])
     hi1 = np.where(H[h1, 0] < H[h1, 1], nxt[h1], h1)
@@ -123,7 +125,9 @@ def mesh_stats(V: np.ndarray, F: np.ndarray) -> dict[str, Any]:
 def is_closed_manifold(stats: dict[str, Any]) -> bool:
     """What the stage promises: watertight, manifold at every vertex, coherently oriented."""
     return bool(
-        stats["watertight"] and stats["non_manifold_vertices"] == 0 and stats["orientation_consistent"]
+        stats["watertight"]
+        and stats["non_manifold_vertices"] == 0
+        and stats["orientation_consistent"]
     )
 
 
@@ -173,14 +177,20 @@ class RepairReport:
 # --- cleaning -----------------------------------------------------------------------------------
 
 
-def _pymeshlab_clean(V: np.ndarray, F: np.ndarray, cfg: RepairConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Weld, drop duplicate/null faces and unreferenced vertices, cut non-manifold edges and
+def _pymeshlab_clean(
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weld (unless ``weld`` is False: tetwild's split vertices must stay apart), drop
+    duplicate/null faces and unreferenced vertices, cut non-manifold edges and
     vertices, close holes of up to ``cfg.max_hole_edges`` edges, orient coherently."""
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=V, face_matrix=F.astype(np.int32)))
-    ms.meshing_merge_close_vertices(threshold=pymeshlab.PercentageValue(100.0 * cfg.merge_tolerance))
+    if weld:
+        ms.meshing_merge_close_vertices(
+            threshold=pymeshlab.PercentageValue(100.0 * cfg.merge_tolerance)
+        )
     ms.meshing_remove_duplicate_faces()
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
@@ -224,9 +234,35 @@ def orient_outward(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, int]:
 _TETWILD_CHILD = """
 import sys, numpy as np, pytetwild
 d = np.load(sys.argv[1])
-V, T = pytetwild.tetrahedralize(d["V"], d["F"].astype(np.int32), edge_length_fac=float(d["edge"]), quiet=True)
+V, T = pytetwild.tetrahedralize(
+    d["V"], d["F"].astype(np.int32), edge_length_fac=float(d["edge"]), quiet=True
+)
 np.savez(sys.argv[2], V=np.asarray(V, np.float64), T=np.asarray(T, np.int64))
 """
+
+
+def split_tet_vertices(V: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Give each vertex one copy per group of its tets joined through shared faces, so solids
+    that touch only at an edge or a vertex come apart and their boundary is manifold.
+    V (n, 3), T (t, 4) → V' (n', 3) (copies repeat coordinates), T' (t, 4)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    local = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])  # the 4 faces, by local corner
+    corner = (4 * np.arange(len(T)))[:, None, None] + local[None]  # (t, 4, 3) corner ids
+    verts = T[:, local]  # (t, 4, 3)
+    order = np.argsort(verts, axis=2)  # sort each face's vertices, carrying its corners along
+    key_v = np.take_along_axis(verts, order, axis=2).reshape(-1, 3)
+    key_c = np.take_along_axis(corner, order, axis=2).reshape(-1, 3)
+    _, inverse, count = np.unique(key_v, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    shared = np.flatnonzero(count[inverse] == 2)
+    shared = shared[np.argsort(inverse[shared], kind="stable")].reshape(-1, 2)  # face pairs
+    rows, cols = key_c[shared[:, 0]].reshape(-1), key_c[shared[:, 1]].reshape(-1)
+    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(4 * len(T),) * 2)
+    _, label = connected_components(graph, directed=False)
+    pairs, new_id = np.unique(np.stack([T.reshape(-1), label], axis=1), axis=0, return_inverse=True)
+    return V[pairs[:, 0]], new_id.reshape(-1, 4)
 
 
 def tet_boundary(V: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -239,11 +275,15 @@ def tet_boundary(V: np.ndarray, T: np.ndarray) -> np.ndarray:
     negative = np.einsum("ij,ij->i", np.cross(p1 - p0, p2 - p0), p3 - p0) < 0
     T[negative] = T[negative][:, [1, 0, 2, 3]]  # every tet positively oriented
     faces = T[:, [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]].reshape(-1, 3)  # outward per tet
-    _, inverse, count = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True)
+    _, inverse, count = np.unique(
+        np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True
+    )
     return faces[count[inverse.reshape(-1)] == 1]
 
 
-def run_tetwild(V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str) -> tuple[np.ndarray, np.ndarray]:
+def run_tetwild(
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str
+) -> tuple[np.ndarray, np.ndarray]:
     """fTetWild wrap of V (n, 3), F (m, 3) in a child process killed after
     ``cfg.tetwild_timeout_s``; returns the boundary surface (V (k, 3), F (l, 3))."""
     with tempfile.TemporaryDirectory(prefix="sdfbake-tetwild-") as tmp:
@@ -260,10 +300,10 @@ def run_tetwild(V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str) -> t
                 "raise repair.tetwild_timeout_s or repair.tetwild_edge_length",
             ) from None  # fmt: skip
         if proc.returncode != 0 or not dst.exists():
-            tail = (proc.stderr or "").strip().splitlines()[-1:] or [f"exit status {proc.returncode}"]
-            raise BakeError(path, STAGE, f"tetwild failed: {tail[0]}")
+            last = (proc.stderr or "").strip().splitlines()[-1:]
+            raise BakeError(path, STAGE, f"tetwild failed: {last[0] if last else proc.returncode}")
         out = np.load(dst)
-        TV, T = out["V"], out["T"]
+        TV, T = split_tet_vertices(out["V"], out["T"])
     BF = tet_boundary(TV, T)
     used = np.unique(BF)
     remap = np.full(len(TV), -1, np.int64)
@@ -282,10 +322,25 @@ def _check_solid(path: str, V: np.ndarray) -> None:
         raise BakeError(path, STAGE, "flat: zero volume (all vertices lie in one plane or line)")
 
 
-def _clean_and_orient(V: np.ndarray, F: np.ndarray, cfg: RepairConfig) -> tuple[np.ndarray, np.ndarray, int]:
-    V2, F2 = _pymeshlab_clean(V, F, cfg)
+def _clean_and_orient(
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True
+) -> tuple[np.ndarray, np.ndarray, int]:
+    V2, F2 = _pymeshlab_clean(V, F, cfg, weld)
     F2, flipped = orient_outward(V2, F2)
     return V2, F2, flipped
+
+
+def _tetwild_route(
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str, timings: dict[str, float]
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """tetwild wrap then a second cleaning (without welding: the split copies stay apart)."""
+    t = time.perf_counter()
+    TV, TF = run_tetwild(V, F, cfg, path)
+    timings["tetwild_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    out = _clean_and_orient(TV, TF, cfg, weld=False) if len(TF) else (TV, TF, 0)
+    timings["clean2_s"] = time.perf_counter() - t
+    return out
 
 
 def repair(
@@ -306,19 +361,21 @@ def repair(
     V2, F2, flipped = _clean_and_orient(Vc, F, cfg)
     timings["clean_s"] = time.perf_counter() - t
     after = mesh_stats(V2, F2)
-    route, reason, after_clean = "clean", "pymeshlab cleaning gave a closed, oriented manifold", None
+    route, reason, after_clean = (
+        "clean",
+        "pymeshlab cleaning gave a closed, oriented manifold",
+        None,
+    )
     if not is_closed_manifold(after):
         problem = _describe(after)
         if not cfg.tetwild:
-            raise BakeError(path, STAGE, f"not watertight after cleaning ({problem})", "enable repair.tetwild")
+            hint = "enable repair.tetwild"
+            raise BakeError(path, STAGE, f"not watertight after cleaning ({problem})", hint)
         log.info("%s: cleaning left %s; wrapping with tetwild", path, problem)
-        t = time.perf_counter()
-        TV, TF = run_tetwild(V2 if len(F2) else Vc, F2 if len(F2) else F, cfg, path)
-        timings["tetwild_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        V2, F2, flipped = _clean_and_orient(TV, TF, cfg) if len(TF) else (TV, TF, 0)
-        timings["clean2_s"] = time.perf_counter() - t
         route, reason, after_clean = "tetwild", f"cleaning left {problem}", after
+        # wrap the cleaned mesh unless cleaning removed everything
+        src_V, src_F = (V2, F2) if len(F2) else (Vc, F)
+        V2, F2, flipped = _tetwild_route(src_V, src_F, cfg, path, timings)
         after = mesh_stats(V2, F2)
         if len(F2) and not is_closed_manifold(after):
             raise BakeError(path, STAGE, f"not watertight even after tetwild ({_describe(after)})")
@@ -333,7 +390,8 @@ def repair(
         world_from_canonical=world_from_canonical(scale, translation).tolist(),
         flipped_components=flipped, timings=timings,
     )  # fmt: skip
-    log.info("%s: repaired via %s in %.2f s: %d → %d faces", path, route, timings["total_s"], len(F), len(F2))
+    log.info("%s: repaired via %s in %.2fs: %d → %d faces", path, route, timings["total_s"],
+             len(F), len(F2))  # fmt: skip
     return V2, F2, report
 
 
@@ -351,7 +409,9 @@ def _describe(stats: dict[str, Any]) -> str:
 # --- file adapter -------------------------------------------------------------------------------
 
 
-def repair_file(src: str | Path, out_ply: str | Path, out_json: str | Path, cfg: RepairConfig) -> RepairReport:
+def repair_file(
+    src: str | Path, out_ply: str | Path, out_json: str | Path, cfg: RepairConfig
+) -> RepairReport:
     """Load ``src``, repair it, write ``out_ply`` (canonical frame) and ``out_json``, both
     atomically. On :class:`BakeError` nothing is written."""
     src = Path(src)

@@ -2,17 +2,439 @@
 /// @brief The one binding file: checks dtype/shape, releases the GIL, calls the C++ core.
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
+#include <nanobind/stl/array.h>
 #include <nanobind/stl/string.h>
 
+#include <array>
+#include <map>
+#include <string>
+#include <type_traits>
+#include <vector>
+
 #include "sdfbake/grid.h"
+#include "sdfbake/tracer.h"
 #include "sdfbake/vdb_io.h"
 
 namespace nb = nanobind;
 using namespace nb::literals;
+
+// ---- Shared helpers: numpy arrays in and out (every section may use them) -----------------
+namespace {
+
+/// Any read-only CPU array; dtype, shape and contiguity are checked by `require_array`.
+using AnyArray = nb::ndarray<nb::ro, nb::device::cpu>;
+
+template <typename T> const char* dtype_label() {
+    if constexpr (std::is_same_v<T, float>) return "float32";
+    else if constexpr (std::is_same_v<T, double>) return "float64";
+    else if constexpr (std::is_same_v<T, int32_t>) return "int32";
+    else if constexpr (std::is_same_v<T, int64_t>) return "int64";
+    else if constexpr (std::is_same_v<T, uint8_t>) return "uint8";
+    else if constexpr (std::is_same_v<T, uint16_t>) return "uint16";
+    else return "?";
+}
+
+constexpr nb::dlpack::dtype kFloat16{uint8_t(nb::dlpack::dtype_code::Float), 16, 1};
+
+std::string shape_text(const AnyArray& a) {
+    std::string s = "(";
+    for (size_t i = 0; i < a.ndim(); ++i) s += (i ? ", " : "") + std::to_string(a.shape(i));
+    return s + (a.ndim() == 1 ? ",)" : ")");
+}
+
+/// Casts `obj` to a C-contiguous CPU array; `what` names it in errors. `shape`: -1 = any.
+/// Raises TypeError (not an array, wrong dtype, not contiguous) or ValueError (shape).
+AnyArray require_array(nb::handle obj, const std::string& what,
+                       std::initializer_list<nb::dlpack::dtype> dtypes, const char* dtype_names,
+                       std::initializer_list<int64_t> shape) {
+    AnyArray a;
+    if (!nb::try_cast(obj, a, false))
+        throw nb::type_error((what + ": expected a numpy array, got " +
+                              nb::cast<std::string>(nb::str(obj.type()))).c_str());
+    bool dtype_ok = false;
+    for (const auto& d : dtypes) dtype_ok = dtype_ok || a.dtype() == d;
+    if (!dtype_ok)
+        throw nb::type_error((what + ": expected dtype " + dtype_names + " (got a " +
+                              std::to_string(a.dtype().bits) + "-bit array of another type)").c_str());
+    bool shape_ok = a.ndim() == shape.size();
+    size_t i = 0;
+    for (int64_t s : shape) {
+        if (shape_ok && s >= 0 && int64_t(a.shape(i)) != s) shape_ok = false;
+        ++i;
+    }
+    if (!shape_ok) {
+        std::string want = "(";
+        i = 0;
+        for (int64_t s : shape) want += (i++ ? ", " : "") + (s < 0 ? std::string("*") : std::to_string(s));
+        throw nb::value_error((what + ": expected shape " + want + (shape.size() == 1 ? ",)" : ")") +
+                               ", got " + shape_text(a)).c_str());
+    }
+    int64_t expected = 1;
+    for (size_t d = a.ndim(); d-- > 0;) {
+        if (a.shape(d) > 1 && a.stride(d) != expected)
+            throw nb::type_error((what + ": expected a C-contiguous array (use np.ascontiguousarray)").c_str());
+        expected *= int64_t(a.shape(d));
+    }
+    return a;
+}
+
+template <typename T>
+AnyArray require_array(nb::handle obj, const std::string& what, std::initializer_list<int64_t> shape) {
+    return require_array(obj, what, {nb::dtype<T>()}, dtype_label<T>(), shape);
+}
+
+/// A GridView plus the arrays it borrows (kept alive, so the view is valid with the GIL off).
+struct BorrowedGrid {
+    sdfbake::GridView view;
+    std::vector<AnyArray> arrays;
+};
+
+/// Builds a GridView (docs/FORMAT.md) from a dict of numpy arrays keyed by tensor name
+/// (tile_child, tile_value, node_child, node_value, brick_data, brick_offset, brick_scale;
+/// node_coord is not needed). `bits` follows brick_data's dtype (uint8 → 8, uint16 → 16).
+BorrowedGrid grid_view_from_arrays(const nb::dict& tensors, int resolution, double voxel_size,
+                                   const std::array<double, 3>& origin) {
+    if (resolution <= 0 || resolution % sdfbake::kBrickCells != 0)
+        throw nb::value_error(("resolution must be a positive multiple of 8, got " +
+                               std::to_string(resolution)).c_str());
+    auto get = [&](const char* name) -> nb::handle {
+        if (!tensors.contains(name))
+            throw nb::value_error((std::string("grid tensors: missing '") + name + "'").c_str());
+        return tensors[name];
+    };
+    const int64_t t = (resolution / sdfbake::kBrickCells + sdfbake::kTileBricks - 1) / sdfbake::kTileBricks;
+    BorrowedGrid g;
+    auto& v = g.view;
+    v.resolution = resolution;
+    v.tiles = int(t);
+    v.voxel_size = voxel_size;
+    for (int ax = 0; ax < 3; ++ax) v.origin[ax] = origin[ax];
+    AnyArray tile_child = require_array<int32_t>(get("tile_child"), "tile_child", {t, t, t});
+    AnyArray tile_value = require_array<float>(get("tile_value"), "tile_value", {t, t, t});
+    AnyArray node_child = require_array<int32_t>(get("node_child"), "node_child", {-1, 8, 8, 8});
+    const int64_t nodes = int64_t(node_child.shape(0));
+    AnyArray node_value = require_array(get("node_value"), "node_value",
+                                        {kFloat16, nb::dtype<uint16_t>()}, "float16",
+                                        {nodes, 8, 8, 8});
+    AnyArray brick_data = require_array(get("brick_data"), "brick_data",
+                                        {nb::dtype<uint8_t>(), nb::dtype<uint16_t>()},
+                                        "uint8 or uint16", {-1, 9, 9, 9});
+    const int64_t bricks = int64_t(brick_data.shape(0));
+    AnyArray brick_offset = require_array<float>(get("brick_offset"), "brick_offset", {bricks});
+    AnyArray brick_scale = require_array<float>(get("brick_scale"), "brick_scale", {bricks});
+    v.n_nodes = int(nodes);
+    v.n_bricks = int(bricks);
+    v.bits = brick_data.dtype().bits;
+    v.tile_child = static_cast<const int32_t*>(tile_child.data());
+    v.tile_value = static_cast<const float*>(tile_value.data());
+    v.node_child = static_cast<const int32_t*>(node_child.data());
+    v.node_value = static_cast<const uint16_t*>(node_value.data());
+    v.brick_data = brick_data.data();
+    v.brick_offset = static_cast<const float*>(brick_offset.data());
+    v.brick_scale = static_cast<const float*>(brick_scale.data());
+    g.arrays = {tile_child, tile_value, node_child, node_value, brick_data, brick_offset, brick_scale};
+    const std::string problem = v.validate();
+    if (!problem.empty()) throw nb::value_error(("grid tensors: " + problem).c_str());
+    return g;
+}
+
+/// A numpy array that owns `values` (moved into the capsule, freed with the array).
+template <typename T>
+nb::ndarray<nb::numpy, T> to_numpy(std::vector<T>&& values, std::initializer_list<size_t> shape) {
+    auto* owner = new std::vector<T>(std::move(values));
+    if (owner->empty()) owner->reserve(1);  // a valid data pointer for a zero-size array
+    nb::capsule capsule(owner, [](void* p) noexcept { delete static_cast<std::vector<T>*>(p); });
+    return nb::ndarray<nb::numpy, T>(owner->data(), shape, capsule);
+}
+
+nb::dict string_dict(const std::map<std::string, std::string>& values) {
+    nb::dict d;
+    for (const auto& kv : values) d[kv.first.c_str()] = kv.second;
+    return d;
+}
+
+}  // namespace
+
+// ---- Tracer (helpers) ---------------------------------------------------------------
+namespace {
+
+sdfbake::Camera make_camera(std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up,
+                            double fov_deg, int width, int height, bool orthographic, double ortho_height) {
+    sdfbake::Camera c;
+    for (int a = 0; a < 3; ++a) c.eye[a] = eye[a], c.target[a] = target[a], c.up[a] = up[a];
+    c.fov_deg = fov_deg, c.width = width, c.height = height;
+    c.orthographic = orthographic, c.ortho_height = ortho_height;
+    if (width <= 0 || height <= 0) throw nb::value_error("camera: width and height must be positive");
+    const double f[3] = {target[0] - eye[0], target[1] - eye[1], target[2] - eye[2]};
+    if (f[0] * f[0] + f[1] * f[1] + f[2] * f[2] == 0) throw nb::value_error("camera: eye equals target");
+    return c;
+}
+
+sdfbake::Interpolation parse_interpolation(const std::string& s) {
+    if (s == "trilinear") return sdfbake::Interpolation::Trilinear;
+    if (s == "tetrahedral") return sdfbake::Interpolation::Tetrahedral;
+    throw nb::value_error(("interpolation must be 'trilinear' or 'tetrahedral', got '" + s + "'").c_str());
+}
+
+void add_tracer_bindings(nb::module_& m) {
+    m.def(
+        "render",
+        [](const nb::dict& tensors, int resolution, double voxel_size, std::array<double, 3> origin, int bits,
+           std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
+           int width, int height, bool orthographic, double ortho_height, const std::string& mode,
+           const std::string& interpolation, int threads, double offset, bool ao, int tile_size) {
+            BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
+            if (bits != 0 && bits != g.view.bits)
+                throw nb::value_error(("bits=" + std::to_string(bits) + " but brick_data holds " +
+                                       std::to_string(g.view.bits) + "-bit samples").c_str());
+            sdfbake::Camera cam = make_camera(eye, target, up, fov_deg, width, height, orthographic, ortho_height);
+            sdfbake::RenderOptions opt;
+            if (mode == "frustum") opt.mode = sdfbake::TraceMode::Frustum;
+            else if (mode == "pixel") opt.mode = sdfbake::TraceMode::Pixel;
+            else throw nb::value_error(("mode must be 'frustum' or 'pixel', got '" + mode + "'").c_str());
+            opt.interpolation = parse_interpolation(interpolation);
+            if (threads < 0) throw nb::value_error("threads must be >= 0 (0: all cores)");
+            opt.threads = threads, opt.offset = offset, opt.ambient_occlusion = ao, opt.tile_size = tile_size;
+            sdfbake::RenderImages img;
+            sdfbake::RenderStats st;
+            std::string err;
+            {
+                nb::gil_scoped_release release;
+                err = sdfbake::render(g.view, cam, opt, img, st);
+            }
+            if (!err.empty()) throw nb::value_error(("render: " + err).c_str());
+            const size_t h = size_t(height), w = size_t(width);
+            nb::dict d;
+            d["rgb"] = to_numpy(std::move(img.rgb), {h, w, 3});
+            d["depth"] = to_numpy(std::move(img.depth), {h, w});
+            d["normal"] = to_numpy(std::move(img.normal), {h, w, 3});
+            d["mask"] = to_numpy(std::move(img.mask), {h, w});
+            d["queries"] = to_numpy(std::move(img.queries), {h, w});
+            std::vector<uint64_t> hist = st.histogram;
+            d["histogram"] = to_numpy(std::move(hist), {hist.size()});
+            d["frustum_queries"] = st.frustum_queries;
+            d["pixel_queries"] = st.pixel_queries;
+            d["ao_queries"] = st.ao_queries;
+            d["frustums"] = st.frustums;
+            d["hits"] = st.hits;
+            d["wall_s"] = st.wall_s;
+            return d;
+        },
+        "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "bits"_a = 0, "eye"_a, "target"_a,
+        "up"_a = std::array<double, 3>{0, 1, 0}, "fov_deg"_a = 35.0, "width"_a = 512, "height"_a = 512,
+        "orthographic"_a = false, "ortho_height"_a = 1.0, "mode"_a = "frustum", "interpolation"_a = "trilinear",
+        "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "tile_size"_a = 16,
+        "Sphere-trace a grid (dict of FORMAT.md tensors, borrowed zero-copy; resolution N,\n"
+        "voxel_size, origin world units; bits 0 = from brick_data's dtype) with the camera of\n"
+        "renderer/camera.py. mode 'frustum' | 'pixel', interpolation 'trilinear' | 'tetrahedral',\n"
+        "threads 0 = all cores, offset (world) renders d - offset = 0, ao = ambient occlusion.\n"
+        "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
+        "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
+        "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries,\n"
+        "ao_queries, frustums, hits, wall_s.");
+
+    m.def(
+        "sample",
+        [](const nb::dict& tensors, int resolution, double voxel_size, std::array<double, 3> origin,
+           nb::handle points_obj, const std::string& interpolation) {
+            BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
+            AnyArray pts = require_array<double>(points_obj, "points", {-1, 3});
+            const auto interp = parse_interpolation(interpolation);
+            const size_t n = pts.shape(0);
+            std::vector<float> out(n);
+            {
+                nb::gil_scoped_release release;
+                const sdfbake::Sampler s(g.view);
+                const double* p = static_cast<const double*>(pts.data());
+                for (size_t i = 0; i < n; ++i) {
+                    float v[3];
+                    for (int a = 0; a < 3; ++a) v[a] = float((p[3 * i + a] - origin[a]) / voxel_size);
+                    out[i] = float(s.value(v, interp) * voxel_size);
+                }
+            }
+            return to_numpy(std::move(out), {n});
+        },
+        "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "points"_a, "interpolation"_a = "trilinear",
+        "The field as the tracer sees it at world points (n,3) float64 -> (n,) float32 world units:\n"
+        "interpolated in stored bricks, the conservative value in far regions, the distance to the\n"
+        "domain box outside it.");
+
+    m.def("frustum_step", &sdfbake::frustum_step, "R"_a, "a"_a, "k"_a, "t"_a,
+          "Frustum advance (R - (a + k t)) / (1 + k) for an empty ball of radius R at centre\n"
+          "parameter t; cross-section radius a + k t (docs/TRACING.md).");
+
+    m.def(
+        "frustum_cone",
+        [](std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
+           int width, int height, bool orthographic, double ortho_height, int x0, int y0, int x1, int y1) {
+            const sdfbake::Camera cam = make_camera(eye, target, up, fov_deg, width, height, orthographic, ortho_height);
+            if (!(0 <= x0 && x0 < x1 && x1 <= width && 0 <= y0 && y0 < y1 && y1 <= height))
+                throw nb::value_error("frustum_cone: the pixel rectangle must lie inside the image");
+            const sdfbake::Cone c = sdfbake::frustum_cone(cam, x0, y0, x1, y1);
+            return nb::make_tuple(nb::make_tuple(c.origin[0], c.origin[1], c.origin[2]),
+                                  nb::make_tuple(c.dir[0], c.dir[1], c.dir[2]), c.a, c.k);
+        },
+        "eye"_a, "target"_a, "up"_a, "fov_deg"_a, "width"_a, "height"_a, "orthographic"_a, "ortho_height"_a,
+        "x0"_a, "y0"_a, "x1"_a, "y1"_a,
+        "Bounding cone of the pixel-centre rays of pixels [x0,x1) x [y0,y1): (origin, unit dir, a, k),\n"
+        "world units; cross-section radius a + k t at centre-ray parameter t.");
+}
+
+}  // namespace
 
 NB_MODULE(_core, m) {
     m.doc() = "sdfbake C++ core: grid sampling, OpenVDB I/O, frustum sphere tracer";
 
     // ---- OpenVDB ----------------------------------------------------------------------
     m.def("openvdb_version", &sdfbake::openvdb_version, "OpenVDB library version string.");
+    nb::exception<sdfbake::VdbError>(m, "VdbError", PyExc_RuntimeError);
+
+    m.def(
+        "write_level_set",
+        [](const std::string& path, const nb::dict& tensors, int resolution, double voxel_size,
+           std::array<double, 3> origin, double background_voxels, const nb::dict& metadata) {
+            BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
+            std::map<std::string, std::string> meta;
+            for (auto [key, value] : metadata)
+                meta[nb::cast<std::string>(nb::str(key))] = nb::cast<std::string>(nb::str(value));
+            sdfbake::VdbStats s;
+            {
+                nb::gil_scoped_release release;
+                s = sdfbake::write_level_set(path, g.view, background_voxels, meta);
+            }
+            nb::dict d;
+            d["active_voxels"] = s.active_voxels;
+            d["leaf_count"] = s.leaf_count;
+            d["build_seconds"] = s.seconds;
+            d["write_seconds"] = s.write_seconds;
+            return d;
+        },
+        "path"_a, "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "background_voxels"_a,
+        "metadata"_a = nb::dict(),
+        "Write a grid (dict of FORMAT.md tensors; resolution N, voxel_size and origin in world\n"
+        "units) to `path` as an OpenVDB level set named 'sdf' with background\n"
+        "background_voxels * voxel_size. Returns {active_voxels, leaf_count, build_seconds,\n"
+        "write_seconds}. Raises VdbError naming the file.");
+
+    m.def(
+        "read_level_set",
+        [](const std::string& path, const std::string& grid_name) {
+            sdfbake::LevelSetArrays a;
+            {
+                nb::gil_scoped_release release;
+                a = sdfbake::read_level_set(path, grid_name);
+            }
+            const size_t t = size_t(a.tiles), nn = size_t(a.n_nodes), nbr = size_t(a.n_bricks);
+            nb::dict d;
+            d["grid_name"] = a.grid_name;
+            d["resolution"] = a.resolution;
+            d["voxel_size"] = a.voxel_size;
+            d["origin"] = nb::make_tuple(a.origin[0], a.origin[1], a.origin[2]);
+            d["index_offset"] = nb::make_tuple(a.index_offset[0], a.index_offset[1], a.index_offset[2]);
+            d["background"] = a.background;
+            d["far_bound"] = a.far_bound;
+            d["active_voxels"] = a.active_voxels;
+            d["tile_child"] = to_numpy(std::move(a.tile_child), {t, t, t});
+            d["tile_value"] = to_numpy(std::move(a.tile_value), {t, t, t});
+            d["node_coord"] = to_numpy(std::move(a.node_coord), {nn, 3});
+            d["node_child"] = to_numpy(std::move(a.node_child), {nn, 8, 8, 8});
+            d["node_value"] = to_numpy(std::move(a.node_value), {nn, 8, 8, 8});
+            d["brick_values"] = to_numpy(std::move(a.brick_values), {nbr, 9, 9, 9});
+            d["metadata"] = string_dict(a.metadata);
+            return d;
+        },
+        "path"_a, "grid_name"_a = "",
+        "Read the first FloatGrid (or `grid_name`) of a .vdb level set into our layout: a dict\n"
+        "with tile_child (T,T,T) int32, tile_value (T,T,T) float32, node_coord (n,3) int32,\n"
+        "node_child (n,8,8,8) int32, node_value (n,8,8,8) float32, brick_values (b,9,9,9)\n"
+        "float32 (world units), resolution, voxel_size, origin (world position of sample 0),\n"
+        "index_offset (VDB voxel of sample 0), background, far_bound, active_voxels,\n"
+        "grid_name, metadata. Raises VdbError naming the file.");
+
+    m.def(
+        "inspect_level_set",
+        [](const std::string& path, const std::string& grid_name) {
+            sdfbake::VdbInfo i;
+            {
+                nb::gil_scoped_release release;
+                i = sdfbake::inspect_level_set(path, grid_name);
+            }
+            std::vector<double> m44(i.index_to_world.begin(), i.index_to_world.end());
+            std::vector<int32_t> bbox(i.active_bbox.begin(), i.active_bbox.end());
+            nb::dict d;
+            d["grid_name"] = i.grid_name;
+            d["grid_class"] = i.grid_class;
+            d["value_type"] = i.value_type;
+            d["save_float_as_half"] = i.save_float_as_half;
+            d["background"] = i.background;
+            d["index_to_world"] = to_numpy(std::move(m44), {4, 4});
+            d["active_voxels"] = i.active_voxels;
+            d["leaf_count"] = i.leaf_count;
+            d["active_bbox"] = to_numpy(std::move(bbox), {2, 3});
+            d["metadata"] = string_dict(i.metadata);
+            return d;
+        },
+        "path"_a, "grid_name"_a = "",
+        "What OpenVDB says about the first FloatGrid (or `grid_name`) of `path`: grid_class,\n"
+        "value_type, save_float_as_half, background, index_to_world (4,4) (column vectors),\n"
+        "active_voxels, leaf_count, active_bbox (2,3) inclusive index bounds, metadata.");
+
+    m.def(
+        "probe_level_set",
+        [](const std::string& path, nb::handle ijk_obj, const std::string& grid_name) {
+            AnyArray ijk = require_array<int32_t>(ijk_obj, "ijk", {-1, 3});
+            const size_t n = ijk.shape(0);
+            std::vector<float> values(n);
+            std::vector<uint8_t> active(n);
+            std::vector<double> world(n * 3);
+            {
+                nb::gil_scoped_release release;
+                sdfbake::probe_level_set(path, grid_name, static_cast<const int32_t*>(ijk.data()),
+                                         int64_t(n), values.data(), active.data(), world.data());
+            }
+            return nb::make_tuple(to_numpy(std::move(values), {n}),
+                                  to_numpy(std::move(active), {n}),
+                                  to_numpy(std::move(world), {n, 3}));
+        },
+        "path"_a, "ijk"_a, "grid_name"_a = "",
+        "OpenVDB's own accessor at index coordinates ijk (n,3) int32: returns (values (n,)\n"
+        "float32, active (n,) uint8, world (n,3) float64 = the grid transform of each voxel).");
+
+    m.def(
+        "mesh_to_level_set",
+        [](nb::handle vertices, nb::handle faces, double voxel_size, double half_width_voxels,
+           const std::string& path) {
+            AnyArray v = require_array(vertices, "vertices", {nb::dtype<float>(), nb::dtype<double>()},
+                                       "float32 or float64", {-1, 3});
+            AnyArray f = require_array(faces, "faces", {nb::dtype<int32_t>(), nb::dtype<int64_t>()},
+                                       "int32 or int64", {-1, 3});
+            sdfbake::MeshView mesh;
+            mesh.vertices = v.data();
+            mesh.vertices_double = v.dtype() == nb::dtype<double>();
+            mesh.n_vertices = int64_t(v.shape(0));
+            mesh.faces = f.data();
+            mesh.faces_int64 = f.dtype() == nb::dtype<int64_t>();
+            mesh.n_faces = int64_t(f.shape(0));
+            sdfbake::VdbStats s;
+            {
+                nb::gil_scoped_release release;
+                s = sdfbake::mesh_to_level_set(mesh, voxel_size, half_width_voxels, path);
+            }
+            nb::dict d;
+            d["active_voxels"] = s.active_voxels;
+            d["leaf_count"] = s.leaf_count;
+            d["seconds"] = s.seconds;
+            d["write_seconds"] = s.write_seconds;
+            return d;
+        },
+        "vertices"_a, "faces"_a, "voxel_size"_a, "half_width_voxels"_a = 3.0, "path"_a = "",
+        "OpenVDB's tools::meshToLevelSet: vertices (n,3) float32/64 world units, faces (m,3)\n"
+        "int32/64, voxel_size world units, band +-half_width_voxels. Returns {active_voxels,\n"
+        "leaf_count, seconds (meshToLevelSet alone), write_seconds}; writes `path` if given.");
+
+    m.def("_write_test_fixture", &sdfbake::write_test_fixture, "path"_a, "kind"_a,
+          "Test helper: a .vdb our reader must refuse (kind: fog, int, rotated).");
+
+    // ---- Tracer ------------------------------------------------------------------------
+    add_tracer_bindings(m);
 }

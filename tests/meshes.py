@@ -8,7 +8,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def icosphere(subdivisions: int = 2, radius: float = 1.0, center=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+def icosphere(
+    subdivisions: int = 2, radius: float = 1.0, center=(0.0, 0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray]:
     """Geodesic sphere: 12 vertices and 20 faces, ×4 faces per subdivision; outward normals."""
     t = (1.0 + 5**0.5) / 2.0
     V = np.array(
@@ -34,7 +36,9 @@ def _subdivide(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     V = np.vstack([V, (V[uniq[:, 0]] + V[uniq[:, 1]]) / 2.0])
     a, b, c = F.T
     ab, bc, ca = mid.T
-    F = np.concatenate([np.stack(f, axis=1) for f in ([a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca])])
+    F = np.concatenate(
+        [np.stack(f, axis=1) for f in ([a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca])]
+    )
     return V, F
 
 
@@ -65,7 +69,9 @@ def sphere_with_hole(subdivisions: int = 3, cap: float = 0.9) -> tuple[np.ndarra
     return V, F[keep]
 
 
-def sphere_flipped(fraction: float = 0.2, subdivisions: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def sphere_flipped(
+    fraction: float = 0.2, subdivisions: int = 3, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Unit icosphere with a random ``fraction`` of its faces wound inward."""
     V, F = icosphere(subdivisions)
     rng = np.random.default_rng(seed)

@@ -35,11 +35,14 @@ def source_input(wildcards):
     return [str(p)] if p.exists() else []
 
 
-def stage_cmd(stage, section):
-    cfg = json.dumps(config.get(section, {}), sort_keys=True)
+def stage_cfg(section):
+    return json.dumps(config.get(section, {}), sort_keys=True)
+
+
+def stage_cmd(stage):
     return (
         f"{PY} -m sdfbake.pipeline.stages {stage} --src {{params.src:q}} "
-        f"--out-dir {{params.out_dir:q}} --cfg '{cfg}' --threads {{threads}} > {{log:q}} 2>&1"
+        "--out-dir {params.out_dir:q} --cfg {params.cfg:q} --threads {threads} > {log:q} 2>&1"
     )
 
 

@@ -10,9 +10,12 @@ rule repair:
     params:
         src=lambda wc: str(SOURCES[wc.name]),
         out_dir=lambda wc: mesh_dir(wc.name),
+        cfg=stage_cfg("repair"),
+    group:
+        "mesh"
     threads: 1
     resources:
         mem_mb=2000,
         runtime=lambda wc: int(CFG.repair.tetwild_timeout_s / 60) + 10,
     shell:
-        stage_cmd("repair", "repair")
+        stage_cmd("repair")

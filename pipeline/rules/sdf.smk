@@ -11,9 +11,12 @@ rule sdf:
     params:
         src=lambda wc: str(SOURCES[wc.name]),
         out_dir=lambda wc: mesh_dir(wc.name),
+        cfg=stage_cfg("sdf"),
+    group:
+        "mesh"
     threads: max(1, CFG.sdf.workers) if CFG.sdf.workers else 2
     resources:
         mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution),
         runtime=60,
     shell:
-        stage_cmd("sdf", "sdf")
+        stage_cmd("sdf")

@@ -16,9 +16,12 @@ rule tile:
     params:
         src=lambda wc: str(SOURCES[wc.name]),
         out_dir=lambda wc: mesh_dir(wc.name),
+        cfg=stage_cfg("tile"),
+    group:
+        "mesh"
     threads: 1
     resources:
         mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution),
         runtime=30,
     shell:
-        stage_cmd("tile", "tile")
+        stage_cmd("tile")

@@ -128,4 +128,8 @@ struct MeshView {
 VdbStats mesh_to_level_set(const MeshView& mesh, double voxel_size, double half_width_voxels,
                            const std::string& path = "");
 
+/// Writes a small VDB file that our reader must refuse, for tests: `kind` is "fog" (a float
+/// fog volume), "int" (an Int32Grid only) or "rotated" (a level set with a rotated transform).
+void write_test_fixture(const std::string& path, const std::string& kind);
+
 }  // namespace sdfbake

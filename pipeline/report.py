@@ -1,0 +1,197 @@
+"""The batch report: ``<out>/report.html``, one self-contained page a person opens from disk.
+
+No server, no network: the CSS and the (vanilla) JS are inline; images are referenced by paths
+relative to the page (``<name>/turntable/turntable.gif``, ``<name>/validation/panel.png``), so
+the page works wherever the results folder is copied. One row a mesh, from the same per-mesh
+JSON files as ``summary.csv`` (:func:`sdfbake.pipeline.workflow.summary_row`); failed meshes
+appear with their stage and reason. Click a column head to sort, a row to see its validation
+panel. After loading, ``<body>`` carries ``data-images-loaded`` / ``data-images-broken`` /
+``data-images-total`` and ``data-status="ready"`` (the browser test reads them).
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+from sdfbake.pipeline.atomic import write_bytes
+from sdfbake.pipeline.workflow import summary_row
+
+log = logging.getLogger("sdfbake.report")
+
+# (key, heading, kind): kind "num" sorts numerically, "text" alphabetically
+COLUMNS: list[tuple[str, str, str]] = [
+    ("name", "mesh", "text"),
+    ("thumb", "turntable", "none"),
+    ("status", "status", "text"),
+    ("repair_path", "repair", "text"),
+    ("bake_s", "bake s", "num"),
+    ("render_s", "render s", "num"),
+    ("validate_s", "validate s", "num"),
+    ("resolution", "N", "num"),
+    ("bricks", "bricks", "num"),
+    ("grid_bytes", "grid size", "num"),
+    ("bytes_per_brick_voxel", "B / brick voxel", "num"),
+    ("quant_max_error_voxels", "quant err (vox)", "num"),
+    ("iou_min", "IoU min", "num"),
+    ("depth_p99_voxels", "depth p99 (vox)", "num"),
+    ("field_max_error_voxels", "field err (vox)", "num"),
+    ("validation", "validation", "text"),
+    ("reason", "reason", "text"),
+]
+
+THUMBNAILS = ("turntable/turntable.gif", "turntable/contact_sheet.png", "turntable/frame_000.png")
+PANEL = "validation/panel.png"
+
+CSS = """
+body{font:14px/1.4 system-ui,sans-serif;margin:1.5em;color:#222;background:#fafafa}
+h1{font-size:1.4em;margin:0 0 .2em} .totals{margin:0 0 1em;color:#555}
+table{border-collapse:collapse;background:#fff;box-shadow:0 1px 3px #0002}
+th,td{padding:.35em .6em;border-bottom:1px solid #e4e4e4;text-align:left;vertical-align:middle}
+th{background:#333;color:#fff;position:sticky;top:0;white-space:nowrap}
+th.sortable{cursor:pointer} th.sortable:hover{background:#555}
+th[aria-sort=ascending]::after{content:" \\25B2"} th[aria-sort=descending]::after{content:" \\25BC"}
+td.num{text-align:right;font-variant-numeric:tabular-nums}
+tr.mesh-row{cursor:pointer} tr.mesh-row:hover{background:#f2f6ff}
+tr.detail td{background:#f4f4f4} tr.detail img{max-width:100%}
+.thumb{width:96px;height:96px;object-fit:contain;background:#000;display:block}
+.status-ok{color:#1a7f37;font-weight:600} .status-invalid{color:#b35900;font-weight:600}
+.status-failed,.status-incomplete{color:#c62828;font-weight:600}
+.reason{max-width:32em;font-size:.9em;color:#833}
+.none{color:#999}
+"""
+
+JS = """
+(function(){
+  var table=document.getElementById('meshes');
+  var heads=table.tHead.rows[0].cells;
+  function key(tb,i,kind){
+    var c=tb.rows[0].cells[i], v=c.getAttribute('data-sort');
+    if(v===null) v=c.textContent;
+    if(kind==='num'){var x=parseFloat(v); return isNaN(x)?Infinity:x;}
+    return v.toLowerCase();
+  }
+  Array.prototype.forEach.call(heads,function(th,i){
+    var kind=th.getAttribute('data-kind'); if(kind==='none') return;
+    th.classList.add('sortable');
+    th.addEventListener('click',function(){
+      var asc=th.getAttribute('aria-sort')!=='ascending';
+      Array.prototype.forEach.call(heads,function(h){h.removeAttribute('aria-sort');});
+      th.setAttribute('aria-sort',asc?'ascending':'descending');
+      var bodies=Array.prototype.slice.call(table.tBodies);
+      bodies.sort(function(a,b){var x=key(a,i,kind),y=key(b,i,kind);
+        return (x<y?-1:x>y?1:0)*(asc?1:-1);});
+      bodies.forEach(function(b){table.appendChild(b);});
+    });
+  });
+  Array.prototype.forEach.call(table.tBodies,function(tb){
+    var row=tb.rows[0], detail=tb.rows[1];
+    row.addEventListener('click',function(){detail.hidden=!detail.hidden;});
+  });
+  window.addEventListener('load',function(){
+    var imgs=document.images, ok=0, bad=0;
+    for(var i=0;i<imgs.length;i++){ if(imgs[i].complete&&imgs[i].naturalWidth>0) ok++; else bad++; }
+    var b=document.body.dataset;
+    b.imagesTotal=imgs.length; b.imagesLoaded=ok; b.imagesBroken=bad;
+    b.rows=table.querySelectorAll('tr.mesh-row').length; b.status='ready';
+  });
+})();
+"""
+
+
+def _num(v: Any) -> float | None:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return None
+
+
+def _bytes(n: float | None) -> str:
+    if n is None:
+        return ""
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024.0
+    return ""
+
+
+def report_row(name: str, source: str | Path, mesh_dir: Path) -> dict[str, Any]:
+    """``summary_row`` plus what the page needs: bake seconds, existing image paths."""
+    row = summary_row(name, source, mesh_dir)
+    parts = [_num(row.get(k)) for k in ("sdf_s", "tile_s")]
+    row["bake_s"] = sum(p for p in parts if p is not None) if any(p is not None for p in parts) else ""
+    row["thumb"] = next((t for t in THUMBNAILS if (mesh_dir / t).is_file()), None)
+    row["panel"] = PANEL if (mesh_dir / PANEL).is_file() else None
+    row["contact_sheet"] = "turntable/contact_sheet.png" if (mesh_dir / "turntable/contact_sheet.png").is_file() else None
+    if row["status"] == "failed" and row.get("failed_stage"):
+        row["reason"] = f"[{row['failed_stage']}] {row['reason']}"
+    return row
+
+
+def _cell(key: str, kind: str, row: dict[str, Any], href: str) -> str:
+    e = html.escape
+    v = row.get(key, "")
+    if key == "thumb":
+        if not v:
+            return '<td class="none">no render</td>'
+        return f'<td><img class="thumb" src="{href}/{quote(v)}" alt="{e(row["name"])} turntable"></td>'
+    if key == "status":
+        return f'<td class="status-{e(str(v))}">{e(str(v))}</td>'
+    if key == "reason":
+        return f'<td class="reason">{e(str(v))}</td>'
+    if kind == "num":
+        x = _num(v)
+        if x is None:
+            return '<td class="num none" data-sort="">–</td>'
+        shown = _bytes(x) if key == "grid_bytes" else (f"{x:.0f}" if key in ("resolution", "bricks") else f"{x:.4g}")
+        return f'<td class="num" data-sort="{x!r}">{e(shown)}</td>'
+    return f"<td>{e(str(v))}</td>"
+
+
+def render_html(rows: list[dict[str, Any]], title: str = "sdfbake batch report") -> str:
+    """The page for report rows (``report_row``), images relative to the page's folder."""
+    e = html.escape
+    counts: dict[str, int] = {}
+    for r in rows:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    totals = ", ".join(f"{n} {s}" for s, n in sorted(counts.items()))
+    heads = "".join(f'<th data-kind="{kind}" scope="col">{e(h)}</th>' for _, h, kind in COLUMNS)
+    bodies = []
+    for r in rows:
+        href = quote(r["name"])
+        cells = "".join(_cell(k, kind, r, href) for k, _, kind in COLUMNS)
+        detail = []
+        if r.get("panel"):
+            detail.append(f'<p>validation: our render | mesh reference (Embree) | difference</p>'
+                          f'<img src="{href}/{quote(r["panel"])}" alt="{e(r["name"])} validation panel">')
+        if r.get("contact_sheet"):
+            detail.append(f'<p><a href="{href}/{quote(r["contact_sheet"])}">contact sheet</a></p>')
+        detail.append(f'<p>source: <code>{e(str(r.get("source", "")))}</code></p>')
+        if not r.get("panel"):
+            detail.append('<p class="none">no validation panel for this mesh</p>')
+        bodies.append(
+            f'<tbody data-name="{e(r["name"])}"><tr class="mesh-row" id="row-{e(r["name"])}">{cells}</tr>'
+            f'<tr class="detail" hidden><td colspan="{len(COLUMNS)}">{"".join(detail)}</td></tr></tbody>'
+        )
+    return (
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+        f"<title>{e(title)}</title><style>{CSS}</style></head>\n"
+        f'<body data-status="loading"><h1>{e(title)}</h1>'
+        f'<p class="totals">{len(rows)} meshes: {e(totals)}. Click a column to sort, a row for its validation panel.</p>'
+        f'<table id="meshes"><thead><tr>{heads}</tr></thead>\n' + "\n".join(bodies) + "\n</table>"
+        f"<script>{JS}</script></body></html>\n"
+    )
+
+
+def write_report(out_dir: str | Path, sources: dict[str, Path]) -> Path:
+    """``<out_dir>/report.html`` for the meshes ``sources`` (name → original file)."""
+    out_dir = Path(out_dir)
+    rows = [report_row(name, src, out_dir / name) for name, src in sorted(sources.items())]
+    path = out_dir / "report.html"
+    write_bytes(path, render_html(rows).encode())
+    log.info("report: %d meshes → %s", len(rows), path)
+    return path

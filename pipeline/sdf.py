@@ -1,0 +1,549 @@
+"""Stage 2: exact signed distance on a sparse, hierarchical grid (canonical frame).
+
+Input is a repaired, watertight mesh already fitted into the canonical unit cube. The output
+:class:`SparseSdf` follows docs/FORMAT.md, still in **canonical units** and float32 (the tile
+stage converts to world units, float16 node values and quantized bricks):
+
+- ``N`` cells per axis, ``h = 1/N``; sample ``(i, j, k)`` (x, y, z order, ``0 ≤ i ≤ N``) sits at
+  ``h * (i, j, k)``; arrays are indexed ``[x][y][z]``.
+- bricks of 8³ cells store 9³ samples (brick ``b`` holds samples ``8b … 8b+8``); tiles of 8³
+  bricks; ``T = ceil(N / 64)`` tiles per axis.
+- far tiles / far bricks carry a conservative signed value ``v``: ``|v| ≤ |d|`` over the whole
+  region, sign of the region, ``|v| > band``.
+
+The builder (:func:`build_sparse`) only needs a *distance oracle*, so analytic shapes can be
+baked in tests; :func:`compute_sdf` supplies the mesh oracle (libigl's exact point–triangle
+distance, sign from the fast winding number), spread over worker processes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from sdfbake.pipeline.errors import BakeError
+
+log = logging.getLogger("sdfbake.sdf")
+
+Progress = Callable[[int, int, str], None]
+
+SQRT3 = math.sqrt(3.0)
+BRICK = 8  # cells per brick edge
+TILE = 8  # bricks per tile edge
+# Below this many points a query runs in-process: a pool start (spawn) costs more than it saves.
+MIN_PARALLEL_POINTS = 20_000
+# Points per task sent to a worker. Measured on the bunny at 512³ (2 workers): 16k–128k are
+# within a few percent of each other; 64k keeps the pickling overhead < 1 % and still balances.
+CHUNK_POINTS = 65_536
+
+
+@runtime_checkable
+class SplitOracle(Protocol):
+    """An oracle that can give the unsigned distance and the side separately.
+
+    :func:`build_sparse` uses it to skip most sign queries inside active bricks (see
+    :func:`_propagate_signs`). ``__call__`` must equal ``where(inside, -1, 1) * unsigned``.
+    """
+
+    def __call__(self, points: np.ndarray) -> np.ndarray: ...
+
+    def unsigned_distance(self, points: np.ndarray) -> np.ndarray: ...
+
+    def inside(self, points: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, eq=False)
+class SparseSdf:
+    """Sparse exact SDF in the canonical frame (units: canonical, the unit cube).
+
+    Shapes: ``T = ceil(N/64)``; ``tile_child`` int32 (T,T,T) −1 = far tile else node index;
+    ``tile_value`` float32 (T,T,T) far value (0 for node tiles); ``node_coord`` int32 (n,3) tile
+    coords; ``node_child`` int32 (n,8,8,8) −1 = far brick else brick index; ``node_value`` float32
+    (n,8,8,8) far brick value (+inf outside ``[0, B)``, 0 for stored bricks); ``brick_coord``
+    int32 (nb,3) brick coords; ``brick_values`` float32 (nb,9,9,9) exact signed distances.
+    Far values are rounded toward zero to float32, so they stay conservative.
+    """
+
+    resolution: int
+    voxel_size: float
+    band_voxels: float
+    tile_child: np.ndarray
+    tile_value: np.ndarray
+    node_coord: np.ndarray
+    node_child: np.ndarray
+    node_value: np.ndarray
+    brick_coord: np.ndarray
+    brick_values: np.ndarray
+    report: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_bricks(self) -> int:
+        return int(self.brick_coord.shape[0])
+
+    def locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per point (canonical units, (n,3)): ``(kind, value)``.
+
+        ``kind``: 0 stored brick (value = trilinear), 1 far brick, 2 far tile (value = the far
+        value). Points are clamped into the cube. The slow, obvious reference evaluator.
+        """
+        p = np.clip(np.asarray(points, dtype=np.float64).reshape(-1, 3), 0.0, 1.0)
+        n_cells = self.resolution
+        b_per_axis = n_cells // BRICK
+        u = p * n_cells  # voxel units
+        b = np.minimum(np.floor(u / BRICK).astype(np.int64), b_per_axis - 1)  # brick coords
+        t = b // TILE
+        kind = np.full(len(p), 2, dtype=np.int8)
+        value = np.zeros(len(p), dtype=np.float64)
+        tc = self.tile_child[t[:, 0], t[:, 1], t[:, 2]]
+        far_tile = tc < 0
+        value[far_tile] = self.tile_value[t[far_tile, 0], t[far_tile, 1], t[far_tile, 2]]
+        nodes = ~far_tile
+        lb = b - t * TILE
+        bc = np.full(len(p), -1, dtype=np.int64)
+        bc[nodes] = self.node_child[tc[nodes], lb[nodes, 0], lb[nodes, 1], lb[nodes, 2]]
+        far_brick = nodes & (bc < 0)
+        kind[far_brick] = 1
+        value[far_brick] = self.node_value[tc[far_brick], lb[far_brick, 0], lb[far_brick, 1],
+                                           lb[far_brick, 2]]
+        stored = bc >= 0
+        kind[stored] = 0
+        if stored.any():
+            bi = bc[stored]
+            local = u[stored] - b[stored] * BRICK  # in [0, 8]
+            i0 = np.minimum(np.floor(local).astype(np.int64), BRICK - 1)
+            f = local - i0
+            vals = self.brick_values
+            acc = np.zeros(len(bi))
+            for dx in (0, 1):
+                wx = f[:, 0] if dx else 1.0 - f[:, 0]
+                for dy in (0, 1):
+                    wy = f[:, 1] if dy else 1.0 - f[:, 1]
+                    for dz in (0, 1):
+                        wz = f[:, 2] if dz else 1.0 - f[:, 2]
+                        acc += wx * wy * wz * vals[bi, i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz]
+            value[stored] = acc
+        return kind, value
+
+    def sample(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance (canonical units) at ``points`` (n,3): trilinear in stored bricks,
+        the conservative far value elsewhere."""
+        return self.locate(points)[1]
+
+    def to_dense(self) -> np.ndarray:
+        """All ``(N+1)³`` samples, float64 ``[x][y][z]``; far regions hold their far value.
+
+        Stored bricks win on shared faces. Meant for small ``N`` (tests, debugging).
+        """
+        n1 = self.resolution + 1
+        b_per_axis = self.resolution // BRICK
+        dense = np.empty((n1, n1, n1), dtype=np.float64)
+        for bx in range(b_per_axis):
+            for by in range(b_per_axis):
+                for bz in range(b_per_axis):
+                    t = (bx // TILE, by // TILE, bz // TILE)
+                    tc = self.tile_child[t]
+                    if tc < 0:
+                        v = self.tile_value[t]
+                    else:
+                        v = self.node_value[tc, bx % TILE, by % TILE, bz % TILE]
+                    dense[8 * bx:8 * bx + 9, 8 * by:8 * by + 9, 8 * bz:8 * bz + 9] = v
+        for (bx, by, bz), vals in zip(self.brick_coord, self.brick_values):
+            dense[8 * bx:8 * bx + 9, 8 * by:8 * by + 9, 8 * bz:8 * bz + 9] = vals
+        return dense
+
+
+# ---- the generic sparse builder --------------------------------------------------------------
+
+def _toward_zero_f32(v: np.ndarray) -> np.ndarray:
+    """float64 → float32 with |result| ≤ |v| (a far bound must not grow when rounded)."""
+    v = np.asarray(v, dtype=np.float64)
+    out = v.astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        grew = np.isfinite(v) & (np.abs(out.astype(np.float64)) > np.abs(v))
+    out[grew] = np.nextafter(out[grew], np.float32(0))
+    return out
+
+
+def _sample_keys(brick_coord: np.ndarray, n_cells: int) -> np.ndarray:
+    """Linear sample index ``(i*(N+1) + j)*(N+1) + k`` of every sample of every brick, (nb, 729)."""
+    n1 = n_cells + 1
+    r = np.arange(BRICK + 1, dtype=np.int64)
+    local = (r[:, None, None] * n1 + r[None, :, None]) * n1 + r[None, None, :]
+    base = ((brick_coord[:, 0].astype(np.int64) * BRICK * n1 + brick_coord[:, 1] * BRICK) * n1
+            + brick_coord[:, 2] * BRICK)
+    return base[:, None] + local.reshape(1, -1)
+
+
+def _keys_to_points(keys: np.ndarray, n_cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """(integer sample coords (n,3) int64, canonical positions (n,3) float64)."""
+    n1 = n_cells + 1
+    ijk = np.stack([keys // (n1 * n1), (keys // n1) % n1, keys % n1], axis=1)
+    return ijk, ijk / float(n_cells)
+
+
+def _stride_level(ijk: np.ndarray) -> np.ndarray:
+    """Largest s ∈ {1, 2, 4, 8} dividing all three coordinates of each sample."""
+    level = np.full(len(ijk), 8, dtype=np.int64)
+    for s in (4, 2, 1):
+        level[np.any(ijk % (2 * s) != 0, axis=1)] = s
+    return level
+
+
+def _propagate_signs(keys: np.ndarray, ijk: np.ndarray, points: np.ndarray, unsigned: np.ndarray,
+                     voxel_size: float, inside: Callable[[np.ndarray], np.ndarray]
+                     ) -> tuple[np.ndarray, int]:
+    """Side (True = inside) of every brick sample, querying ``inside`` for only a few.
+
+    Samples are visited coarse to fine (lattices of stride 8, 4, 2, 1 inside each brick). A
+    sample q takes the side of a coarser neighbour p (one of the ≤ 8 corners of its stride-2s
+    cell) when ``|d(p)| > |p − q|`` — q then lies in p's surface-free ball, so it is on p's side
+    — and ``|d(p)| ≥ |d(q)|``, so the side always comes from a winding-number query at least as
+    far from the surface as q (where it is most reliable). Otherwise q is queried itself. Every
+    hop stays inside an empty ball, so the result can differ from per-point queries only where
+    the winding number crosses 0.5 off the surface: within a few voxels of a hole wider than
+    about two voxels. ``keys`` must be sorted. Returns (inside (n,) bool, queries made).
+    """
+    level = _stride_level(ijk)
+    side = np.zeros(len(keys), dtype=bool)
+    queried = 0
+    coarse = np.flatnonzero(level == 8)
+    side[coarse] = inside(points[coarse])
+    queried += len(coarse)
+    n1 = int(round(1.0 / voxel_size)) + 1
+    for s in (4, 2, 1):
+        q = np.flatnonzero(level == s)
+        if len(q) == 0:
+            continue
+        qc = ijk[q]
+        odd = (qc % (2 * s)) != 0  # axes on which q sits between two coarser samples
+        hop = voxel_size * s * np.sqrt(odd.sum(axis=1))
+        best_d = np.full(len(q), -1.0)
+        best_side = np.zeros(len(q), dtype=bool)
+        for corner in range(8):
+            sgn = np.array([1 if corner & 4 else -1, 1 if corner & 2 else -1, 1 if corner & 1 else -1])
+            pc = qc + odd * (sgn * s)
+            pk = (pc[:, 0] * n1 + pc[:, 1]) * n1 + pc[:, 2]
+            pi = np.searchsorted(keys, pk)
+            dp = unsigned[pi]
+            ok = (dp > hop * (1.0 + 1e-9)) & (dp >= unsigned[q]) & (dp > best_d)
+            best_d[ok] = dp[ok]
+            best_side[ok] = side[pi[ok]]
+        resolved = best_d >= 0.0
+        side[q[resolved]] = best_side[resolved]
+        rest = q[~resolved]
+        if len(rest):
+            side[rest] = inside(points[rest])
+            queried += len(rest)
+    return side, queried
+
+
+def build_sparse(oracle: Callable[[np.ndarray], np.ndarray], resolution: int,
+                 band_voxels: float = 3.0, far_min_step_voxels: float = 8.0,
+                 progress: Progress | None = None) -> SparseSdf:
+    """Bake a distance oracle into a :class:`SparseSdf` (canonical frame, the unit cube).
+
+    ``oracle(points (n,3) float64) -> (n,) float64`` signed distance, negative inside, exact
+    near the surface and 1-Lipschitz everywhere. If it is a :class:`SplitOracle`, the side of
+    the brick samples is mostly propagated instead of queried (:func:`_propagate_signs`).
+
+    Hierarchy: tile centres → brick centres of the tiles that may hold surface → all 9³
+    samples of the active bricks (shared apron samples queried once).
+
+    Example
+    -------
+    >>> sphere = lambda p: np.linalg.norm(p - 0.5, axis=1) - 0.3
+    >>> sdf = build_sparse(sphere, 64)
+    >>> bool(abs(sdf.sample(np.array([[0.8, 0.5, 0.5]]))[0]) < 1e-3)
+    True
+    """
+    n_cells = int(resolution)
+    if n_cells <= 0 or n_cells % BRICK:
+        raise ValueError(f"resolution must be a positive multiple of {BRICK}, got {resolution}")
+    if band_voxels <= 0:
+        raise ValueError(f"band_voxels must be > 0, got {band_voxels}")
+    h = 1.0 / n_cells
+    b_per_axis = n_cells // BRICK
+    t_per_axis = -(-b_per_axis // TILE)
+    band = band_voxels * h
+    brick_radius = 0.5 * BRICK * SQRT3 * h  # centre → corner of a brick
+    tile_radius = 0.5 * BRICK * TILE * SQRT3 * h
+    far_step = max(band, far_min_step_voxels * h)
+    report: dict[str, Any] = {"resolution": n_cells, "band_voxels": float(band_voxels)}
+    queries = 0
+    split = isinstance(oracle, SplitOracle)
+
+    def note(phase: str, t0: float, n: int) -> None:
+        report[f"seconds_{phase}"] = round(time.perf_counter() - t0, 4)
+        log.info("sdf %s: %d queries in %.2f s", phase, n, time.perf_counter() - t0)
+        if progress is not None:
+            progress(n, n, phase)
+
+    # (a) tile centres
+    t0 = time.perf_counter()
+    tg = np.stack(np.meshgrid(*[np.arange(t_per_axis)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    tile_centre = (tg * (BRICK * TILE) + BRICK * TILE / 2) * h
+    d_tile = np.asarray(oracle(tile_centre), dtype=np.float64)
+    queries += len(tg)
+    tile_bound = np.abs(d_tile) - tile_radius
+    # > band also rules out an active brick (its centre is ≥ |d_t| − 28√3h away from the surface)
+    far_tile = (tile_bound >= far_step) & (tile_bound > band)
+    tile_child = np.full(len(tg), -1, dtype=np.int32)
+    tile_value = np.where(far_tile, np.sign(d_tile) * tile_bound, 0.0)
+    note("tiles", t0, len(tg))
+
+    # (b) brick centres of the remaining tiles
+    t0 = time.perf_counter()
+    cand = np.flatnonzero(~far_tile)  # (x,y,z) order of tile coords
+    lg = np.stack(np.meshgrid(*[np.arange(TILE)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    bcoord = (tg[cand][:, None, :] * TILE + lg[None, :, :])  # (nc, 512, 3)
+    in_grid = np.all(bcoord < b_per_axis, axis=2)
+    d_brick = np.full(in_grid.shape, np.inf)
+    centres = (bcoord[in_grid] * BRICK + BRICK / 2) * h
+    d_brick[in_grid] = oracle(centres)
+    queries += len(centres)
+    brick_bound = np.abs(d_brick) - brick_radius
+    active = in_grid & (brick_bound <= band)
+    node_val = np.where(in_grid, np.sign(d_brick) * brick_bound, np.inf)
+    node_val[active] = 0.0
+    # a tile without active bricks still collapses when the min over its bricks is a far step
+    no_active = ~active.any(axis=1)
+    tile_min = np.where(in_grid, brick_bound, np.inf).min(axis=1)
+    sgn = np.where(in_grid, np.sign(d_brick), 0.0)
+    one_side = np.all((sgn >= 0) | ~in_grid, axis=1) | np.all((sgn <= 0) | ~in_grid, axis=1)
+    collapse = no_active & one_side & (tile_min >= far_step)
+    inside_tile = np.all((sgn < 0) | ~in_grid, axis=1)
+    tile_value[cand[collapse]] = np.where(inside_tile[collapse], -1.0, 1.0) * tile_min[collapse]
+    keep = ~collapse
+    node_tiles = cand[keep]
+    tile_child[node_tiles] = np.arange(len(node_tiles), dtype=np.int32)
+    node_coord = tg[node_tiles].astype(np.int32)
+    active = active[keep]
+    node_val = node_val[keep]
+    bcoord = bcoord[keep]
+    # bricks in node order, then x, y, z inside the node (the flat 512 axis is x-major)
+    node_child = np.full(active.shape, -1, dtype=np.int32)
+    node_child[active] = np.arange(int(active.sum()), dtype=np.int32)
+    brick_coord = bcoord[active].astype(np.int32)
+    report.update(tiles_far=int(far_tile.sum() + collapse.sum()), tiles_node=int(len(node_tiles)),
+                  tiles_collapsed=int(collapse.sum()), bricks_far=int((in_grid[keep] & ~active).sum()),
+                  bricks_active=int(len(brick_coord)))
+    note("bricks", t0, len(centres))
+
+    # (c) every sample of every active brick, each shared sample once
+    t0 = time.perf_counter()
+    keys = _sample_keys(brick_coord, n_cells)
+    ukeys, inverse = np.unique(keys, return_inverse=True)
+    del keys
+    ijk, pts = _keys_to_points(ukeys, n_cells)
+    if split:
+        unsigned = np.asarray(oracle.unsigned_distance(pts), dtype=np.float64)
+        note("samples", t0, len(pts))
+        t0 = time.perf_counter()
+        side, sign_queries = _propagate_signs(ukeys, ijk, pts, unsigned, h, oracle.inside)
+        signed = np.where(side, -unsigned, unsigned)
+        report["sign_queries"] = int(sign_queries + queries)
+        note("signs", t0, sign_queries)
+    else:
+        signed = np.asarray(oracle(pts), dtype=np.float64)
+        note("samples", t0, len(pts))
+    queries += len(pts)
+    brick_values = signed[inverse.reshape(-1)].astype(np.float32).reshape(-1, 9, 9, 9)
+    report.update(samples_unique=int(len(pts)), queries=int(queries))
+
+    return SparseSdf(
+        resolution=n_cells,
+        voxel_size=h,
+        band_voxels=float(band_voxels),
+        tile_child=tile_child.reshape(t_per_axis, t_per_axis, t_per_axis),
+        tile_value=_toward_zero_f32(tile_value).reshape(t_per_axis, t_per_axis, t_per_axis),
+        node_coord=node_coord.reshape(-1, 3),
+        node_child=node_child.reshape(-1, TILE, TILE, TILE),
+        node_value=_toward_zero_f32(node_val).reshape(-1, TILE, TILE, TILE),
+        brick_coord=brick_coord.reshape(-1, 3),
+        brick_values=brick_values,
+        report=report,
+    )
+
+
+# ---- the mesh oracle ---------------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+class _MeshQueries:
+    """libigl's AABB (exact point–triangle distance) and fast-winding-number tree for one mesh."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray):
+        import igl
+
+        self.V = V
+        self.F = F
+        self.tree = igl.AABB()
+        self.tree.init(V, F)
+        self.fwn = igl.FastWindingNumberBVH()
+        self.fwn.init(V, F, 2)
+
+    def unsigned_distance(self, points: np.ndarray) -> np.ndarray:
+        sqr_d, _, _ = self.tree.squared_distance(self.V, self.F, np.ascontiguousarray(points))
+        return np.sqrt(sqr_d)
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        return self.fwn.winding_number(np.ascontiguousarray(points), 2.0) > 0.5
+
+
+def _worker_init(V: np.ndarray, F: np.ndarray) -> None:
+    # one thread per process: `workers` is then the number of busy cores
+    os.environ["IGL_NUM_THREADS"] = "1"
+    _WORKER["q"] = _MeshQueries(V, F)
+
+
+def _worker_unsigned(points: np.ndarray) -> np.ndarray:
+    return _WORKER["q"].unsigned_distance(points)
+
+
+def _worker_inside(points: np.ndarray) -> np.ndarray:
+    return _WORKER["q"].inside(points)
+
+
+class MeshOracle:
+    """Signed distance to a triangle mesh (canonical units): exact unsigned distance (libigl
+    AABB), side from the fast winding number (> 0.5 inside), so a residual hole or a flipped
+    face only disturbs its neighbourhood. Queries of ≥ 20k points are split into chunks over
+    ``workers`` processes (each builds its trees once); the result does not depend on it.
+    Use as a context manager so the pool is shut down.
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, workers: int = 1,
+                 progress: Progress | None = None):
+        self.V = np.ascontiguousarray(V, dtype=np.float64)
+        self.F = np.ascontiguousarray(F, dtype=np.int64)
+        self.workers = max(1, int(workers))
+        self.progress = progress
+        self._local: _MeshQueries | None = None
+        self._pool: ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> MeshOracle:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def _map(self, method: str, points: np.ndarray, phase: str) -> np.ndarray:
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        n = len(points)
+        if self.workers == 1 or n < MIN_PARALLEL_POINTS:
+            if self._local is None:
+                self._local = _MeshQueries(self.V, self.F)
+            return getattr(self._local, method)(points)
+        if self._pool is None:
+            import multiprocessing as mp
+
+            # spawn: safe whatever threads the caller runs, and each worker reads IGL_NUM_THREADS
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_worker_init, initargs=(self.V, self.F))
+        chunk = max(4096, min(CHUNK_POINTS, -(-n // (4 * self.workers))))
+        fn = _worker_unsigned if method == "unsigned_distance" else _worker_inside
+        starts = range(0, n, chunk)
+        futures = [self._pool.submit(fn, points[s:s + chunk]) for s in starts]
+        out = []
+        for s, fut in zip(starts, futures):
+            out.append(fut.result())
+            if self.progress is not None:
+                self.progress(min(s + chunk, n), n, phase)
+        return np.concatenate(out)
+
+    def unsigned_distance(self, points: np.ndarray) -> np.ndarray:
+        return self._map("unsigned_distance", points, "distance")
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        return self._map("inside", points, "sign")
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        d = self.unsigned_distance(points)
+        return np.where(self.inside(points), -d, d)
+
+
+# ---- memory budget and the stage entry -----------------------------------------------------------
+
+def surface_area(V: np.ndarray, F: np.ndarray) -> float:
+    a = V[F[:, 1]] - V[F[:, 0]]
+    b = V[F[:, 2]] - V[F[:, 0]]
+    return float(0.5 * np.linalg.norm(np.cross(a, b), axis=1).sum())
+
+
+def estimate_bricks(resolution: int, area: float, band_voxels: float = 3.0) -> int:
+    """Active bricks ≈ area × shell thickness / brick volume (capped by the grid).
+
+    A brick is active when its centre is within ``band + 4√3 h`` of the surface, a shell of
+    thickness ``2 (band + 4√3) h``; ×1.3 for curvature and the brick lattice (the bunny at
+    128…512 needs ×1.0…1.15).
+    """
+    h = 1.0 / resolution
+    shell = 2.0 * (band_voxels + 0.5 * BRICK * SQRT3) * h
+    est = 1.3 * area * shell / (BRICK * h) ** 3
+    return int(min(est, (resolution // BRICK) ** 3))
+
+
+def estimate_memory_mb(n_faces: int, resolution: int, area: float = 6.0, band_voxels: float = 3.0,
+                       workers: int = 1) -> float:
+    """Peak memory of :func:`compute_sdf`, MB. ``area`` in canonical units² (6 = the cube's).
+
+    Per active brick: int64 keys + inverse for 729 samples, float32 output, and per unique
+    sample (~1.35 per cell for a shell of 8³ bricks) its int64 coords, float64 position,
+    distances and temporaries (~100 B). Per face and process: libigl's AABB and winding-number
+    trees plus the mesh (~600 B, measured ~400). Dense node arrays: 512 bricks × (4+8+8 B).
+    """
+    nb = estimate_bricks(resolution, area, band_voxels)
+    per_brick = 729 * (8 + 8 + 8 + 4) + 1.35 * 512 * 100
+    t = -(-resolution // (BRICK * TILE))
+    nodes = t ** 3 * 512 * 20 * 2
+    mesh = n_faces * 600 * (max(1, workers) + 1)
+    base = 150e6  # interpreter, numpy, libigl
+    return (nb * per_brick + nodes + mesh + base) / 1e6
+
+
+def compute_sdf(V: np.ndarray, F: np.ndarray, cfg: Any, progress: Progress | None = None,
+                path: object = "<mesh>") -> SparseSdf:
+    """Stage 2: sparse exact SDF of a watertight mesh in the canonical frame.
+
+    ``V`` (n,3) float64 canonical positions (inside the unit cube), ``F`` (m,3) int64;
+    ``cfg`` an :class:`~sdfbake.pipeline.config.SdfConfig`. Raises :class:`BakeError` before any
+    work when the estimated peak memory exceeds ``cfg.mem_budget_mb``.
+    """
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise BakeError(path, "sdf", f"expected V (n,3) and F (m,3) with m > 0, got {V.shape}, {F.shape}")
+    if not np.isfinite(V).all():
+        raise BakeError(path, "sdf", "vertex coordinates are not finite", hint="re-run repair")
+    N = int(cfg.resolution)
+    workers = int(cfg.workers) or (os.cpu_count() or 1)
+    area = surface_area(V, F)
+    est = estimate_memory_mb(len(F), N, area, cfg.band_voxels, workers)
+    if est > cfg.mem_budget_mb:
+        raise BakeError(path, "sdf",
+                        f"estimated {est:.0f} MB exceeds the memory budget {cfg.mem_budget_mb} MB "
+                        f"at resolution {N}",
+                        hint="lower sdf.resolution or raise sdf.mem_budget_mb")
+    log.info("sdf: %s: %d faces, resolution %d, %d workers, estimated %.0f MB",
+             path, len(F), N, workers, est)
+    t0 = time.perf_counter()
+    with MeshOracle(V, F, workers=workers, progress=progress) as oracle:
+        sparse = build_sparse(oracle, N, cfg.band_voxels, cfg.far_min_step_voxels, progress=progress)
+    sparse.report.update(seconds=round(time.perf_counter() - t0, 3), workers=workers,
+                         estimated_mb=round(est, 1), estimated_bricks=estimate_bricks(N, area, cfg.band_voxels),
+                         faces=int(len(F)))
+    return sparse

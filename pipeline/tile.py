@@ -1,0 +1,530 @@
+"""Stage 3: quantize & tile the exact sparse SDF into the grid file (docs/FORMAT.md).
+
+Pure core: :func:`quantize` turns a ``SparseSdf`` (canonical units, exact float32 samples) into
+the file's tensors (world units, quantized bricks) plus its metadata and a :class:`TileReport`
+of *measured* errors. :func:`write_grid` lays the tensors out as a deterministic safetensors
+file; :func:`tile_file` is the adapter the workflow calls.
+
+Units: everything in the output is in world units (the source mesh's), ``h = s / N`` where
+``s`` is the uniform scale of ``world_from_canonical``. Errors are reported in voxels (``/ h``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sdfbake.pipeline.atomic import atomic_path
+from sdfbake.pipeline.errors import BakeError
+
+FORMAT_NAME = "sdfbake-grid"
+FORMAT_VERSION = 1
+BRICK = 8  # cells per brick edge
+TILE = 8  # bricks per tile edge
+BRICK_SAMPLES = BRICK + 1  # corner samples per brick edge (one-sample apron)
+
+# numpy dtype name → safetensors dtype tag (the subset this format writes).
+SAFETENSORS_DTYPES = {
+    "uint8": "U8",
+    "uint16": "U16",
+    "int32": "I32",
+    "float16": "F16",
+    "float32": "F32",
+}
+
+# An edge makes at most this angle with the surface normal (|Δd| ≥ h/2 along it) to count as
+# a well-conditioned crossing; see `TileReport.edge_crossing_shift_max_voxels`.
+_CONDITIONED_EDGE_MIN_SLOPE = 0.5
+_CHUNK_BRICKS = 4096  # bricks quantized per step (bounds the temporaries, ~24 MB each)
+
+
+class TileInputError(ValueError):
+    """A ``SparseSdf`` or transform that cannot be tiled (wrong shapes, non-finite samples, ...)."""
+
+
+@dataclass(frozen=True)
+class TileReport:
+    """What quantization did, measured by dequantizing and comparing with the exact samples.
+
+    All errors are in voxels of the output grid. The *surface shift* is measured on every cell
+    edge whose exact end values change sign: the linear zero crossing before vs after
+    quantization.
+
+    - ``surface_shift_max_voxels``: how far the crossing moved *along the surface normal*
+      (``|Δt| · |d1 − d0| / h``: for a distance field the slope along the edge is the normal's
+      component). This is the surface displacement, and it is what the 0.1-voxel budget bounds.
+    - ``edge_crossing_shift_max_voxels``: how far the crossing moved *along the edge*, over the
+      edges at most 60° from the normal (``|d1 − d0| ≥ h/2``). Every surface point has such an
+      edge (the axis closest to its normal is within 54.7°).
+    - ``edge_crossing_shift_max_all_voxels``: the same over all sign-change edges. On an edge
+      almost tangent to the surface both end values are ≈ 0 and the crossing position is
+      ill-conditioned (any error moves it by up to a whole edge); informational only.
+    """
+
+    bits: int
+    n_bricks: int
+    n_samples: int
+    quant_max_error_voxels: float
+    quant_rms_error_voxels: float
+    surface_shift_max_voxels: float
+    edge_crossing_shift_max_voxels: float
+    edge_crossing_shift_max_all_voxels: float
+    sign_change_edges: int
+    # samples whose rounded code had the wrong sign and were moved one code toward their side
+    sign_fixes: int
+    # samples whose sign would still differ after dequantization (always 0: the core guarantees it)
+    sign_errors: int
+    flat_bricks: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# ---- the pure core -------------------------------------------------------------------------------
+
+
+def quantize(
+    sparse: Any,
+    bits: int,
+    world_from_canonical: np.ndarray,
+    *,
+    source_sha256: str = "",
+    source_name: str = "",
+) -> tuple[dict[str, np.ndarray], dict[str, str], TileReport]:
+    """Quantize a ``SparseSdf`` into the grid file's tensors and metadata (world units).
+
+    Parameters
+    ----------
+    sparse : SparseSdf
+        Canonical units: ``brick_values`` (nb, 9, 9, 9) float32 exact signed distances,
+        ``tile_value``/``node_value`` conservative far-field bounds, ``voxel_size = 1/N``.
+    bits : int
+        8 or 16: bits per sample code; each brick maps its codes ``0 … 2^bits − 1`` affinely
+        onto a range that covers ``[min, max]`` of its samples.
+    world_from_canonical : (4, 4) float64
+        Uniform scale ``s`` plus translation (``world = s * canonical + t``).
+
+    Returns
+    -------
+    tensors : dict name → array, exactly the tensors of docs/FORMAT.md.
+    metadata : dict name → str, the ``__metadata__`` block (``data_sha256`` included).
+    report : TileReport with the measured quantization error and surface shift.
+
+    Every dequantized sample keeps the sign of its exact value (``d < 0`` ⇔ ``d' < 0``), so
+    the stored inside/outside classification is exact; far-field values are rounded toward
+    zero, so they stay conservative bounds.
+    """
+    if bits not in (8, 16):
+        raise TileInputError(f"bits must be 8 or 16, got {bits!r}")
+    scale, translation = _split_transform(world_from_canonical)
+    resolution = _check_sparse(sparse)
+    h_canonical = float(sparse.voxel_size)
+    voxel_size = scale * h_canonical  # world units
+
+    code_max = (1 << bits) - 1
+    code_dtype = np.uint8 if bits == 8 else np.uint16
+    values = np.asarray(sparse.brick_values)
+    n_bricks = values.shape[0]
+    codes = np.empty((n_bricks, BRICK_SAMPLES, BRICK_SAMPLES, BRICK_SAMPLES), dtype=code_dtype)
+    offsets = np.empty(n_bricks, dtype=np.float32)
+    scales = np.empty(n_bricks, dtype=np.float32)
+    acc = _ErrorAccumulator(voxel_size)
+    for lo in range(0, n_bricks, _CHUNK_BRICKS):
+        hi = min(n_bricks, lo + _CHUNK_BRICKS)
+        exact = values[lo:hi].reshape(hi - lo, -1).astype(np.float64) * scale
+        q, off, sc, fixes = _quantize_bricks(exact, code_max)
+        codes[lo:hi] = q.reshape(hi - lo, BRICK_SAMPLES, BRICK_SAMPLES, BRICK_SAMPLES)
+        offsets[lo:hi] = off
+        scales[lo:hi] = sc
+        acc.add(exact, off, sc, q, fixes)
+    report = acc.report(bits, n_bricks)
+
+    node_child = np.ascontiguousarray(sparse.node_child, dtype=np.int32)
+    node_value = float16_toward_zero(np.asarray(sparse.node_value, dtype=np.float64) * scale)
+    node_value[node_child >= 0] = 0  # stored bricks carry no far value (docs/FORMAT.md)
+    tile_child = np.ascontiguousarray(sparse.tile_child, dtype=np.int32)
+    tile_value = float32_toward_zero(np.asarray(sparse.tile_value, dtype=np.float64) * scale)
+    tile_value[tile_child >= 0] = 0
+
+    tensors = {
+        "brick_data": codes,
+        "brick_offset": offsets,
+        "brick_scale": scales,
+        "node_child": node_child,
+        "node_coord": np.ascontiguousarray(sparse.node_coord, dtype=np.int32),
+        "node_value": node_value,
+        "tile_child": tile_child,
+        "tile_value": tile_value,
+    }
+    from sdfbake import __version__
+
+    matrix = np.asarray(world_from_canonical, dtype=np.float64)
+    metadata = {
+        "format": FORMAT_NAME,
+        "format_version": str(FORMAT_VERSION),
+        "resolution": str(resolution),
+        "voxel_size": _json_float(voxel_size),
+        "origin": json.dumps([float(v) for v in translation]),
+        "world_from_canonical": json.dumps([[float(v) for v in row] for row in matrix]),
+        "band_voxels": _json_float(float(sparse.band_voxels)),
+        "bits": str(bits),
+        "quant_max_error_voxels": _json_float(report.quant_max_error_voxels),
+        "quant_rms_error_voxels": _json_float(report.quant_rms_error_voxels),
+        "surface_shift_max_voxels": _json_float(report.surface_shift_max_voxels),
+        "edge_crossing_shift_max_voxels": _json_float(report.edge_crossing_shift_max_voxels),
+        "source_sha256": source_sha256,
+        "source_name": source_name,
+        "data_sha256": data_sha256(tensors),
+        "created_by": f"sdfbake {__version__}",
+    }
+    return tensors, metadata, report
+
+
+def float16_toward_zero(values: np.ndarray) -> np.ndarray:
+    """float64 → float16, rounding toward zero (``|out| ≤ |in|``); ±inf kept, overflow → ±65504."""
+    values = np.asarray(values, dtype=np.float64)
+    if np.isnan(values).any():
+        raise TileInputError("far-field values contain NaN")
+    with np.errstate(over="ignore"):
+        out = values.astype(np.float16)
+    too_big = np.abs(out.astype(np.float64)) > np.abs(values)
+    out[too_big] = np.nextafter(out[too_big], np.float16(0))
+    return out
+
+
+def float32_toward_zero(values: np.ndarray) -> np.ndarray:
+    """float64 → float32, rounding toward zero (``|out| ≤ |in|``); ±inf kept."""
+    values = np.asarray(values, dtype=np.float64)
+    if np.isnan(values).any():
+        raise TileInputError("far-field values contain NaN")
+    with np.errstate(over="ignore"):
+        out = values.astype(np.float32)
+    too_big = np.abs(out.astype(np.float64)) > np.abs(values)
+    out[too_big] = np.nextafter(out[too_big], np.float32(0))
+    return out
+
+
+def _quantize_bricks(
+    exact: np.ndarray, code_max: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Per-brick affine codes for ``exact`` (m, 729) float64 world distances.
+
+    The code lattice is placed so that zero falls half-way between two codes (``offset =
+    -(k + 1/2)·scale``, one code of the range spent on it): the rounding boundary near the
+    surface is then zero itself, so nearest-code rounding keeps every sample's sign and errs by
+    ≤ scale/2. The float32 map still brackets the values (``offset ≤ min``, ``offset +
+    scale·code_max ≥ max`` in float64). Where float32 rounding of the map moves that boundary
+    off zero, a code with the wrong sign moves one code toward its side (still within one
+    ``scale``). Returns (codes (m, 729) int64, offset (m,) float32, scale (m,) float32, number
+    of such fixes).
+    """
+    lo = exact.min(axis=1)
+    hi = exact.max(axis=1)
+    step = (hi - lo) / (code_max - 1)
+    flat = step == 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.ceil(-lo / np.where(flat, 1.0, step) - 0.5)
+    offset = np.where(flat, lo, -(k + 0.5) * step).astype(np.float32)
+    above = offset.astype(np.float64) > lo
+    offset[above] = np.nextafter(offset[above], np.float32(-np.inf))
+    off64 = offset.astype(np.float64)
+    scale = np.where(flat, 0.0, step).astype(np.float32)
+    for _ in range(8):
+        short = off64 + scale.astype(np.float64) * code_max < hi
+        if not short.any():
+            break
+        scale[short] = np.nextafter(scale[short], np.float32(np.inf))
+    sc64 = scale.astype(np.float64)[:, None]
+    stored = sc64 > 0
+    codes = np.where(stored, np.rint((exact - off64[:, None]) / np.where(stored, sc64, 1.0)), 0.0)
+    codes = np.clip(codes, 0, code_max).astype(np.int64)
+    negative = exact < 0
+    fixes = 0
+    for _ in range(4):
+        deq = off64[:, None] + sc64 * codes
+        up = ~negative & (deq < 0)
+        down = negative & (deq >= 0)
+        n_bad = int(up.sum() + down.sum())
+        if n_bad == 0:
+            break
+        fixes += n_bad
+        codes = np.clip(codes + up - down, 0, code_max)
+    return codes, offset, scale, fixes
+
+
+class _ErrorAccumulator:
+    """Running max/RMS error and surface-shift statistics over chunks of bricks."""
+
+    def __init__(self, voxel_size: float):
+        self.h = voxel_size
+        self.max_err = 0.0
+        self.sum_sq = 0.0
+        self.n = 0
+        self.shift_normal = 0.0
+        self.shift_edge = 0.0
+        self.shift_edge_all = 0.0
+        self.edges = 0
+        self.fixes = 0
+        self.sign_errors = 0
+        self.flat = 0
+
+    def add(
+        self,
+        exact: np.ndarray,
+        offset: np.ndarray,
+        scale: np.ndarray,
+        codes: np.ndarray,
+        fixes: int,
+    ) -> None:
+        m = exact.shape[0]
+        deq = offset.astype(np.float64)[:, None] + scale.astype(np.float64)[:, None] * codes
+        err = np.abs(deq - exact) / self.h
+        if err.size:
+            self.max_err = max(self.max_err, float(err.max()))
+        self.sum_sq += float(np.square(err).sum())
+        self.n += err.size
+        self.fixes += fixes
+        self.flat += int((scale == 0).sum())
+        self.sign_errors += int(((exact < 0) != (deq < 0)).sum())
+        shape = (m, BRICK_SAMPLES, BRICK_SAMPLES, BRICK_SAMPLES)
+        a, b = exact.reshape(shape), deq.reshape(shape)
+        for axis in (1, 2, 3):
+            a0, a1 = _edge_ends(a, axis)
+            b0, b1 = _edge_ends(b, axis)
+            crossing = (a0 < 0) != (a1 < 0)
+            if not crossing.any():
+                continue
+            a0, a1, b0, b1 = a0[crossing], a1[crossing], b0[crossing], b1[crossing]
+            # signs are kept, so b0 - b1 is nonzero wherever a0 - a1 changes sign
+            t_exact = a0 / (a0 - a1)
+            t_quant = b0 / (b0 - b1)
+            shift = np.abs(t_quant - t_exact)  # edge lengths (= voxels)
+            slope = np.abs(a1 - a0) / self.h
+            self.edges += int(shift.size)
+            self.shift_edge_all = max(self.shift_edge_all, float(shift.max()))
+            self.shift_normal = max(self.shift_normal, float((shift * slope).max()))
+            conditioned = slope >= _CONDITIONED_EDGE_MIN_SLOPE
+            if conditioned.any():
+                self.shift_edge = max(self.shift_edge, float(shift[conditioned].max()))
+
+    def report(self, bits: int, n_bricks: int) -> TileReport:
+        return TileReport(
+            bits=bits,
+            n_bricks=n_bricks,
+            n_samples=self.n,
+            quant_max_error_voxels=self.max_err,
+            quant_rms_error_voxels=math.sqrt(self.sum_sq / self.n) if self.n else 0.0,
+            surface_shift_max_voxels=self.shift_normal,
+            edge_crossing_shift_max_voxels=self.shift_edge,
+            edge_crossing_shift_max_all_voxels=self.shift_edge_all,
+            sign_change_edges=self.edges,
+            sign_fixes=self.fixes,
+            sign_errors=self.sign_errors,
+            flat_bricks=self.flat,
+        )
+
+
+def _edge_ends(a: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    lo = [slice(None)] * a.ndim
+    hi = [slice(None)] * a.ndim
+    lo[axis] = slice(0, BRICK)
+    hi[axis] = slice(1, BRICK_SAMPLES)
+    return a[tuple(lo)], a[tuple(hi)]
+
+
+def _split_transform(world_from_canonical: np.ndarray) -> tuple[float, np.ndarray]:
+    """(4, 4) uniform scale + translation → (s, t); anything else is refused."""
+    m = np.asarray(world_from_canonical, dtype=np.float64)
+    if m.shape != (4, 4) or not np.isfinite(m).all():
+        raise TileInputError(
+            f"world_from_canonical must be a finite 4x4 matrix, got shape {m.shape}"
+        )
+    s = float(m[0, 0])
+    if not s > 0:
+        raise TileInputError(f"world_from_canonical must scale by s > 0, got s = {s}")
+    linear = m[:3, :3]
+    if np.abs(linear - s * np.eye(3)).max() > 1e-9 * s or np.abs(m[3] - [0, 0, 0, 1]).max() > 0:
+        raise TileInputError(
+            "world_from_canonical must be a uniform scale plus a translation "
+            f"(diag(s, s, s), last row 0 0 0 1), got {m.tolist()}"
+        )
+    return s, m[:3, 3].copy()
+
+
+def _check_sparse(sparse: Any) -> int:
+    """Shapes and index ranges of the hand-over from the sdf stage; returns N."""
+    n = int(sparse.resolution)
+    if n <= 0 or n % BRICK:
+        raise TileInputError(f"resolution must be a positive multiple of {BRICK}, got {n}")
+    if not math.isclose(float(sparse.voxel_size), 1.0 / n, rel_tol=1e-9):
+        raise TileInputError(
+            f"voxel_size {sparse.voxel_size} is not 1/resolution (canonical units)"
+        )
+    blocks = n // BRICK
+    t = -(-blocks // TILE)
+    shapes = {
+        "tile_child": (t, t, t),
+        "tile_value": (t, t, t),
+    }
+    for name, shape in shapes.items():
+        if np.shape(getattr(sparse, name)) != shape:
+            raise TileInputError(
+                f"{name} must have shape {shape}, got {np.shape(getattr(sparse, name))}"
+            )
+    n_nodes = np.shape(sparse.node_child)[0] if np.ndim(sparse.node_child) else -1
+    if np.shape(sparse.node_child) != (n_nodes, TILE, TILE, TILE):
+        raise TileInputError(f"node_child must be (n, 8, 8, 8), got {np.shape(sparse.node_child)}")
+    if np.shape(sparse.node_value) != (n_nodes, TILE, TILE, TILE):
+        raise TileInputError(
+            f"node_value must be {(n_nodes, TILE, TILE, TILE)}, got {np.shape(sparse.node_value)}"
+        )
+    if np.shape(sparse.node_coord) != (n_nodes, 3):
+        raise TileInputError(
+            f"node_coord must be ({n_nodes}, 3), got {np.shape(sparse.node_coord)}"
+        )
+    values = np.asarray(sparse.brick_values)
+    nb = values.shape[0] if values.ndim else -1
+    if values.shape != (nb, BRICK_SAMPLES, BRICK_SAMPLES, BRICK_SAMPLES):
+        raise TileInputError(f"brick_values must be (n, 9, 9, 9), got {values.shape}")
+    if not np.isfinite(values).all():
+        raise TileInputError("brick_values contain non-finite samples")
+    tile_child = np.asarray(sparse.tile_child)
+    node_child = np.asarray(sparse.node_child)
+    if tile_child.size and (tile_child.min() < -1 or tile_child.max() >= n_nodes):
+        raise TileInputError(f"tile_child indices must lie in [-1, {n_nodes})")
+    if node_child.size and (node_child.min() < -1 or node_child.max() >= nb):
+        raise TileInputError(f"node_child indices must lie in [-1, {nb})")
+    stored = np.sort(node_child[node_child >= 0])
+    if not np.array_equal(stored, np.arange(nb)):
+        raise TileInputError("node_child must reference every brick exactly once")
+    brick_coord = getattr(sparse, "brick_coord", None)
+    if brick_coord is not None and nb:
+        node, lx, ly, lz = np.nonzero(node_child >= 0)
+        derived = np.empty((nb, 3), dtype=np.int64)
+        derived[node_child[node, lx, ly, lz]] = np.asarray(sparse.node_coord, dtype=np.int64)[
+            node
+        ] * TILE + np.stack([lx, ly, lz], 1)
+        if not np.array_equal(np.asarray(brick_coord), derived):
+            raise TileInputError("brick_coord disagrees with the bricks' places in node_child")
+        if derived.max() >= blocks:
+            raise TileInputError(f"a stored brick lies outside the {blocks}^3 bricks of the domain")
+    return n
+
+
+def _json_float(x: float) -> str:
+    return json.dumps(float(x))
+
+
+# ---- the file ------------------------------------------------------------------------------------
+
+
+def tensor_layout(tensors: dict[str, np.ndarray]) -> list[tuple[str, np.ndarray]]:
+    """The order of the tensor byte section: widest dtype first, then by name.
+
+    Every tensor then starts at a multiple of its item size (the header is padded to 8 bytes),
+    so each one can be memory-mapped as an aligned array; plain name order would put the
+    float32 tensors after an 8-bit ``brick_data`` of odd size.
+    """
+    arrays = []
+    for name, arr in tensors.items():
+        arr = np.asarray(arr)
+        if arr.dtype.name not in SAFETENSORS_DTYPES:
+            raise TileInputError(f"tensor {name!r}: dtype {arr.dtype} is not one the format writes")
+        arrays.append((name, np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))))
+    return sorted(arrays, key=lambda item: (-item[1].dtype.itemsize, item[0]))
+
+
+def _chunks(layout: list[tuple[str, np.ndarray]]) -> Iterator[memoryview]:
+    for _, arr in layout:
+        yield memoryview(arr.reshape(-1)).cast("B")
+
+
+def data_sha256(tensors: dict[str, np.ndarray]) -> str:
+    """SHA-256 of the tensor byte section exactly as :func:`write_grid` lays it out."""
+    digest = hashlib.sha256()
+    for chunk in _chunks(tensor_layout(tensors)):
+        digest.update(chunk)
+    return digest.hexdigest()
+
+
+def encode_header(tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> bytes:
+    """The 8-byte length + JSON header (padded with spaces to 8 bytes); sets ``data_sha256``."""
+    layout = tensor_layout(tensors)
+    meta = {str(k): str(v) for k, v in metadata.items()}
+    meta["data_sha256"] = data_sha256(tensors)
+    header: dict[str, Any] = {"__metadata__": meta}
+    begin = 0
+    for name, arr in layout:
+        end = begin + arr.nbytes
+        header[name] = {
+            "dtype": SAFETENSORS_DTYPES[arr.dtype.name],
+            "shape": list(arr.shape),
+            "data_offsets": [begin, end],
+        }
+        begin = end
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=True).encode("ascii")
+    text += b" " * (-len(text) % 8)
+    return len(text).to_bytes(8, "little") + text
+
+
+def write_grid(path: str | Path, tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
+    """Write the safetensors grid file atomically; same tensors + metadata → same bytes."""
+    header = encode_header(tensors, metadata)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(header)
+        f.writelines(_chunks(tensor_layout(tensors)))
+
+
+# ---- the adapter ---------------------------------------------------------------------------------
+
+
+def tile_file(
+    sparse: Any,
+    out_path: str | Path,
+    world_from_canonical: np.ndarray,
+    bits: int,
+    source_path: str | Path,
+) -> dict[str, Any]:
+    """Quantize ``sparse`` and write ``out_path``; returns the report plus file size figures."""
+    source_path = Path(source_path)
+    try:
+        source_sha = _sha256_file(source_path)
+    except OSError as exc:
+        raise BakeError(
+            source_path, "tile", f"cannot read the source mesh: {exc.strerror}"
+        ) from None
+    try:
+        tensors, metadata, report = quantize(
+            sparse,
+            bits,
+            world_from_canonical,
+            source_sha256=source_sha,
+            source_name=source_path.name,
+        )
+    except TileInputError as exc:
+        raise BakeError(source_path, "tile", str(exc)) from None
+    write_grid(out_path, tensors, metadata)
+    size = Path(out_path).stat().st_size
+    n = int(sparse.resolution)
+    return {
+        **report.to_dict(),
+        "path": str(out_path),
+        "bytes": size,
+        "bytes_per_dense_voxel": size / float(n) ** 3,
+        "bytes_per_brick_voxel": size / max(1, report.n_bricks * BRICK**3),
+    }
+
+
+def _sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()

@@ -1,0 +1,525 @@
+"""Stage 5, validate: prove a baked grid right against independent references.
+
+Two families of checks, both in **world units** (reported in voxels = world / ``voxel_size``):
+
+- *Renders.* The repaired mesh (``repaired.ply`` is in the canonical frame; ``world_from_canonical``
+  maps it to world) is ray cast by Embree (embreex) with exactly the turntable's cameras
+  (``turntable/render.json`` → :class:`sdfbake.renderer.camera.Camera`, ``Camera.rays()``), and
+  each of our frames (``frame_%03d.exr``: hit mask, depth ``t`` along the unit ray, normal) is
+  compared with it: silhouette IoU, depth error where both hit, normal angle error.
+- *Field.* ``grid.sample`` at points uniform in the grid box and near the surface is compared with
+  libigl's exact signed distance of the repaired mesh: error inside the stored band,
+  conservativeness (``|stored| ≤ |true| + tol``) outside it, sign errors beyond one voxel; and the
+  sampled symmetric Hausdorff distance between the repaired and the original surface (what repair
+  moved; reported, not judged).
+
+Pure core: :func:`reference_frame`, :func:`compare_frame`, :func:`field_check`,
+:func:`sampled_hausdorff`, :func:`judge`. Thin adapter: :func:`main_validate` (result folder →
+``validation.json`` + ``validation/diff_%03d.png`` + ``validation/panel.png``). A grid that fails
+its thresholds is *not* a stage error: the file says ``passed: false`` and why, and the batch
+summary flags the mesh ``invalid``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from sdfbake.pipeline.atomic import atomic_path, write_json
+from sdfbake.pipeline.config import ValidateConfig
+from sdfbake.pipeline.errors import BakeError
+
+log = logging.getLogger("sdfbake.validate")
+
+STAGE = "validate"
+PANEL_FRAMES = 4  # frames shown in the per-mesh panel (evenly spaced around the turntable)
+DIFF_CLIP_VOXELS = 2.0  # the diff heatmap saturates at this depth error
+MISMATCH_RGB = (0, 255, 255)  # silhouette XOR pixels in the heatmap (cyan)
+
+
+# ---- frames -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Frame:
+    """One rendered view. ``hit`` (H, W) bool; ``depth`` (H, W) float64, ray parameter ``t`` along
+    the unit direction, world units (undefined where not hit); ``normal`` (H, W, 3) float64 unit,
+    world; ``rgb`` (H, W, 3) float32 in [0, 1] or None."""
+
+    hit: np.ndarray
+    depth: np.ndarray
+    normal: np.ndarray
+    rgb: np.ndarray | None = None
+
+
+class ReferenceCaster:
+    """Embree scene of one triangle mesh: V (n, 3) world, F (m, 3)."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray):
+        from embreex import rtcore_scene as rtcs
+        from embreex.mesh_construction import TriangleMesh
+
+        self.scene = rtcs.EmbreeScene()
+        # keep the arrays alive as long as the scene: Embree shares their memory
+        self._V = np.ascontiguousarray(V, dtype=np.float32)
+        self._F = np.ascontiguousarray(F, dtype=np.int32)
+        self._mesh = TriangleMesh(self.scene, self._V, self._F)
+
+    def render(self, camera: Any) -> Frame:
+        """Cast ``camera.rays()`` (H, W, 3 each); the geometric normal, oriented toward the camera."""
+        origins, dirs = camera.rays()
+        h, w = origins.shape[:2]
+        o = np.ascontiguousarray(origins.reshape(-1, 3), dtype=np.float32)
+        d = np.ascontiguousarray(dirs.reshape(-1, 3), dtype=np.float32)
+        res = self.scene.run(o, d, output=1)
+        hit = res["primID"] >= 0
+        depth = np.where(hit, res["tfar"].astype(np.float64), np.inf)
+        n = res["Ng"].astype(np.float64)
+        n = orient_toward(n, dirs.reshape(-1, 3))
+        return Frame(hit.reshape(h, w), depth.reshape(h, w), n.reshape(h, w, 3))
+
+
+def orient_toward(normals: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Unit normals (n, 3), flipped to face against the ray directions (n, 3) (toward the camera).
+    Zero normals stay zero."""
+    n = np.asarray(normals, dtype=np.float64)
+    length = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+    flip = np.einsum("...i,...i->...", n, dirs) > 0
+    return np.where(flip[..., None], -n, n)
+
+
+def compare_frame(ours: Frame, ref: Frame, dirs: np.ndarray, voxel_size: float) -> tuple[dict[str, Any], np.ndarray]:
+    """Metrics of one frame and its diff heatmap (H, W, 3) uint8.
+
+    ``dirs`` (H, W, 3) are the unit ray directions (both normals are oriented toward the camera
+    the same way before comparing). Depth errors are ``|t_ours − t_ref| / voxel_size``.
+    """
+    both = ours.hit & ref.hit
+    union = ours.hit | ref.hit
+    n_union = int(union.sum())
+    iou = float(both.sum() / n_union) if n_union else 1.0
+    err = np.abs(ours.depth[both] - ref.depth[both]) / voxel_size
+    n_ours = orient_toward(ours.normal[both], dirs[both])
+    n_ref = orient_toward(ref.normal[both], dirs[both])
+    cosang = np.clip(np.einsum("ij,ij->i", n_ours, n_ref), -1.0, 1.0)
+    angle = np.degrees(np.arccos(cosang))
+    metrics = {
+        "iou": iou,
+        "pixels_ours": int(ours.hit.sum()),
+        "pixels_ref": int(ref.hit.sum()),
+        "pixels_both": int(both.sum()),
+        "depth_mean_voxels": _stat(err, np.mean),
+        "depth_p99_voxels": _stat(err, lambda a: np.percentile(a, 99)),
+        "depth_max_voxels": _stat(err, np.max),
+        "normal_mean_deg": _stat(angle, np.mean),
+        "normal_p95_deg": _stat(angle, lambda a: np.percentile(a, 95)),
+    }
+    full = np.zeros(ours.hit.shape)
+    full[both] = err
+    return metrics, diff_heatmap(full, both, ours.hit ^ ref.hit)
+
+
+def diff_heatmap(err_voxels: np.ndarray, both: np.ndarray, mismatch: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8: depth error through 'inferno' (saturating at DIFF_CLIP_VOXELS) where both
+    hit, cyan where only one hits, black elsewhere."""
+    from matplotlib import colormaps
+
+    rgb = np.zeros(err_voxels.shape + (3,), dtype=np.uint8)
+    lut = (colormaps["inferno"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
+    idx = np.clip(err_voxels / DIFF_CLIP_VOXELS * 255, 0, 255).astype(np.int64)
+    # a small floor so a perfect hit is still visibly "hit" (dark purple, not background black)
+    rgb[both] = lut[np.maximum(idx[both], 24)]
+    rgb[mismatch] = MISMATCH_RGB
+    return rgb
+
+
+def shade(frame: Frame, dirs: np.ndarray) -> np.ndarray:
+    """A headlight Lambert image (H, W, 3) uint8 of a frame (for the panel's reference column)."""
+    lam = np.clip(-np.einsum("...i,...i->...", frame.normal, dirs), 0.0, 1.0)
+    g = np.where(frame.hit, 0.15 + 0.85 * lam, 0.0)
+    return (np.repeat(g[..., None], 3, axis=-1) * 255).astype(np.uint8)
+
+
+def summarize_frames(per_frame: list[dict[str, Any]]) -> dict[str, Any]:
+    """Worst case over frames (IoU min, p99/p95/max max) plus means."""
+    def worst(key: str, fn: Callable[[list[float]], float]) -> float | None:
+        vals = [f[key] for f in per_frame if f[key] is not None]
+        return float(fn(vals)) if vals else None
+
+    return {
+        "frames": len(per_frame),
+        "iou_min": worst("iou", min),
+        "iou_mean": worst("iou", np.mean),
+        "depth_mean_voxels": worst("depth_mean_voxels", np.mean),
+        "depth_p99_voxels": worst("depth_p99_voxels", max),
+        "depth_max_voxels": worst("depth_max_voxels", max),
+        "normal_mean_deg": worst("normal_mean_deg", np.mean),
+        "normal_p95_deg": worst("normal_p95_deg", max),
+    }
+
+
+# ---- field --------------------------------------------------------------------------------------
+
+
+def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` points uniform by area on the mesh, and their faces' unit normals; each (n, 3)."""
+    tri = V[F]  # (m, 3, 3)
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    face = rng.choice(len(F), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)  # uniform barycentrics: (1 − √r1, √r1 (1 − r2), √r1 r2)
+    t = tri[face]
+    p = (1.0 - s)[:, None] * t[:, 0] + (s * (1.0 - r2))[:, None] * t[:, 1] + (s * r2)[:, None] * t[:, 2]
+    normal = cross[face] / np.maximum(area[face], 1e-300)[:, None]
+    return p, normal
+
+
+def field_check(
+    sample: Callable[[np.ndarray], np.ndarray],
+    V: np.ndarray,
+    F: np.ndarray,
+    box_lo: np.ndarray,
+    box_hi: np.ndarray,
+    voxel_size: float,
+    band: float,
+    cfg: ValidateConfig,
+    rng: np.random.Generator,
+) -> dict[str, Any]:
+    """Compare ``sample(points (n, 3) world) -> (n,)`` with libigl's exact signed distance of the
+    (closed, outward) mesh V (world), F.
+
+    Half of ``cfg.samples`` points are uniform in the box ``[box_lo, box_hi]``, half on the surface
+    offset along the face normal by U(−band, band). All distances world units; errors reported
+    in voxels. Conservativeness tolerance: ``cfg.max_field_error_voxels`` voxels.
+    """
+    import igl
+
+    n_uniform = cfg.samples // 2
+    n_near = cfg.samples - n_uniform
+    uniform = box_lo + rng.random((n_uniform, 3)) * (box_hi - box_lo)
+    on, normal = sample_surface(V, F, n_near, rng)
+    near = np.clip(on + normal * rng.uniform(-band, band, n_near)[:, None], box_lo, box_hi)
+    points = np.vstack([uniform, near])
+    true, _, _, _ = igl.signed_distance(points, np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64))
+    stored = np.asarray(sample(points), dtype=np.float64)
+    h = voxel_size
+    in_band = np.abs(true) <= band
+    err = np.abs(stored[in_band] - true[in_band]) / h
+    outside = ~in_band
+    tol = cfg.max_field_error_voxels * h
+    excess = (np.abs(stored[outside]) - np.abs(true[outside])) / h  # > 0: overestimates |d|
+    violations = excess > cfg.max_field_error_voxels
+    beyond = np.abs(true) > h
+    sign_wrong = (stored[beyond] < 0) != (true[beyond] < 0)
+    return {
+        "samples": int(len(points)),
+        "samples_in_band": int(in_band.sum()),
+        "band_voxels": band / h,
+        "field_max_error_voxels": _stat(err, np.max),
+        "field_rms_error_voxels": _stat(err, lambda a: np.sqrt(np.mean(a * a))),
+        "conservative_tolerance_voxels": tol / h,
+        "conservative_violations": int(violations.sum()),
+        "conservative_max_excess_voxels": _stat(excess, np.max),
+        "sign_error_rate": float(sign_wrong.mean()) if sign_wrong.size else 0.0,
+        "sign_errors": int(sign_wrong.sum()),
+    }
+
+
+def sampled_hausdorff(
+    Va: np.ndarray, Fa: np.ndarray, Vb: np.ndarray, Fb: np.ndarray, n: int, rng: np.random.Generator
+) -> dict[str, float]:
+    """Symmetric Hausdorff distance between two surfaces, estimated from ``n`` area-uniform
+    samples of each (plus their vertices) against the other's exact point–triangle distance.
+    World units: ``a_to_b`` = max over a of dist(·, b), ``b_to_a`` likewise."""
+    import igl
+
+    def one_way(Vs: np.ndarray, Fs: np.ndarray, Vt: np.ndarray, Ft: np.ndarray) -> tuple[float, float]:
+        p = np.vstack([sample_surface(Vs, Fs, n, rng)[0], Vs[np.unique(Fs)]])
+        d2, _, _ = igl.point_mesh_squared_distance(p, Vt, Ft)
+        d = np.sqrt(np.maximum(d2, 0.0))
+        return float(d.max()), float(d.mean())
+
+    a_max, a_mean = one_way(Va, Fa, Vb, Fb)
+    b_max, b_mean = one_way(Vb, Fb, Va, Fa)
+    return {"hausdorff": max(a_max, b_max), "a_to_b": a_max, "b_to_a": b_max,
+            "mean_a_to_b": a_mean, "mean_b_to_a": b_mean}
+
+
+# ---- verdict ------------------------------------------------------------------------------------
+
+
+def judge(numbers: dict[str, Any], cfg: ValidateConfig) -> list[str]:
+    """The reasons a grid fails (empty: it passes). A missing number is itself a reason."""
+    reasons = []
+
+    def check(key: str, bad: Callable[[float], bool], text: Callable[[float], str]) -> None:
+        v = numbers.get(key)
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            reasons.append(f"{key} could not be measured")
+        elif bad(v):
+            reasons.append(text(v))
+
+    check("iou_min", lambda v: v < cfg.min_iou,
+          lambda v: f"silhouette IoU {v:.4f} < {cfg.min_iou} (worst frame {numbers.get('iou_min_frame')})")
+    check("depth_p99_voxels", lambda v: v > cfg.max_depth_p99_voxels,
+          lambda v: f"depth error p99 {v:.3g} voxels > {cfg.max_depth_p99_voxels}")
+    check("field_max_error_voxels", lambda v: v > cfg.max_field_error_voxels,
+          lambda v: f"field error in the band {v:.3g} voxels > {cfg.max_field_error_voxels}")
+    check("sign_error_rate", lambda v: v > cfg.max_sign_error_rate,
+          lambda v: f"sign error rate {v:.3g} > {cfg.max_sign_error_rate} (beyond 1 voxel from the surface)")
+    check("conservative_violations", lambda v: v > 0,
+          lambda v: f"{v} samples outside the band overestimate |d| by > {cfg.max_field_error_voxels} voxels "
+                    f"(worst {numbers.get('conservative_max_excess_voxels'):.3g})")
+    return reasons
+
+
+def validate(
+    grid: Any,
+    repaired: tuple[np.ndarray, np.ndarray],
+    frames: list[Frame],
+    cameras: list[Any],
+    cfg: ValidateConfig,
+    original: tuple[np.ndarray, np.ndarray] | None = None,
+    seed: int = 0,
+) -> tuple[dict[str, Any], list[np.ndarray], list[Frame]]:
+    """The pure core: grid (``.sample``, ``.voxel_size``, ``.resolution``, ``.origin``,
+    ``.metadata['band_voxels']``), the repaired mesh in **world** coordinates, our frames and
+    their cameras. Returns the numbers (with ``passed``/``reasons``), the diff heatmaps and the
+    reference frames."""
+    if len(frames) != len(cameras):
+        raise ValueError(f"{len(frames)} frames but {len(cameras)} cameras")
+    V, F = repaired
+    h = float(grid.voxel_size)
+    rng = np.random.default_rng(seed)
+    caster = ReferenceCaster(V, F)
+    per_frame, diffs, refs = [], [], []
+    for i, (ours, cam) in enumerate(zip(frames, cameras)):
+        ref = caster.render(cam)
+        _, dirs = cam.rays()
+        metrics, diff = compare_frame(ours, ref, dirs, h)
+        per_frame.append({"frame": i, **metrics})
+        diffs.append(diff)
+        refs.append(ref)
+    numbers: dict[str, Any] = summarize_frames(per_frame)
+    if per_frame:
+        numbers["iou_min_frame"] = int(np.argmin([f["iou"] for f in per_frame]))
+    lo = np.asarray(grid.origin, dtype=np.float64)
+    hi = lo + h * grid.resolution
+    band = float(_band_voxels(grid)) * h
+    numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng))
+    if original is not None:
+        hd = sampled_hausdorff(V, F, original[0], original[1], max(1000, cfg.samples // 2), rng)
+        numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items()}}
+        numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
+    numbers["voxel_size"] = h
+    numbers["resolution"] = int(grid.resolution)
+    numbers["per_frame"] = per_frame
+    reasons = judge(numbers, cfg)
+    numbers["passed"] = not reasons
+    numbers["reasons"] = reasons
+    return numbers, diffs, refs
+
+
+def _band_voxels(grid: Any) -> float:
+    md = getattr(grid, "metadata", {}) or {}
+    v = md.get("band_voxels", 3.0)
+    return float(json.loads(v) if isinstance(v, str) else v)
+
+
+def _stat(a: np.ndarray, fn: Callable[[np.ndarray], Any]) -> float | None:
+    return float(fn(a)) if a.size else None
+
+
+# ---- file adapter ---------------------------------------------------------------------------------
+
+
+def to_world(V: np.ndarray, world_from_canonical: np.ndarray) -> np.ndarray:
+    """Canonical points (n, 3) → world, by the 4 × 4 matrix (column-vector convention)."""
+    M = np.asarray(world_from_canonical, dtype=np.float64).reshape(4, 4)
+    return V @ M[:3, :3].T + M[:3, 3]
+
+
+def cameras_from_render_json(render: dict[str, Any]) -> list[Any]:
+    """The turntable's cameras, in frame order: ``render['per_frame'][i]['camera']`` (or a
+    ``render['cameras']`` list), each a dict of :class:`Camera` fields."""
+    from sdfbake.renderer.camera import Camera
+
+    names = {f.name for f in dataclasses.fields(Camera)}
+    if "per_frame" in render:
+        entries = [f["camera"] for f in sorted(render["per_frame"], key=lambda f: f["frame"])]
+    else:
+        entries = render.get("cameras", [])
+    cams = []
+    for c in entries:
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in c.items() if k in names}
+        cams.append(Camera(**kw))
+    return cams
+
+
+def read_frame_exr(path: Path) -> Frame:
+    """Our frame from the turntable's EXR: channels R, G, B, Z, N.x, N.y, N.z (+ queries).
+
+    A pixel is a hit where Z is finite and positive (the tracer writes +inf on a miss). RGB holds
+    display values in [0, 1]."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise BakeError(path, STAGE, f"cannot open the frame: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        names = list(spec.channelnames)
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+    finally:
+        inp.close()
+    if pixels is None:
+        raise BakeError(path, STAGE, "cannot read the frame's pixels")
+    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+
+    def ch(name: str) -> np.ndarray:
+        if name not in names:
+            raise BakeError(path, STAGE, f"the frame has no {name!r} channel (has {', '.join(names)})")
+        return pixels[..., names.index(name)].astype(np.float64)
+
+    z = ch("Z")
+    hit = np.isfinite(z) & (z > 0) & (z < 1e30)
+    normal = np.stack([ch("N.x"), ch("N.y"), ch("N.z")], axis=-1)
+    rgb = np.stack([ch("R"), ch("G"), ch("B")], axis=-1).astype(np.float32)
+    return Frame(hit, np.where(hit, z, np.inf), normal, rgb)
+
+
+def _to_uint8(rgb: np.ndarray) -> np.ndarray:
+    """Display RGB in [0, 1] (what the tracer writes) → 8 bits."""
+    return (np.clip(np.nan_to_num(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    from PIL import Image
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(rgb).save(tmp, format="PNG")
+
+
+def panel_image(ours: list[np.ndarray], refs: list[np.ndarray], diffs: list[np.ndarray], cell: int = 256) -> np.ndarray:
+    """Rows of (our render | mesh reference | difference), each cell resized to ``cell`` pixels high."""
+    from PIL import Image
+
+    def fit(a: np.ndarray) -> np.ndarray:
+        h, w = a.shape[:2]
+        return np.asarray(Image.fromarray(a).resize((max(1, round(w * cell / h)), cell), Image.BILINEAR))
+
+    rows = []
+    for a, b, c in zip(ours, refs, diffs):
+        cells = [fit(a), fit(b), fit(c)]
+        gap = np.full((cell, 4, 3), 255, np.uint8)
+        rows.append(np.hstack([cells[0], gap, cells[1], gap, cells[2]]))
+    out = []
+    for r in rows:
+        out += [r, np.full((4, r.shape[1], 3), 255, np.uint8)]
+    return np.vstack(out[:-1])
+
+
+def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
+                  source: str | Path | None = None) -> dict[str, Any]:
+    """Validate ``result_dir`` (= ``results/<name>``): read the grid, the repaired mesh, the
+    original (``source``, default: the one repair.json names) and the turntable; write
+    ``validation.json``, ``validation/diff_%03d.png`` and ``validation/panel.png``; return what
+    ``validation.json`` holds (``passed``, ``reasons``, ``seconds`` and every number)."""
+    from sdfbake.pipeline.grid import load_grid
+    from sdfbake.pipeline.meshio import load_mesh
+
+    cfg = cfg or ValidateConfig()
+    d = Path(result_dir)
+    t0 = time.perf_counter()
+    for need in ("sdf.safetensors", "repaired.ply", "repair.json", "turntable/render.json"):
+        if not (d / need).exists():
+            raise BakeError(d / need, STAGE, "missing input", "run the earlier stages first")
+    repair = json.loads((d / "repair.json").read_text())
+    render = json.loads((d / "turntable" / "render.json").read_text())
+    grid = load_grid(d / "sdf.safetensors")
+    wfc = grid.metadata.get("world_from_canonical", repair.get("world_from_canonical"))
+    wfc = np.asarray(json.loads(wfc) if isinstance(wfc, str) else wfc, dtype=np.float64)
+    Vc, F = load_mesh(d / "repaired.ply")
+    V = to_world(Vc, wfc)
+    original = None
+    source = source or repair.get("source")
+    try:
+        original = load_mesh(source) if source else None
+    except BakeError as exc:  # the source may have moved since the bake: report, don't fail
+        log.warning("original mesh unavailable, no Hausdorff distance: %s", exc)
+    cameras = cameras_from_render_json(render)
+    frames = [read_frame_exr(d / "turntable" / f"frame_{i:03d}.exr") for i in range(len(cameras))]
+    t_inputs = time.perf_counter() - t0
+    numbers, diffs, refs = validate(grid, (V, F), frames, cameras, cfg, original)
+
+    vdir = d / "validation"
+    for i, img in enumerate(diffs):
+        write_png(vdir / f"diff_{i:03d}.png", img)
+    pick = sorted(set(np.linspace(0, len(frames), PANEL_FRAMES, endpoint=False).astype(int).tolist()))
+    if frames:
+        ours_imgs = [_to_uint8(frames[i].rgb) if frames[i].rgb is not None else shade(frames[i], cameras[i].rays()[1])
+                     for i in pick]
+        ref_imgs = [shade(refs[i], cameras[i].rays()[1]) for i in pick]
+        write_png(vdir / "panel.png", panel_image(ours_imgs, ref_imgs, [diffs[i] for i in pick]))
+    seconds = time.perf_counter() - t0
+    bake = _read_json(d / "bake.json")
+    # what produced the grid and its turntable, to put the validation cost in proportion
+    render_s = render.get("seconds", render.get("total_seconds"))
+    produce_s = _sum(bake.get("seconds", {}).get(k) for k in ("sdf", "tile", "vdb")) + _sum([render_s])
+    result = {
+        "passed": numbers.pop("passed"),
+        "reasons": numbers.pop("reasons"),
+        "seconds": seconds,
+        "seconds_inputs": t_inputs,
+        "bake_render_seconds": produce_s or None,
+        "cost_ratio": seconds / produce_s if produce_s else None,
+        "panel": "validation/panel.png" if frames else None,
+        "config": dataclasses.asdict(cfg),
+        **numbers,
+    }
+    write_json(d / "validation.json", result)
+    log.info("%s: %s (%.1f s)%s", d.name, "passed" if result["passed"] else "FAILED", seconds,
+             "".join(f"\n  {r}" for r in result["reasons"]))
+    return result
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _sum(values: Any) -> float:
+    return float(sum(v for v in values if isinstance(v, (int, float))))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sdfbake.pipeline.validate --src SRC --out-dir results/<name> --cfg JSON``."""
+    from sdfbake.pipeline.stages import run_guarded
+
+    p = argparse.ArgumentParser(prog="python -m sdfbake.pipeline.validate", description=__doc__.split("\n")[0])
+    p.add_argument("--src", default="", help="the original mesh file (for messages)")
+    p.add_argument("--out-dir", type=Path, required=True, help="results/<name>")
+    p.add_argument("--cfg", default="{}", help="the validate config section, JSON")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg = ValidateConfig(**json.loads(args.cfg))
+    return run_guarded(STAGE, args.out_dir, args.src or str(args.out_dir), lambda: main_validate(args.out_dir, cfg, args.src or None))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+/// @file sampler.h
+/// @brief Point queries on a GridView: region lookup (tile → node → brick), on-the-fly
+///        dequantization, trilinear / tetrahedral (Kuhn 6-tet) interpolation and gradients.
+///
+/// Everything here works in **voxel units**: voxel position (i, j, k) is sample (i, j, k), i.e.
+/// world = origin + voxel_size * voxel; distances are world distances / voxel_size. The domain
+/// is the box [0, N]^3. Corner arrays are indexed c[(x << 2) | (y << 1) | z], x, y, z ∈ {0, 1}.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+
+#include "sdfbake/grid.h"
+
+namespace sdfbake {
+
+enum class Interpolation { Trilinear = 0, Tetrahedral = 1 };
+
+/// What holds a point: far tile, far brick (one conservative value each) or a stored brick.
+enum class RegionKind : int { FarTile = 1, FarBrick = 2, Brick = 3 };
+
+struct Region {
+    RegionKind kind;
+    int brick;           ///< stored brick index, −1 for far regions
+    float value;         ///< far regions: signed conservative bound, voxel units; bricks: 0
+    float lo[3], hi[3];  ///< the region's box, voxel units (a far region's bound holds on it)
+    int cell_base[3];    ///< bricks: voxel coordinates of the brick's sample (0, 0, 0)
+};
+
+/// Trilinear interpolation of corners c at local (x, y, z) ∈ [0, 1]^3.
+inline float trilinear(const float c[8], float x, float y, float z) {
+    const float c00 = c[0] + (c[4] - c[0]) * x, c01 = c[1] + (c[5] - c[1]) * x;
+    const float c10 = c[2] + (c[6] - c[2]) * x, c11 = c[3] + (c[7] - c[3]) * x;
+    const float c0 = c00 + (c10 - c00) * y, c1 = c01 + (c11 - c01) * y;
+    return c0 + (c1 - c0) * z;
+}
+
+/// Analytic gradient of the trilinear interpolant (per voxel).
+inline void trilinear_gradient(const float c[8], float x, float y, float z, float g[3]) {
+    const float ix = 1 - x, iy = 1 - y, iz = 1 - z;
+    g[0] = iy * iz * (c[4] - c[0]) + iy * z * (c[5] - c[1]) + y * iz * (c[6] - c[2]) + y * z * (c[7] - c[3]);
+    g[1] = ix * iz * (c[2] - c[0]) + ix * z * (c[3] - c[1]) + x * iz * (c[6] - c[4]) + x * z * (c[7] - c[5]);
+    g[2] = ix * iy * (c[1] - c[0]) + ix * y * (c[3] - c[2]) + x * iy * (c[5] - c[4]) + x * y * (c[7] - c[6]);
+}
+
+/// Kuhn split: the tetrahedron of (x, y, z) is chosen by the order of the coordinates. Its
+/// vertices are 000 → +e_a → +e_a+e_b → 111 where a, b, c sort the axes by decreasing coordinate.
+inline void kuhn_order(float x, float y, float z, int axis[3]) {
+    const float f[3] = {x, y, z};
+    axis[0] = 0, axis[1] = 1, axis[2] = 2;
+    if (f[axis[0]] < f[axis[1]]) std::swap(axis[0], axis[1]);
+    if (f[axis[1]] < f[axis[2]]) std::swap(axis[1], axis[2]);
+    if (f[axis[0]] < f[axis[1]]) std::swap(axis[0], axis[1]);
+}
+
+/// Tetrahedral (Kuhn 6-tet) interpolation; writes the (piecewise constant) gradient if g.
+inline float tetrahedral(const float c[8], float x, float y, float z, float* g = nullptr) {
+    int ax[3];
+    kuhn_order(x, y, z, ax);
+    const float f[3] = {x, y, z};
+    const int bit[3] = {4, 2, 1};
+    const int v1 = bit[ax[0]], v2 = v1 | bit[ax[1]];
+    const float a = f[ax[0]], b = f[ax[1]], cc = f[ax[2]];
+    if (g) {
+        g[ax[0]] = c[v1] - c[0];
+        g[ax[1]] = c[v2] - c[v1];
+        g[ax[2]] = c[7] - c[v2];
+    }
+    return (1 - a) * c[0] + (a - b) * c[v1] + (b - cc) * c[v2] + cc * c[7];
+}
+
+/// Bound on Σ w_i |p − c_i| for both interpolants (Jensen: ≤ sqrt(Σ w_i |p − c_i|²), which is
+/// Σ_axes u(1 − u) for trilinear weights and for Kuhn barycentric weights alike). Used for the
+/// 1-Lipschitz error bound |interpolant(p) − d(p)| ≤ spread(p) + quantization error.
+inline float corner_spread(float x, float y, float z) {
+    return std::sqrt(x * (1 - x) + y * (1 - y) + z * (1 - z));
+}
+
+class Sampler {
+public:
+    explicit Sampler(const GridView& g)
+        : g_(g), n_(g.resolution), t_(g.tiles), inv_h_(float(1.0 / g.voxel_size)) {
+        max_quant_error_ = 0;
+        for (int b = 0; b < g.n_bricks; ++b)
+            max_quant_error_ = std::max(max_quant_error_, brick_quant_error(b));
+    }
+
+    int resolution() const { return n_; }
+    float inv_voxel_size() const { return inv_h_; }
+    /// Max over bricks of the rounding error of one sample, voxel units.
+    float max_quant_error() const { return max_quant_error_; }
+    /// Rounding error bound of one sample of brick b (half a quantization step), voxel units.
+    float brick_quant_error(int b) const {
+        return 0.5f * std::fabs(g_.brick_scale[b]) * inv_h_ * 1.0001f + 1e-6f;
+    }
+
+    /// Region holding voxel point p (clamped into the domain [0, N]^3).
+    Region locate(const float p[3]) const {
+        int cell[3];
+        for (int a = 0; a < 3; ++a) cell[a] = std::min(std::max(int(std::floor(p[a])), 0), n_ - 1);
+        return locate_cell(cell);
+    }
+
+    /// Region holding cell (ix, iy, iz), each in [0, N).
+    Region locate_cell(const int cell[3]) const {
+        Region r;
+        const int bx = cell[0] >> 3, by = cell[1] >> 3, bz = cell[2] >> 3;
+        const int tx = bx >> 3, ty = by >> 3, tz = bz >> 3;
+        const int64_t tile = (int64_t(tx) * t_ + ty) * t_ + tz;
+        const int node = g_.tile_child[tile];
+        if (node < 0) {
+            r.kind = RegionKind::FarTile;
+            r.brick = -1;
+            r.value = g_.tile_value[tile] * inv_h_;
+            const int tc[3] = {tx, ty, tz};
+            for (int a = 0; a < 3; ++a) {
+                r.lo[a] = float(tc[a] * 64);
+                r.hi[a] = float(std::min(tc[a] * 64 + 64, n_));
+            }
+            return r;
+        }
+        const int64_t slot = int64_t(node) * 512 + ((bx & 7) * 8 + (by & 7)) * 8 + (bz & 7);
+        const int brick = g_.node_child[slot];
+        const int bc[3] = {bx, by, bz};
+        for (int a = 0; a < 3; ++a) {
+            r.lo[a] = float(bc[a] * 8);
+            r.hi[a] = float(bc[a] * 8 + 8);
+            r.cell_base[a] = bc[a] * 8;
+        }
+        r.brick = brick;
+        if (brick < 0) {
+            r.kind = RegionKind::FarBrick;
+            r.value = half_to_float(g_.node_value[slot]) * inv_h_;
+        } else {
+            r.kind = RegionKind::Brick;
+            r.value = 0;
+        }
+        return r;
+    }
+
+    /// Dequantized corner samples (voxel units) of cell (lx, ly, lz) ∈ [0, 8)^3 of brick b.
+    void corners(int b, int lx, int ly, int lz, float c[8]) const {
+        const float off = g_.brick_offset[b] * inv_h_, sc = g_.brick_scale[b] * inv_h_;
+        const int64_t base = ((int64_t(b) * 9 + lx) * 9 + ly) * 9 + lz;
+        static constexpr int kOff[8] = {0, 1, 9, 10, 81, 82, 90, 91};
+        if (g_.bits == 8) {
+            const uint8_t* q = static_cast<const uint8_t*>(g_.brick_data) + base;
+            for (int i = 0; i < 8; ++i) c[i] = off + sc * float(q[kOff[i]]);
+        } else {
+            const uint16_t* q = static_cast<const uint16_t*>(g_.brick_data) + base;
+            for (int i = 0; i < 8; ++i) c[i] = off + sc * float(q[kOff[i]]);
+        }
+    }
+
+    /// The field as stored, voxel units: interpolated in bricks, the conservative value in far
+    /// regions, the distance to the domain box outside it (the surface is inside the box).
+    float value(const float p[3], Interpolation interp) const {
+        float out = 0;
+        for (int a = 0; a < 3; ++a) {
+            const float e = std::max(-p[a], p[a] - float(n_));
+            if (e > 0) out += e * e;
+        }
+        if (out > 0) return std::sqrt(out);
+        const Region r = locate(p);
+        if (r.kind != RegionKind::Brick) return r.value;
+        int l[3];
+        float f[3];
+        local(r, p, l, f);
+        float c[8];
+        corners(r.brick, l[0], l[1], l[2], c);
+        return interp == Interpolation::Trilinear ? trilinear(c, f[0], f[1], f[2])
+                                                  : tetrahedral(c, f[0], f[1], f[2]);
+    }
+
+    /// Cell (l, in [0, 8)) and fraction (f, in [0, 1]) of voxel point p inside brick region r.
+    static void local(const Region& r, const float p[3], int l[3], float f[3]) {
+        for (int a = 0; a < 3; ++a) {
+            const float x = std::min(std::max(p[a] - float(r.cell_base[a]), 0.0f), 8.0f);
+            l[a] = std::min(int(x), 7);
+            f[a] = x - float(l[a]);
+        }
+    }
+
+private:
+    GridView g_;
+    int n_, t_;
+    float inv_h_;
+    float max_quant_error_;
+};
+
+}  // namespace sdfbake

@@ -1,0 +1,86 @@
+/// @file tracer.h
+/// @brief Sphere tracer for GridView: per-pixel tracing and recursive frustum tracing
+///        (docs/TRACING.md has the maths), multi-threaded over screen tiles with TBB.
+///
+/// Cameras follow renderer/camera.py exactly (pixel centres, py down, depth = t along the unit
+/// ray direction, world units). Images are row-major (H, W[, 3]), row 0 at the top.
+#pragma once
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "sdfbake/grid.h"
+#include "sdfbake/sampler.h"
+
+namespace sdfbake {
+
+/// The camera of renderer/camera.py, world units.
+struct Camera {
+    double eye[3] = {0, 0, 1};
+    double target[3] = {0, 0, 0};
+    double up[3] = {0, 1, 0};
+    double fov_deg = 35;  ///< vertical field of view (perspective)
+    int width = 512;
+    int height = 512;
+    bool orthographic = false;
+    double ortho_height = 1;  ///< world height of the view (orthographic)
+};
+
+enum class TraceMode { Frustum = 0, Pixel = 1 };
+
+struct RenderOptions {
+    TraceMode mode = TraceMode::Frustum;
+    Interpolation interpolation = Interpolation::Trilinear;
+    int threads = 0;           ///< 0: TBB's default
+    double offset = 0;         ///< world units; renders d − offset = 0 (keep |offset| < band − 1 voxel)
+    bool ambient_occlusion = false;
+    int tile_size = 16;        ///< screen tile edge (pixels): the unit of threading and top frustum
+    float split_margin = 0.25f;  ///< split when R ≤ ρ (1 + margin) + min_advance
+};
+
+constexpr int kQueryHistogramBins = 64;  ///< bins 0 … 62 exact, bin 63: ≥ 63
+
+struct RenderStats {
+    uint64_t frustum_queries = 0;  ///< distance queries made by frustums (all levels above pixels)
+    uint64_t pixel_queries = 0;    ///< distance queries made by per-pixel tracing (incl. DDA cells)
+    uint64_t ao_queries = 0;
+    uint64_t hits = 0;
+    uint64_t frustums = 0;         ///< frustums marched (all levels)
+    double wall_s = 0;             ///< tracing + shading, seconds
+    std::vector<uint64_t> histogram = std::vector<uint64_t>(kQueryHistogramBins, 0);  ///< pixel-level queries per pixel
+};
+
+struct RenderImages {
+    int width = 0, height = 0;
+    std::vector<float> rgb;          ///< (H, W, 3) headlight Lambert (× AO), display [0, 1]
+    std::vector<float> depth;        ///< (H, W) t along the unit ray, world units; +inf missed
+    std::vector<float> normal;       ///< (H, W, 3) world unit normal; 0 where missed
+    std::vector<uint8_t> mask;       ///< (H, W) 1 where hit
+    std::vector<uint32_t> queries;   ///< (H, W) pixel-level distance queries of each pixel
+};
+
+/// Renders the grid. Returns an empty string on success, else what is wrong (the view is
+/// validated first). Thread-count independent: the output is bitwise the same for any threads.
+std::string render(const GridView& grid, const Camera& camera, const RenderOptions& options,
+                   RenderImages& images, RenderStats& stats);
+
+/// The frustum step: a frustum whose cross-section at centre-ray parameter t is a disk of radius
+/// ρ(t) = a + k t (k = tan of the bounding cone's half-angle, a = its radius at t = 0, both ≥ 0)
+/// may advance by Δ = (R − ρ(t)) / (1 + k) when the ball of radius R around the centre point is
+/// empty: the slab [t, t + Δ] of the frustum then lies inside that ball. Negative: do not step.
+inline float frustum_step(float R, float a, float k, float t) { return (R - (a + k * t)) / (1 + k); }
+
+/// The bounding cone of the pixel-centre rays of pixels [x0, x1) × [y0, y1), world units:
+/// centre ray origin + t dir (unit), cross-section radius a + k t at centre parameter t.
+struct Cone {
+    double origin[3], dir[3];
+    double a, k;
+};
+Cone frustum_cone(const Camera& camera, int x0, int y0, int x1, int y1);
+
+/// The ray through continuous image position (xs, ys) (pixel (px, py)'s centre is (px + 0.5,
+/// py + 0.5); camera.py conventions), world units, unit direction.
+void pixel_ray(const Camera& camera, double xs, double ys, double origin[3], double dir[3]);
+
+}  // namespace sdfbake

@@ -1,0 +1,625 @@
+/// @file tracer.cpp
+/// @brief Per-pixel and recursive frustum sphere tracing of a GridView (docs/TRACING.md).
+///
+/// All marching happens in voxel units (t and distances / voxel_size); the images get world
+/// units. The rendered surface is the zero set of (interpolant − offset) inside stored bricks.
+#include "sdfbake/tracer.h"
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <limits>
+
+namespace sdfbake {
+namespace {
+
+constexpr float kInf = std::numeric_limits<float>::infinity();
+constexpr float kSqrtHalf3 = 0.8660254f;  // √3 / 2: max of corner_spread
+constexpr float kSwitch = 1.0f;           // voxels: below this clearance, go cell by cell
+constexpr float kNudge = 1e-3f;           // voxels: push past a region face
+constexpr int kMaxSteps = 4096;
+constexpr float kMinAdvance = 0.5f;       // voxels: frustum steps below this split instead
+
+struct Vec3 {
+    double x, y, z;
+};
+Vec3 sub(const double a[3], const double b[3]) { return {a[0] - b[0], a[1] - b[1], a[2] - b[2]}; }
+Vec3 cross(Vec3 a, Vec3 b) { return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x}; }
+double norm(Vec3 a) { return std::sqrt(a.x * a.x + a.y * a.y + a.z * a.z); }
+Vec3 scale(Vec3 a, double s) { return {a.x * s, a.y * s, a.z * s}; }
+
+/// (forward, right, true_up), exactly as Camera.basis() in camera.py.
+void camera_basis(const Camera& c, Vec3& fwd, Vec3& right, Vec3& up) {
+    fwd = sub(c.target, c.eye);
+    fwd = scale(fwd, 1.0 / norm(fwd));
+    right = cross(fwd, {c.up[0], c.up[1], c.up[2]});
+    double n = norm(right);
+    if (n < 1e-12) {
+        right = cross(fwd, std::fabs(fwd.x) < 0.9 ? Vec3{1, 0, 0} : Vec3{0, 0, 1});
+        n = norm(right);
+    }
+    right = scale(right, 1.0 / n);
+    up = cross(right, fwd);
+}
+
+}  // namespace
+
+void pixel_ray(const Camera& c, double xs, double ys, double o[3], double d[3]) {
+    Vec3 f, r, u;
+    camera_basis(c, f, r, u);
+    const double aspect = double(c.width) / c.height;
+    const double sx = (2.0 * xs / c.width - 1.0) * aspect, sy = 1.0 - 2.0 * ys / c.height;
+    if (c.orthographic) {
+        const double half = c.ortho_height / 2;
+        o[0] = c.eye[0] + half * (sx * r.x + sy * u.x);
+        o[1] = c.eye[1] + half * (sx * r.y + sy * u.y);
+        o[2] = c.eye[2] + half * (sx * r.z + sy * u.z);
+        d[0] = f.x, d[1] = f.y, d[2] = f.z;
+    } else {
+        const double k = std::tan(c.fov_deg * M_PI / 360.0);
+        Vec3 v{f.x + k * (sx * r.x + sy * u.x), f.y + k * (sx * r.y + sy * u.y), f.z + k * (sx * r.z + sy * u.z)};
+        v = scale(v, 1.0 / norm(v));
+        o[0] = c.eye[0], o[1] = c.eye[1], o[2] = c.eye[2];
+        d[0] = v.x, d[1] = v.y, d[2] = v.z;
+    }
+}
+
+Cone frustum_cone(const Camera& c, int x0, int y0, int x1, int y1) {
+    Cone cone;
+    pixel_ray(c, 0.5 * (x0 + x1), 0.5 * (y0 + y1), cone.origin, cone.dir);
+    const double xs[2] = {x0 + 0.5, x1 - 0.5}, ys[2] = {y0 + 0.5, y1 - 0.5};
+    cone.a = 0;
+    cone.k = 0;
+    double min_cos = 1;
+    for (double x : xs)
+        for (double y : ys) {
+            double o[3], d[3];
+            pixel_ray(c, x, y, o, d);
+            if (c.orthographic) {  // parallel rays: a cylinder of the corners' distance
+                const double e[3] = {o[0] - cone.origin[0], o[1] - cone.origin[1], o[2] - cone.origin[2]};
+                cone.a = std::max(cone.a, std::sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]));
+            } else {
+                min_cos = std::min(min_cos, d[0] * cone.dir[0] + d[1] * cone.dir[1] + d[2] * cone.dir[2]);
+            }
+        }
+    if (!c.orthographic) {
+        min_cos = std::min(std::max(min_cos, 1e-6), 1.0);
+        cone.k = std::sqrt(std::max(0.0, 1 - min_cos * min_cos)) / min_cos;
+    }
+    // Round the bounds up a little: float marching must never see a tighter cone than this.
+    cone.a = cone.a * (1 + 1e-6) + 1e-9;
+    cone.k = cone.k * (1 + 1e-6) + 1e-9;
+    return cone;
+}
+
+namespace {
+
+struct Hit {
+    bool hit = false;
+    float t = kInf;   // voxel units
+    float n[3] = {0, 0, 0};  // voxel-space gradient direction (unnormalised)
+};
+
+/// Per-tile context: writes only its own pixels and counters (no shared mutable state).
+struct TileCounters {
+    uint64_t frustum_queries = 0, frustums = 0, ao_queries = 0;
+};
+
+class Tracer {
+public:
+    Tracer(const GridView& g, const Camera& cam, const RenderOptions& opt, RenderImages& img)
+        : s_(g), g_(g), cam_(cam), opt_(opt), img_(img), n_(float(g.resolution)) {
+        h_ = g.voxel_size;
+        offset_ = float(opt.offset / h_);
+        // A point q of the rendered surface has d(q) − offset ≤ spread + quantization error.
+        e_max_ = kSqrtHalf3 + s_.max_quant_error();
+        Vec3 f, r, u;
+        camera_basis(cam, f, r, u);
+        fwd_[0] = float(f.x), fwd_[1] = float(f.y), fwd_[2] = float(f.z);
+        if (cam.orthographic) {
+            footprint0_ = float(cam.ortho_height / cam.height / h_);
+            footprint_slope_ = 0;
+        } else {
+            footprint0_ = 0;
+            footprint_slope_ = float(2 * std::tan(cam.fov_deg * M_PI / 360.0) / cam.height);
+        }
+        boundary_clearance_ = compute_boundary_clearance();
+        // Largest centre-ray parameter at which the frustum can still meet the domain.
+        double eye_v[3];
+        for (int a = 0; a < 3; ++a) eye_v[a] = (cam.eye[a] - g.origin[a]) / h_;
+        t_far_ = 0;
+        for (int i = 0; i < 8; ++i) {
+            const double corner[3] = {(i & 4) ? n_ : 0.0, (i & 2) ? n_ : 0.0, (i & 1) ? n_ : 0.0};
+            const double e[3] = {corner[0] - eye_v[0], corner[1] - eye_v[1], corner[2] - eye_v[2]};
+            const double t = cam.orthographic ? e[0] * f.x + e[1] * f.y + e[2] * f.z
+                                              : std::sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]);
+            t_far_ = std::max(t_far_, float(t));
+        }
+        t_far_ += 1;
+    }
+
+    void render_tile(int x0, int y0, int x1, int y1, TileCounters& tc) const {
+        if (opt_.mode == TraceMode::Pixel) {
+            for (int y = y0; y < y1; ++y)
+                for (int x = x0; x < x1; ++x) trace_and_shade(x, y, 0.0f, tc);
+        } else {
+            frustum(x0, y0, x1, y1, 0.0f, tc);
+        }
+    }
+
+private:
+    // ---- rays -------------------------------------------------------------------------
+    void voxel_ray(double xs, double ys, float o[3], float d[3]) const {
+        double wo[3], wd[3];
+        pixel_ray(cam_, xs, ys, wo, wd);
+        for (int a = 0; a < 3; ++a) {
+            o[a] = float((wo[a] - g_.origin[a]) / h_);
+            d[a] = float(wd[a]);
+        }
+    }
+
+    float footprint(float t) const { return footprint0_ + footprint_slope_ * t; }
+
+    /// Clip the ray to the domain box [0, N]^3.
+    bool clip(const float o[3], const float d[3], float& t0, float& t1) const {
+        t0 = 0, t1 = kInf;
+        for (int a = 0; a < 3; ++a) {
+            if (std::fabs(d[a]) < 1e-12f) {
+                if (o[a] < 0 || o[a] > n_) return false;
+                continue;
+            }
+            const float inv = 1.0f / d[a];
+            float ta = (0 - o[a]) * inv, tb = (n_ - o[a]) * inv;
+            if (ta > tb) std::swap(ta, tb);
+            t0 = std::max(t0, ta);
+            t1 = std::min(t1, tb);
+        }
+        return t0 <= t1;
+    }
+
+    /// Ray parameter where it leaves box [lo, hi] (the ray is inside it at t).
+    static float exit_t(const float o[3], const float d[3], const float lo[3], const float hi[3]) {
+        float te = kInf;
+        for (int a = 0; a < 3; ++a) {
+            if (d[a] > 1e-12f) te = std::min(te, (hi[a] - o[a]) / d[a]);
+            else if (d[a] < -1e-12f) te = std::min(te, (lo[a] - o[a]) / d[a]);
+        }
+        return te;
+    }
+
+    // ---- conservative clearance (radius of a ball free of the rendered surface) ---------
+    float ball(const float p[3]) const {
+        float out = 0;
+        for (int a = 0; a < 3; ++a) {
+            const float e = std::max(-p[a], p[a] - n_);
+            if (e > 0) out += e * e;
+        }
+        if (out > 0) return std::sqrt(out) + boundary_clearance_;
+        const Region r = s_.locate(p);
+        if (r.kind != RegionKind::Brick) {
+            const float v = r.value - offset_;
+            if (!(v > 0)) return 0;  // inside the solid (or the offset swallows the bound)
+            float inner = kInf;
+            for (int a = 0; a < 3; ++a) inner = std::min(inner, std::min(p[a] - r.lo[a], r.hi[a] - p[a]));
+            return std::max(inner, 0.0f) + std::max(v - e_max_, 0.0f);
+        }
+        return std::max(brick_clearance(r, p), 0.0f);
+    }
+
+    /// Lower bound on the distance from p (in brick r) to the rendered surface.
+    float brick_clearance(const Region& r, const float p[3]) const {
+        int l[3];
+        float f[3], c[8];
+        Sampler::local(r, p, l, f);
+        s_.corners(r.brick, l[0], l[1], l[2], c);
+        const float v = interp(c, f) - offset_;
+        return v - corner_spread(f[0], f[1], f[2]) - s_.brick_quant_error(r.brick) - e_max_;
+    }
+
+    float interp(const float c[8], const float f[3]) const {
+        return opt_.interpolation == Interpolation::Trilinear ? trilinear(c, f[0], f[1], f[2])
+                                                              : tetrahedral(c, f[0], f[1], f[2]);
+    }
+
+    float compute_boundary_clearance() const {
+        const int nb = g_.resolution / kBrickCells;
+        float best = kInf;
+        for (int face = 0; face < 6 && best > 0; ++face) {
+            const int axis = face / 2, side = face % 2;
+            for (int i = 0; i < nb && best > 0; ++i)
+                for (int j = 0; j < nb && best > 0; ++j) {
+                    int cell[3];
+                    cell[axis] = side ? g_.resolution - 1 : 0;
+                    cell[(axis + 1) % 3] = i * 8;
+                    cell[(axis + 2) % 3] = j * 8;
+                    const Region r = s_.locate_cell(cell);
+                    const float v = r.kind == RegionKind::Brick ? 0.0f : r.value - offset_;
+                    best = std::min(best, std::max(v - e_max_, 0.0f));
+                }
+        }
+        return best;
+    }
+
+    // ---- per-pixel tracing ----------------------------------------------------------------
+    Hit trace(const float o[3], const float d[3], float t_start, uint32_t& queries) const {
+        Hit hit;
+        float t0, t1;
+        if (!clip(o, d, t0, t1)) return hit;
+        float t = std::max(t_start, t0);
+        for (int step = 0; step < kMaxSteps && t <= t1; ++step) {
+            float p[3];
+            for (int a = 0; a < 3; ++a) p[a] = o[a] + t * d[a];
+            const Region r = s_.locate(p);
+            ++queries;
+            if (r.kind != RegionKind::Brick) {
+                const float v = r.value - offset_;
+                if (!(v > 0)) {  // the ray is inside the solid
+                    hit.hit = true, hit.t = t;
+                    for (int a = 0; a < 3; ++a) hit.n[a] = -d[a];
+                    return hit;
+                }
+                // No stored brick here, so no rendered surface: leave the region, then the
+                // exit point's own ball (its bound holds on the closed region).
+                t = std::max(exit_t(o, d, r.lo, r.hi), t) + std::max(v - e_max_, 0.0f) + kNudge;
+                continue;
+            }
+            const float clearance = brick_clearance(r, p);
+            if (clearance > std::max(kSwitch, footprint(t))) {
+                t += clearance;
+                continue;
+            }
+            const int status = cells(o, d, t, t1, queries, hit);
+            if (status != kResume) return hit;
+        }
+        return hit;
+    }
+
+    static constexpr int kHit = 0, kMiss = 1, kResume = 2;
+
+    /// Cell-by-cell traversal (3D DDA) from t with an exact root solve per cell. Returns kHit
+    /// (hit filled), kMiss (left the domain) or kResume (t moved on; back to sphere steps).
+    int cells(const float o[3], const float d[3], float& t, float t_end, uint32_t& queries, Hit& hit) const {
+        const int N = g_.resolution;
+        int cell[3], stepc[3];
+        float tmax[3], tdelta[3];
+        for (int a = 0; a < 3; ++a) {
+            const float p = o[a] + t * d[a];
+            cell[a] = std::min(std::max(int(std::floor(p)), 0), N - 1);
+            if (d[a] > 1e-12f) {
+                stepc[a] = 1, tdelta[a] = 1 / d[a], tmax[a] = (float(cell[a] + 1) - o[a]) / d[a];
+            } else if (d[a] < -1e-12f) {
+                stepc[a] = -1, tdelta[a] = -1 / d[a], tmax[a] = (float(cell[a]) - o[a]) / d[a];
+            } else {
+                stepc[a] = 0, tdelta[a] = kInf, tmax[a] = kInf;
+            }
+        }
+        const float resume_above = kSwitch + 2 * e_max_ + 1;
+        int brick_key = -1;
+        Region r{};
+        float t_in = t;
+        for (int iter = 0; iter < 3 * N + 3; ++iter) {
+            const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
+            const int key = ((cell[0] >> 3) * 4096 + (cell[1] >> 3)) * 4096 + (cell[2] >> 3);
+            if (key != brick_key) {
+                r = s_.locate_cell(cell);
+                brick_key = key;
+            }
+            ++queries;
+            if (r.kind != RegionKind::Brick) {
+                t = t_in;
+                return kResume;
+            }
+            float c[8];
+            s_.corners(r.brick, cell[0] - r.cell_base[0], cell[1] - r.cell_base[1], cell[2] - r.cell_base[2], c);
+            float cmin = kInf;
+            for (float& v : c) {
+                v -= offset_;
+                cmin = std::min(cmin, v);
+            }
+            if (cmin <= 0 && solve_cell(o, d, cell, c, t_in, t_out, hit)) return kHit;
+            if (t_out >= t_end) {
+                t = t_end;
+                return kMiss;
+            }
+            if (cmin > resume_above) {
+                t = t_out;
+                return kResume;
+            }
+            const int axis = (tmax[0] < tmax[1]) ? (tmax[0] < tmax[2] ? 0 : 2) : (tmax[1] < tmax[2] ? 1 : 2);
+            cell[axis] += stepc[axis];
+            if (cell[axis] < 0 || cell[axis] >= N) {
+                t = t_end;
+                return kMiss;
+            }
+            tmax[axis] += tdelta[axis];
+            t_in = t_out;
+        }
+        t = t_in;
+        return kResume;
+    }
+
+    /// First root of the interpolant (corners c, offset applied) along the ray in
+    /// [t_in, t_out] inside `cell`. Fills hit and returns true when there is one.
+    bool solve_cell(const float o[3], const float d[3], const int cell[3], const float c[8], float t_in,
+                    float t_out, Hit& hit) const {
+        float x0[3];
+        for (int a = 0; a < 3; ++a) x0[a] = o[a] + t_in * d[a] - float(cell[a]);
+        const float len = std::max(t_out - t_in, 0.0f);
+        auto at = [&](float s, float f[3]) {
+            for (int a = 0; a < 3; ++a) f[a] = std::min(std::max(x0[a] + s * d[a], 0.0f), 1.0f);
+        };
+        // Breakpoints split [0, len] into pieces where the interpolant along the ray is
+        // monotonic (trilinear: roots of the cubic's derivative) or linear (tetrahedral: the
+        // Kuhn planes x = y, y = z, x = z). Then the first sign change is bracketed exactly.
+        float bp[5];
+        int nb = 0;
+        bp[nb++] = 0;
+        if (opt_.interpolation == Interpolation::Trilinear) {
+            const float A = c[0], B = c[4] - c[0], C = c[2] - c[0], D = c[1] - c[0];
+            const float E = c[6] - c[4] - c[2] + c[0], F = c[5] - c[4] - c[1] + c[0];
+            const float G = c[3] - c[2] - c[1] + c[0];
+            const float H = c[7] - c[6] - c[5] - c[3] + c[4] + c[2] + c[1] - c[0];
+            (void)A;
+            const float dx = d[0], dy = d[1], dz = d[2], x = x0[0], y = x0[1], z = x0[2];
+            const float k3 = H * dx * dy * dz;
+            const float k2 = E * dx * dy + F * dx * dz + G * dy * dz + H * (x * dy * dz + y * dx * dz + z * dx * dy);
+            const float k1 = B * dx + C * dy + D * dz + E * (x * dy + y * dx) + F * (x * dz + z * dx) +
+                             G * (y * dz + z * dy) + H * (x * y * dz + x * z * dy + y * z * dx);
+            // f'(s) = 3 k3 s² + 2 k2 s + k1
+            const float qa = 3 * k3, qb = 2 * k2, qc = k1;
+            float r[2];
+            int nr = 0;
+            if (std::fabs(qa) > 1e-12f) {
+                const float disc = qb * qb - 4 * qa * qc;
+                if (disc >= 0) {
+                    const float sq = std::sqrt(disc);
+                    const float q = -0.5f * (qb + std::copysign(sq, qb));  // stable quadratic
+                    r[nr++] = q / qa;
+                    if (q != 0) r[nr++] = qc / q;
+                }
+            } else if (std::fabs(qb) > 1e-12f) {
+                r[nr++] = -qc / qb;
+            }
+            if (nr == 2 && r[0] > r[1]) std::swap(r[0], r[1]);
+            for (int i = 0; i < nr; ++i)
+                if (r[i] > 0 && r[i] < len) bp[nb++] = r[i];
+        } else {
+            float r[3];
+            int nr = 0;
+            const int pairs[3][2] = {{0, 1}, {1, 2}, {0, 2}};
+            for (auto& pr : pairs) {
+                const float dd = d[pr[0]] - d[pr[1]];
+                if (std::fabs(dd) > 1e-12f) {
+                    const float s = (x0[pr[1]] - x0[pr[0]]) / dd;
+                    if (s > 0 && s < len) r[nr++] = s;
+                }
+            }
+            std::sort(r, r + nr);
+            for (int i = 0; i < nr; ++i) bp[nb++] = r[i];
+        }
+        bp[nb++] = len;
+        auto eval = [&](float s) {
+            float f[3];
+            at(s, f);
+            return interp(c, f);
+        };
+        float sa = bp[0], fa = eval(sa);
+        if (fa <= 0) return finish(o, d, cell, c, x0, 0.0f, t_in, hit);
+        for (int i = 1; i < nb; ++i) {
+            const float sb = bp[i], fb = eval(sb);
+            if (fb <= 0) {
+                float s;
+                if (opt_.interpolation == Interpolation::Tetrahedral) {
+                    s = sa + (sb - sa) * (fa / (fa - fb));  // linear on this piece: exact
+                } else {
+                    // Illinois regula falsi on the monotonic piece, bisection fallback.
+                    float lo = sa, hi = sb, flo = fa, fhi = fb;
+                    int side = 0;
+                    s = hi;
+                    for (int it = 0; it < 40 && hi - lo > 1e-5f; ++it) {
+                        float m = (flo - fhi) != 0 ? lo + (hi - lo) * (flo / (flo - fhi)) : 0.5f * (lo + hi);
+                        if (!(m > lo && m < hi)) m = 0.5f * (lo + hi);
+                        const float fm = eval(m);
+                        if (fm > 0) {
+                            lo = m, flo = fm;
+                            if (side == 1) fhi *= 0.5f;
+                            side = 1;
+                        } else {
+                            hi = m, fhi = fm;
+                            if (side == -1) flo *= 0.5f;
+                            side = -1;
+                        }
+                    }
+                    s = (flo - fhi) != 0 ? lo + (hi - lo) * (flo / (flo - fhi)) : hi;
+                    s = std::min(std::max(s, lo), hi);
+                }
+                return finish(o, d, cell, c, x0, s, t_in, hit);
+            }
+            sa = sb, fa = fb;
+        }
+        return false;
+    }
+
+    bool finish(const float[3], const float d[3], const int[3], const float c[8], const float x0[3], float s,
+                float t_in, Hit& hit) const {
+        float f[3];
+        for (int a = 0; a < 3; ++a) f[a] = std::min(std::max(x0[a] + s * d[a], 0.0f), 1.0f);
+        float g[3];
+        if (opt_.interpolation == Interpolation::Trilinear)
+            trilinear_gradient(c, f[0], f[1], f[2], g);
+        else
+            tetrahedral(c, f[0], f[1], f[2], g);
+        hit.hit = true;
+        hit.t = t_in + s;
+        for (int a = 0; a < 3; ++a) hit.n[a] = g[a];
+        return true;
+    }
+
+    // ---- shading ----------------------------------------------------------------------
+    void trace_and_shade(int px, int py, float t_start, TileCounters& tc) const {
+        float o[3], d[3];
+        voxel_ray(px + 0.5, py + 0.5, o, d);
+        uint32_t q = 0;
+        const Hit hit = trace(o, d, t_start, q);
+        const size_t i = size_t(py) * img_.width + px;
+        img_.queries[i] = q;
+        if (!hit.hit) {
+            img_.depth[i] = kInf;
+            img_.mask[i] = 0;
+            for (int a = 0; a < 3; ++a) img_.normal[3 * i + a] = 0, img_.rgb[3 * i + a] = kBackground[a];
+            return;
+        }
+        float n[3] = {hit.n[0], hit.n[1], hit.n[2]};
+        float len = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+        if (!(len > 0)) n[0] = -d[0], n[1] = -d[1], n[2] = -d[2], len = 1;
+        for (float& v : n) v /= len;
+        img_.depth[i] = float(hit.t * h_);
+        img_.mask[i] = 1;
+        for (int a = 0; a < 3; ++a) img_.normal[3 * i + a] = n[a];
+        const float lambert = std::fabs(n[0] * d[0] + n[1] * d[1] + n[2] * d[2]);
+        float ao = 1;
+        if (opt_.ambient_occlusion) {
+            // A few field samples along the normal: occlusion where the field is below the
+            // distance travelled (Quilez-style, weights halving).
+            const float delta = std::max(1.5f, n_ / 96.0f);
+            float occ = 0, w = 0.5f;
+            float sign = (n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) > 0 ? -1.0f : 1.0f;  // face the eye
+            for (int k = 1; k <= 4; ++k, w *= 0.5f) {
+                const float dist = k * delta;
+                float p[3];
+                for (int a = 0; a < 3; ++a) p[a] = o[a] + hit.t * d[a] + sign * n[a] * dist;
+                const float v = s_.value(p, opt_.interpolation) - offset_;
+                ++tc.ao_queries;
+                occ += w * std::min(std::max((dist - v) / dist, 0.0f), 1.0f);
+            }
+            ao = std::min(std::max(1.0f - 1.6f * occ, 0.0f), 1.0f);
+        }
+        const float shade = (0.12f + 0.88f * lambert) * ao;
+        for (int a = 0; a < 3; ++a) img_.rgb[3 * i + a] = kAlbedo[a] * shade;
+    }
+
+    // ---- recursive frustum tracing --------------------------------------------------------
+    void frustum(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
+        if (x1 - x0 == 1 && y1 - y0 == 1) {
+            trace_and_shade(x0, y0, t, tc);
+            return;
+        }
+        ++tc.frustums;
+        const Cone cw = frustum_cone(cam_, x0, y0, x1, y1);
+        float oc[3], dc[3];
+        for (int a = 0; a < 3; ++a) {
+            oc[a] = float((cw.origin[a] - g_.origin[a]) / h_);
+            dc[a] = float(cw.dir[a]);
+        }
+        const float a0 = float(cw.a / h_), k = float(cw.k);
+        bool split = false;
+        for (int step = 0; step < kMaxSteps; ++step) {
+            if (t > t_far_) {  // the whole frustum is past the domain: every pixel misses
+                for (int y = y0; y < y1; ++y)
+                    for (int x = x0; x < x1; ++x) miss(x, y);
+                return;
+            }
+            float p[3];
+            for (int a = 0; a < 3; ++a) p[a] = oc[a] + t * dc[a];
+            const float R = ball(p);
+            ++tc.frustum_queries;
+            const float rho = a0 + k * t;
+            if (R <= rho * (1 + opt_.split_margin) + kMinAdvance) {
+                split = true;
+                break;
+            }
+            t += frustum_step(R, a0, k, t);
+        }
+        (void)split;
+        // Children start where the parent stopped: the parent's frustum up to t is free.
+        const int xm = (x1 - x0) > 1 ? (x0 + x1) / 2 : x1, ym = (y1 - y0) > 1 ? (y0 + y1) / 2 : y1;
+        frustum(x0, y0, xm, ym, t, tc);
+        if (xm < x1) frustum(xm, y0, x1, ym, t, tc);
+        if (ym < y1) frustum(x0, ym, xm, y1, t, tc);
+        if (xm < x1 && ym < y1) frustum(xm, ym, x1, y1, t, tc);
+    }
+
+    void miss(int px, int py) const {
+        const size_t i = size_t(py) * img_.width + px;
+        img_.queries[i] = 0;
+        img_.depth[i] = kInf;
+        img_.mask[i] = 0;
+        for (int a = 0; a < 3; ++a) img_.normal[3 * i + a] = 0, img_.rgb[3 * i + a] = kBackground[a];
+    }
+
+    static constexpr float kBackground[3] = {0.12f, 0.12f, 0.14f};
+    static constexpr float kAlbedo[3] = {0.85f, 0.80f, 0.72f};
+
+    Sampler s_;
+    const GridView& g_;
+    const Camera& cam_;
+    const RenderOptions& opt_;
+    RenderImages& img_;
+    float n_;
+    double h_;
+    float offset_, e_max_;
+    float fwd_[3];
+    float footprint0_, footprint_slope_;
+    float boundary_clearance_;
+    float t_far_;
+};
+
+constexpr float Tracer::kBackground[3];
+constexpr float Tracer::kAlbedo[3];
+
+}  // namespace
+
+std::string render(const GridView& grid, const Camera& cam, const RenderOptions& opt, RenderImages& img,
+                   RenderStats& stats) {
+    if (std::string err = grid.validate(); !err.empty()) return "invalid grid: " + err;
+    if (cam.width <= 0 || cam.height <= 0) return "image size must be positive";
+    if (cam.orthographic ? !(cam.ortho_height > 0) : !(cam.fov_deg > 0 && cam.fov_deg < 180))
+        return cam.orthographic ? "ortho_height must be positive" : "fov must be in (0, 180) degrees";
+    if (opt.tile_size < 1) return "tile_size must be ≥ 1";
+    const auto start = std::chrono::steady_clock::now();
+    const size_t np = size_t(cam.width) * cam.height;
+    img.width = cam.width, img.height = cam.height;
+    img.rgb.assign(3 * np, 0);
+    img.depth.assign(np, kInf);
+    img.normal.assign(3 * np, 0);
+    img.mask.assign(np, 0);
+    img.queries.assign(np, 0);
+
+    const Tracer tracer(grid, cam, opt, img);
+    const int ts = opt.tile_size;
+    const int ntx = (cam.width + ts - 1) / ts, nty = (cam.height + ts - 1) / ts;
+    std::vector<TileCounters> counters(size_t(ntx) * nty);
+    auto body = [&](const tbb::blocked_range<int>& range) {
+        for (int i = range.begin(); i != range.end(); ++i) {
+            const int tx = i % ntx, ty = i / ntx;
+            tracer.render_tile(tx * ts, ty * ts, std::min((tx + 1) * ts, cam.width),
+                               std::min((ty + 1) * ts, cam.height), counters[i]);
+        }
+    };
+    if (opt.threads > 0) {
+        tbb::task_arena arena(opt.threads);
+        arena.execute([&] { tbb::parallel_for(tbb::blocked_range<int>(0, ntx * nty, 1), body); });
+    } else {
+        tbb::parallel_for(tbb::blocked_range<int>(0, ntx * nty, 1), body);
+    }
+
+    stats = RenderStats();
+    for (const TileCounters& c : counters) {
+        stats.frustum_queries += c.frustum_queries;
+        stats.frustums += c.frustums;
+        stats.ao_queries += c.ao_queries;
+    }
+    for (size_t i = 0; i < np; ++i) {
+        stats.pixel_queries += img.queries[i];
+        stats.hits += img.mask[i];
+        stats.histogram[std::min<uint32_t>(img.queries[i], kQueryHistogramBins - 1)] += 1;
+    }
+    stats.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    return {};
+}
+
+}  // namespace sdfbake

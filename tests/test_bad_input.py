@@ -1,0 +1,239 @@
+"""Bad input files: each must end in a BakeError naming the file and the problem, with no
+output written. Every file is generated in tmp_path."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from meshes import box_mesh, flat_square, icosphere
+
+from sdfbake.pipeline.config import RepairConfig
+from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.meshio import load_mesh
+from sdfbake.pipeline.repair import repair_file
+
+
+def _obj(V, F) -> bytes:
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(V, float).tolist()]
+    lines += ["f " + " ".join(str(i) for i in f) for f in np.asarray(F).tolist()]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _binary_ply(V, F) -> bytes:
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode()
+    faces = b"".join(struct.pack("<B3i", 3, *f) for f in np.asarray(F).tolist())
+    return header + np.asarray(V, "<f4").tobytes() + faces
+
+
+def _ascii_ply(V, F) -> bytes:
+    header = (
+        "ply\nformat ascii 1.0\n"
+        f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    body = [" ".join(map(str, v)) for v in np.asarray(V).tolist()]
+    body += ["3 " + " ".join(map(str, f)) for f in np.asarray(F).tolist()]
+    return (header + "\n".join(body) + "\n").encode()
+
+
+def _binary_stl(V, F) -> bytes:
+    tris = np.asarray(V, "<f4")[np.asarray(F)]  # (m, 3, 3)
+    rec = np.zeros(len(tris), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    rec["v"] = tris
+    return b"\0" * 80 + struct.pack("<I", len(tris)) + rec.tobytes()
+
+
+def _ascii_stl(V, F) -> bytes:
+    out = ["solid test"]
+    for tri in np.asarray(V)[np.asarray(F)].tolist():
+        out += ["facet normal 0 0 0", "outer loop"] + [f"vertex {x} {y} {z}" for x, y, z in tri]
+        out += ["endloop", "endfacet"]
+    return ("\n".join(out + ["endsolid test"]) + "\n").encode()
+
+
+def _off(V, F) -> bytes:
+    lines = ["OFF", f"{len(V)} {len(F)} 0"] + [
+        " ".join(map(str, v)) for v in np.asarray(V).tolist()
+    ]
+    lines += ["3 " + " ".join(map(str, f)) for f in np.asarray(F).tolist()]
+    return ("\n".join(lines) + "\n").encode()
+
+
+V_BOX, F_BOX = box_mesh()
+RANDOM = np.random.default_rng(7).bytes(4096)
+V_NAN = V_BOX.copy()
+V_NAN[3, 1] = np.nan
+V_INF = V_BOX.copy()
+V_INF[5, 0] = np.inf
+
+# name → (file contents or None for a missing file, regex the message must match, stage)
+CASES = {
+    "missing.obj": (None, "file not found", "load"),
+    "empty.obj": (b"", "empty file", "load"),
+    "empty.stl": (b"", "empty file", "load"),
+    "random.obj": (RANDOM, "not a text OBJ", "load"),
+    "random.ply": (RANDOM, "not a PLY", "load"),
+    "random.stl": (RANDOM, "corrupt binary STL", "load"),
+    "random.off": (RANDOM, "not a text OFF", "load"),
+    "truncated.ply": (_binary_ply(V_BOX, F_BOX)[:-30], "truncated binary PLY", "load"),
+    "truncated_header.ply": (_binary_ply(V_BOX, F_BOX)[:60], "no end_header", "load"),
+    "truncated.stl": (_binary_stl(V_BOX, F_BOX)[:-70], "truncated or corrupt binary STL", "load"),
+    "truncated.off": (_off(V_BOX, F_BOX)[:-40], "truncated OFF", "load"),
+    "nan.obj": (_obj(V_NAN, F_BOX + 1), "NaN/Inf", "load"),
+    "inf.ply": (_binary_ply(V_INF, F_BOX), "NaN/Inf", "load"),
+    "nan.stl": (_binary_stl(V_NAN, F_BOX), "NaN/Inf", "load"),
+    "absurd.obj": (_obj(V_BOX * 1e16, F_BOX + 1), "absurd coordinates", "load"),
+    "missing_vertex.obj": (
+        _obj(V_BOX, np.vstack([F_BOX + 1, [[1, 2, 99]]])),
+        "missing vertex 98",
+        "load",
+    ),
+    "missing_vertex.ply": (
+        _binary_ply(V_BOX, np.vstack([F_BOX, [[1, 2, 99]]])),
+        "vertex index",
+        "load",
+    ),
+    "missing_vertex.off": (
+        _off(V_BOX, np.vstack([F_BOX, [[1, 2, 99]]])),
+        "missing vertex 99",
+        "load",
+    ),
+    "negative.obj": (
+        _obj(V_BOX, np.vstack([F_BOX + 1, [[-1, -2, -9]]])),
+        "negative index -9",
+        "load",
+    ),
+    "negative.ply": (_ascii_ply(V_BOX, np.vstack([F_BOX, [[0, 1, -4]]])), "vertex index", "load"),
+    "negative.off": (
+        _off(V_BOX, np.vstack([F_BOX, [[0, 1, -4]]])),
+        "negative vertex index",
+        "load",
+    ),
+    "zero_index.obj": (_obj(V_BOX, np.vstack([F_BOX + 1, [[0, 1, 2]]])), "face index 0", "load"),
+    "point_cloud.obj": (_obj(V_BOX, np.empty((0, 3), int)), "no faces", "load"),
+    "point_cloud.ply": (_binary_ply(V_BOX, np.empty((0, 3), int)), "no faces", "load"),
+    "zero_triangles.stl": (b"\0" * 80 + struct.pack("<I", 0), "no faces", "load"),
+    "degenerate.obj": (_obj(V_BOX, [[1, 1, 2], [3, 3, 3]]), "degenerate", "load"),
+    "garbage_line.obj": (
+        b"v 0 0 0\nv 1 0 0\nv 0 1 0\n12 zz\nf 1 2 3\n",
+        "not an OBJ statement",
+        "load",
+    ),
+    "bad_number.obj": (b"v 0 0 0\nv 1 x 0\nv 0 1 0\nf 1 2 3\n", "malformed number", "load"),
+    "unsupported.3ds": (b"MM\x00\x00", "unsupported file type", "load"),
+    "flat.obj": (_obj(flat_square()[0], flat_square()[1] + 1), "flat: zero volume", "repair"),
+    "flat_tilted.stl": (
+        _binary_stl(
+            flat_square()[0] @ np.array([[1, 0, 0], [0, 0.6, 0.8], [0, -0.8, 0.6]]),
+            flat_square()[1],
+        ),
+        "flat: zero volume",
+        "repair",
+    ),  # fmt: skip
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_bad_input_is_a_bake_error_and_writes_nothing(name, tmp_path):
+    data, problem, stage = CASES[name]
+    src = tmp_path / "in" / name
+    src.parent.mkdir()
+    if data is not None:
+        src.write_bytes(data)
+    out = tmp_path / "out"
+    with pytest.raises(BakeError, match=problem) as info:
+        repair_file(src, out / "repaired.ply", out / "repair.json", RepairConfig())
+    assert name in str(info.value)
+    assert info.value.stage == stage
+    assert "Traceback" not in str(info.value)
+    assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.parametrize(
+    "name, writer",
+    [("m.obj", _obj), ("m.ply", _binary_ply), ("a.ply", _ascii_ply), ("m.stl", _binary_stl),
+     ("a.stl", _ascii_stl), ("m.off", _off)],
+)  # fmt: skip
+def test_good_files_of_every_format_load(name, writer, tmp_path):
+    """The checks above must not reject valid files: every writer's box loads as the box."""
+    V, F = icosphere(1)
+    path = tmp_path / name
+    path.write_bytes(writer(V, F + 1 if name.endswith(".obj") else F))
+    V2, F2 = load_mesh(path)
+    assert V2.dtype == np.float64 and F2.dtype == np.int64 and F2.shape == (len(F), 3)
+    np.testing.assert_allclose(
+        np.sort(V2[F2].reshape(-1, 3), axis=0), np.sort(V[F].reshape(-1, 3), axis=0), atol=1e-6
+    )
+
+
+def test_obj_relative_indices_and_polygons(tmp_path):
+    path = tmp_path / "quad.obj"
+    path.write_text("# quad\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nf -4/1 -3/1 -2/1 -1/1\n")
+    V, F = load_mesh(path)
+    assert F.tolist() == [[0, 1, 2], [0, 2, 3]]
+
+
+def test_existing_outputs_are_left_alone_on_error(tmp_path):
+    """A failed run must not leave partial files; it only writes after everything succeeded."""
+    src = tmp_path / "bad.ply"
+    src.write_bytes(b"ply\n")
+    with pytest.raises(BakeError):
+        repair_file(src, tmp_path / "r.ply", tmp_path / "r.json", RepairConfig())
+    assert sorted(p.name for p in tmp_path.iterdir()) == [Path(src).name]
+
+
+DATA_URI = "data:application/octet-stream;base64,"
+
+
+def _gltf(V, F) -> bytes:
+    """A minimal glTF 2.0 file: one triangle mesh, buffers inlined as base64."""
+    import base64
+    import json
+
+    pos, idx = np.asarray(V, "<f4"), np.asarray(F, "<u4")
+    blob = pos.tobytes() + idx.tobytes()
+    doc = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+        "buffers": [{"byteLength": len(blob), "uri": DATA_URI + base64.b64encode(blob).decode()}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": pos.nbytes},
+            {"buffer": 0, "byteOffset": pos.nbytes, "byteLength": idx.nbytes},
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3",
+             "min": pos.min(axis=0).tolist(), "max": pos.max(axis=0).tolist()},
+            {"bufferView": 1, "componentType": 5125, "count": idx.size, "type": "SCALAR"},
+        ],
+    }  # fmt: skip
+    return json.dumps(doc).encode()
+
+
+def test_gltf_loads(tmp_path):
+    V, F = icosphere(1)
+    path = tmp_path / "m.gltf"
+    path.write_bytes(_gltf(V, F))
+    V2, F2 = load_mesh(path)
+    assert F2.shape == F.shape
+    np.testing.assert_allclose(
+        np.sort(V2[F2].reshape(-1, 3), axis=0), np.sort(V[F].reshape(-1, 3), axis=0), atol=1e-6
+    )
+
+
+@pytest.mark.parametrize("name", ["random.glb", "random.gltf"])
+def test_gltf_garbage_is_a_bake_error(name, tmp_path):
+    path = tmp_path / name
+    path.write_bytes(RANDOM)
+    with pytest.raises(BakeError, match="glTF") as info:
+        load_mesh(path)
+    assert name in str(info.value)

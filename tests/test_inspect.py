@@ -1,0 +1,141 @@
+"""Inspection scene: the screenshot is a real picture, and the isosurface sits where the mesh is."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pv = pytest.importorskip("pyvista")
+
+from meshes import icosphere  # noqa: E402
+from sdfbake.pipeline import inspect as insp  # noqa: E402
+from sdfbake.pipeline.grid import load_grid  # noqa: E402
+from sdfbake.pipeline.meshio import save_ply  # noqa: E402
+from sdfbake.pipeline.sdf import build_sparse  # noqa: E402
+from sdfbake.pipeline.tile import quantize, write_grid  # noqa: E402
+
+pv.OFF_SCREEN = True
+RADIUS = 0.3  # canonical
+CENTER = np.array([0.5, 0.45, 0.55])
+
+
+def _torus(p: np.ndarray) -> np.ndarray:
+    """A torus (major 0.25, minor 0.1) about the y axis through CENTER: not a sphere, so a
+    silhouette from the side tests orientation and axis order."""
+    q = p - CENTER
+    ring = np.sqrt(q[:, 0] ** 2 + q[:, 2] ** 2) - 0.25
+    return np.sqrt(ring**2 + q[:, 1] ** 2) - 0.1
+
+
+def _torus_mesh(n_major: int = 96, n_minor: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, n_major, endpoint=False),
+                       np.linspace(0, 2 * np.pi, n_minor, endpoint=False), indexing="ij")
+    r = 0.25 + 0.1 * np.cos(v)
+    V = np.stack([r * np.cos(u), 0.1 * np.sin(v), r * np.sin(u)], axis=-1).reshape(-1, 3) + CENTER
+    i, j = np.meshgrid(np.arange(n_major), np.arange(n_minor), indexing="ij")
+    a = i * n_minor + j
+    b = ((i + 1) % n_major) * n_minor + j
+    c = ((i + 1) % n_major) * n_minor + (j + 1) % n_minor
+    d = i * n_minor + (j + 1) % n_minor
+    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return V, F
+
+
+def _bake(d: Path, resolution: int, M: np.ndarray) -> None:
+    tensors, meta, _ = quantize(build_sparse(_torus, resolution), 8, M)
+    write_grid(d / "sdf.safetensors", tensors, meta)
+
+
+@pytest.fixture(scope="module")
+def result_dir(tmp_path_factory) -> Path:
+    """A result folder: torus grid (N = 64) in a world frame that is scaled ×2 and shifted."""
+    d = tmp_path_factory.mktemp("torus")
+    M = np.eye(4)
+    M[:3, :3] *= 2.0
+    M[:3, 3] = [-1.0, 0.5, 3.0]
+    tensors, meta, _ = quantize(build_sparse(_torus, 64), 8, M)
+    write_grid(d / "sdf.safetensors", tensors, meta)
+    V, F = _torus_mesh()
+    save_ply(d / "repaired.ply", V, F)
+    Vs, Fs = icosphere(2, 0.2, CENTER)
+    save_ply(d / "original.ply", Vs @ M[:3, :3].T + M[:3, 3], Fs)
+    (d / "repair.json").write_text(json.dumps({"world_from_canonical": M.tolist(),
+                                               "source": str(d / "original.ply")}))
+    return d
+
+
+def test_screenshot_is_a_picture(result_dir, tmp_path):
+    out = insp.inspect(result_dir, screenshot=tmp_path / "shot.png", show_far=True)
+    assert out == tmp_path / "shot.png" and out.stat().st_size > 10_000
+    from PIL import Image
+
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    background = np.median(img.reshape(-1, 3), axis=0)
+    differs = np.abs(img - background).sum(axis=-1) > 30
+    assert img.std() > 10  # not uniform
+    assert 0.05 < differs.mean() < 0.95, differs.mean()
+    # the diverging map shows both sides: some clearly red (inside) and clearly blue pixels
+    red = (img[..., 0] > img[..., 2] + 60).mean()
+    blue = (img[..., 2] > img[..., 0] + 60).mean()
+    assert red > 0.002 and blue > 0.01, (red, blue)
+
+
+def test_scene_inputs_in_world(result_dir):
+    inputs = insp.load_inputs(result_dir / "sdf.safetensors")
+    grid = inputs.grid
+    V, _ = inputs.repaired
+    # the repaired mesh, mapped to world, lies on the grid's zero set
+    assert np.abs(grid.sample(V)).max() < 0.5 * grid.voxel_size
+    assert inputs.original is not None and not inputs.notes
+
+
+def _mask(mesh, camera) -> np.ndarray:
+    p = pv.Plotter(off_screen=True, window_size=(200, 160))
+    p.background_color = "black"
+    p.add_mesh(mesh, color="white", lighting=False)
+    p.camera_position = camera
+    p.camera.view_angle = 30.0
+    img = p.screenshot(return_img=True)
+    p.close()
+    return img.max(axis=-1) > 128
+
+
+@pytest.mark.parametrize("per_brick", [False, True], ids=["dense-contour", "per-brick"])
+def test_isosurface_where_the_mesh_is(result_dir, monkeypatch, per_brick):
+    if per_brick:
+        monkeypatch.setattr(insp, "DENSE_MAX_N", 0)
+    inputs = insp.load_inputs(result_dir)
+    iso = insp.isosurface(inputs.grid)
+    mesh = insp._mesh_polydata(inputs.repaired)
+    centre = CENTER * 2.0 + [-1.0, 0.5, 3.0]
+    for eye in ([0.0, 0.6, 3.0], [3.0, 1.5, 0.5]):  # tilted (a ring) and side on (a band)
+        cam = [tuple(centre + eye), tuple(centre), (0.0, 1.0, 0.0)]
+        a, b = _mask(iso, cam), _mask(mesh, cam)
+        iou = (a & b).sum() / (a | b).sum()
+        assert b.mean() > 0.05 and iou > 0.97, (eye, iou)
+
+
+def test_isosurface_check_can_fail(result_dir):
+    """A mesh moved by a few voxels no longer matches: the comparison is sensitive."""
+    inputs = insp.load_inputs(result_dir)
+    iso = insp.isosurface(inputs.grid)
+    V, F = inputs.repaired
+    moved = insp._mesh_polydata((V + [0.15, 0.0, 0.0], F))
+    centre = CENTER * 2.0 + [-1.0, 0.5, 3.0]
+    cam = [tuple(centre + [0.0, 0.6, 3.0]), tuple(centre), (0.0, 1.0, 0.0)]
+    a, b = _mask(iso, cam), _mask(moved, cam)
+    assert (a & b).sum() / (a | b).sum() < 0.9
+
+
+@pytest.mark.parametrize("resolution", [64, 80])
+def test_far_cells_and_bricks_cover_the_domain(tmp_path, resolution):
+    """Stored bricks and far cells tile the domain exactly once (80: the last tile is partial)."""
+    _bake(tmp_path, resolution, np.eye(4))
+    grid = load_grid(tmp_path / "sdf.safetensors")
+    lo, size = insp.far_cells(grid)
+    n, h = grid.resolution, grid.voxel_size
+    volume = size.prod(axis=1).sum() + grid.n_bricks * (8 * h) ** 3
+    assert volume == pytest.approx((n * h) ** 3, rel=1e-9)

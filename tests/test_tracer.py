@@ -1,0 +1,357 @@
+"""The compiled tracer against closed forms: sphere and box depths/normals, thin features,
+frustum vs per-pixel agreement, thread determinism, and the frustum step's containment."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from sdfbake.renderer import _core
+from sdfbake.renderer.camera import Camera
+
+SQRT3 = math.sqrt(3.0)
+
+
+# ---- a small baker following docs/FORMAT.md (independent of pipeline/, so these tests keep
+# ---- working while the pipeline changes; the bunny test uses the real pipeline) -----------
+def _toward_zero_half(v: np.ndarray) -> np.ndarray:
+    h = v.astype(np.float16)
+    over = np.abs(h.astype(np.float64)) > np.abs(v)
+    h[over] = np.nextafter(h[over], np.float16(0))
+    return h
+
+
+def bake(oracle, n: int, lo=(-1.0, -1.0, -1.0), size: float = 2.0, band_voxels: float = 3.0,
+         bits: int = 16, far_min_step_voxels: float = 8.0) -> SimpleNamespace:
+    """Bake ``oracle`` ((m, 3) world points -> (m,) signed distances) into FORMAT.md tensors.
+
+    The grid covers the cube ``lo + [0, size]^3`` with ``n`` cells per axis.
+    """
+    h = size / n
+    origin = np.asarray(lo, dtype=np.float64)
+    idx = np.arange(n + 1, dtype=np.float64)
+    pts = np.stack(np.meshgrid(idx, idx, idx, indexing="ij"), axis=-1).reshape(-1, 3)
+    d = oracle(origin + h * pts).reshape(n + 1, n + 1, n + 1)
+    nb = n // 8
+    nt = (nb + 7) // 8
+    bidx = np.arange(nb, dtype=np.float64)
+    bc = np.stack(np.meshgrid(bidx, bidx, bidx, indexing="ij"), axis=-1).reshape(-1, 3)
+    dc = oracle(origin + h * (8 * bc + 4)).reshape(nb, nb, nb)
+    stored = np.abs(dc) - 4 * SQRT3 * h <= band_voxels * h
+    tidx = np.arange(nt, dtype=np.float64)
+    tc = np.stack(np.meshgrid(tidx, tidx, tidx, indexing="ij"), axis=-1).reshape(-1, 3)
+    dt = oracle(origin + h * (64 * tc + 32)).reshape(nt, nt, nt)
+    tile_child = np.full((nt, nt, nt), -1, np.int32)
+    tile_value = np.zeros((nt, nt, nt), np.float32)
+    node_coord, node_child, node_value, bricks = [], [], [], []
+    for tx, ty, tz in np.ndindex(nt, nt, nt):
+        sl = tuple(slice(8 * c, min(8 * c + 8, nb)) for c in (tx, ty, tz))
+        bound = abs(dt[tx, ty, tz]) - 32 * SQRT3 * h
+        if not stored[sl].any() and bound >= max(far_min_step_voxels, band_voxels) * h:
+            tile_value[tx, ty, tz] = np.float32(math.copysign(bound, dt[tx, ty, tz]) * (1 - 1e-6))
+            continue
+        tile_child[tx, ty, tz] = len(node_coord)
+        node_coord.append((tx, ty, tz))
+        child = np.full((8, 8, 8), -1, np.int32)
+        value = np.full((8, 8, 8), np.inf, np.float64)
+        for i, j, k in np.ndindex(8, 8, 8):
+            bx, by, bz = 8 * tx + i, 8 * ty + j, 8 * tz + k
+            if bx >= nb or by >= nb or bz >= nb:
+                continue
+            if stored[bx, by, bz]:
+                child[i, j, k] = len(bricks)
+                bricks.append(d[8 * bx:8 * bx + 9, 8 * by:8 * by + 9, 8 * bz:8 * bz + 9])
+                value[i, j, k] = 0
+            else:
+                v = dc[bx, by, bz]
+                value[i, j, k] = math.copysign(abs(v) - 4 * SQRT3 * h, v)
+        node_child.append(child)
+        node_value.append(_toward_zero_half(value))
+    samples = np.asarray(bricks, np.float64).reshape(-1, 9, 9, 9)
+    lo_b = samples.reshape(len(samples), -1).min(axis=1) if len(samples) else np.zeros(0)
+    hi_b = samples.reshape(len(samples), -1).max(axis=1) if len(samples) else np.zeros(0)
+    qmax = (1 << bits) - 1
+    scale = np.maximum((hi_b - lo_b) / qmax, 1e-12).astype(np.float32)
+    offset = lo_b.astype(np.float32)
+    q = np.rint((samples - offset[:, None, None, None]) / scale[:, None, None, None])
+    q = np.clip(q, 0, qmax).astype(np.uint8 if bits == 8 else np.uint16)
+    tensors = {
+        "tile_child": tile_child,
+        "tile_value": tile_value,
+        "node_coord": np.asarray(node_coord, np.int32).reshape(-1, 3),
+        "node_child": np.asarray(node_child, np.int32).reshape(-1, 8, 8, 8),
+        "node_value": np.asarray(node_value, np.float16).reshape(-1, 8, 8, 8),
+        "brick_data": q,
+        "brick_offset": offset,
+        "brick_scale": scale,
+    }
+    return SimpleNamespace(tensors=tensors, resolution=n, voxel_size=h, origin=tuple(origin), bits=bits)
+
+
+def render(grid, cam: Camera, **kw):
+    return _core.render(
+        grid.tensors, grid.resolution, grid.voxel_size, grid.origin, eye=cam.eye, target=cam.target,
+        up=cam.up, fov_deg=cam.fov_deg, width=cam.width, height=cam.height,
+        orthographic=cam.orthographic, ortho_height=cam.ortho_height, **kw)
+
+
+def rotation(yaw_deg: float, pitch_deg: float) -> np.ndarray:
+    a, b = math.radians(yaw_deg), math.radians(pitch_deg)
+    ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    rx = np.array([[1, 0, 0], [0, math.cos(b), -math.sin(b)], [0, math.sin(b), math.cos(b)]])
+    return ry @ rx
+
+
+def box_oracle(half, rot: np.ndarray, center=(0.0, 0.0, 0.0)):
+    half = np.asarray(half, np.float64)
+    center = np.asarray(center, np.float64)
+
+    def f(p):
+        q = np.abs((p - center) @ rot) - half  # rot's columns are the box axes in world
+        return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+
+    return f
+
+
+def ray_sphere(o, d, r):
+    b = np.einsum("...i,...i", o, d)
+    c = np.einsum("...i,...i", o, o) - r * r
+    disc = b * b - c
+    t = -b - np.sqrt(np.maximum(disc, 0))
+    return np.where(disc > 0, t, np.inf)
+
+
+def ray_box(o, d, half, rot, center=(0.0, 0.0, 0.0)):
+    """Slab test in the box frame: (t, unit world normal, distance of the hit to the nearest edge)."""
+    ol = (o - np.asarray(center)) @ rot
+    dl = d @ rot
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-np.asarray(half) - ol) / dl
+        t2 = (np.asarray(half) - ol) / dl
+    tn = np.minimum(t1, t2)
+    tf = np.maximum(t1, t2)
+    t_in = tn.max(axis=-1)
+    t_out = tf.min(axis=-1)
+    hit = (t_in <= t_out) & (t_in > 0)
+    axis = tn.argmax(axis=-1)
+    nl = np.zeros(o.shape)
+    np.put_along_axis(nl, axis[..., None], -np.sign(np.take_along_axis(dl, axis[..., None], -1)), -1)
+    pl = ol + t_in[..., None] * dl
+    margin = np.asarray(half) - np.abs(pl)
+    np.put_along_axis(margin, axis[..., None], np.inf, -1)
+    return np.where(hit, t_in, np.inf), nl @ rot.T, margin.min(axis=-1)
+
+
+def angle_deg(a, b):
+    c = np.clip(np.einsum("...i,...i", a, b), -1, 1)
+    return np.degrees(np.arccos(c))
+
+
+SPHERE_R = 0.6
+
+
+@pytest.fixture(scope="module")
+def sphere_grid():
+    return bake(lambda p: np.linalg.norm(p, axis=1) - SPHERE_R, 96, bits=16)
+
+
+BOX_HALF = (0.55, 0.4, 0.3)
+BOX_ROT = rotation(30.0, 20.0)
+
+
+@pytest.fixture(scope="module")
+def box_grid():
+    return bake(box_oracle(BOX_HALF, BOX_ROT), 96, bits=16)
+
+
+CAMERAS = {
+    "perspective": Camera((0.9, 0.7, 2.6), (0.0, 0.0, 0.0), width=128, height=96),
+    "orthographic": Camera((0.9, 0.7, 2.6), (0.0, 0.0, 0.0), width=128, height=96, orthographic=True,
+                           ortho_height=1.6),
+}
+
+
+@pytest.mark.parametrize("mode", ["frustum", "pixel"])
+@pytest.mark.parametrize("cam_name", list(CAMERAS))
+@pytest.mark.parametrize("interpolation", ["trilinear", "tetrahedral"])
+def test_sphere_depth_and_normals(sphere_grid, mode, cam_name, interpolation):
+    cam = CAMERAS[cam_name]
+    out = render(sphere_grid, cam, mode=mode, interpolation=interpolation)
+    o, d = cam.rays()
+    t_ref = ray_sphere(o, d, SPHERE_R)
+    hit_ref = np.isfinite(t_ref)
+    p = o + np.where(hit_ref, t_ref, 0)[..., None] * d
+    n_ref = p / SPHERE_R
+    facing = -np.einsum("...i,...i", n_ref, d)
+    core = hit_ref & (facing > 0.3)  # away from the silhouette, where depth is ill-conditioned
+    h = sphere_grid.voxel_size
+    assert out["mask"][core].all()
+    assert not out["mask"][~hit_ref].any()
+    err = np.abs(out["depth"][core] - t_ref[core]) / h
+    assert err.max() < 0.05, f"max depth error {err.max():.3f} voxels"
+    ang = angle_deg(out["normal"][core], n_ref[core])
+    limit = 2.0 if interpolation == "trilinear" else 4.0  # Kuhn gradients are piecewise constant
+    assert ang.max() < limit, f"max normal error {ang.max():.2f} deg"
+
+
+@pytest.mark.parametrize("mode", ["frustum", "pixel"])
+@pytest.mark.parametrize("cam_name", list(CAMERAS))
+def test_box_depth_and_normals(box_grid, mode, cam_name):
+    cam = CAMERAS[cam_name]
+    out = render(box_grid, cam, mode=mode)
+    o, d = cam.rays()
+    t_ref, n_ref, edge = ray_box(o, d, BOX_HALF, BOX_ROT)
+    h = box_grid.voxel_size
+    facing = -np.einsum("...i,...i", n_ref, d)
+    core = np.isfinite(t_ref) & (edge > 2 * h) & (facing > 0.2)
+    assert core.sum() > 1000
+    assert out["mask"][core].all()
+    err = np.abs(out["depth"][core] - t_ref[core]) / h
+    assert err.max() < 0.05, f"max depth error {err.max():.3f} voxels"
+    assert angle_deg(out["normal"][core], n_ref[core]).max() < 2.0
+
+
+@pytest.mark.parametrize("mode", ["frustum", "pixel"])
+@pytest.mark.parametrize("interpolation", ["trilinear", "tetrahedral"])
+def test_thin_plate_grazing_never_missed(mode, interpolation):
+    h = 2.0 / 64
+    rot = rotation(0.0, 7.0)
+    half = (3.0, 0.75 * h, 3.0)  # 1.5 voxels thick, wider than the domain
+    grid = bake(box_oracle(half, rot), 64, bits=8)
+    missed = 0
+    total = 0
+    for elevation in (2.0, 4.0, 8.0):
+        for az in (0.0, 40.0):
+            el, a = math.radians(elevation + 7.0 * math.cos(math.radians(az))), math.radians(az)
+            eye = 2.5 * np.array([math.cos(el) * math.sin(a), math.sin(el), math.cos(el) * math.cos(a)])
+            cam = Camera(tuple(eye), (0.0, 0.0, 0.0), width=96, height=96, fov_deg=40.0)
+            out = render(grid, cam, mode=mode, interpolation=interpolation)
+            o, d = cam.rays()
+            t_ref, _, _ = ray_box(o, d, half, rot)
+            p = o + np.where(np.isfinite(t_ref), t_ref, 0)[..., None] * d
+            inside = np.isfinite(t_ref) & (np.abs(p) < 1 - 2 * h).all(axis=-1)
+            total += inside.sum()
+            missed += (inside & (out["mask"] == 0)).sum()
+    assert total > 5000
+    assert missed == 0, f"{missed} of {total} rays missed the thin plate"
+
+
+def test_frustum_matches_pixel_and_saves_queries(box_grid, sphere_grid):
+    for grid in (sphere_grid, box_grid):
+        cam = Camera((0.9, 0.7, 2.6), (0.0, 0.0, 0.0), width=256, height=256)
+        a = render(grid, cam, mode="frustum")
+        b = render(grid, cam, mode="pixel")
+        agree = (a["mask"] == b["mask"]).mean()
+        assert agree >= 0.999
+        both = (a["mask"] == 1) & (b["mask"] == 1)
+        assert np.abs(a["depth"][both] - b["depth"][both]).max() / grid.voxel_size < 0.1
+        total_frustum = a["frustum_queries"] + a["pixel_queries"]
+        assert total_frustum * 2 < b["pixel_queries"]
+        assert a["queries"].sum() == a["pixel_queries"]
+        assert a["histogram"].sum() == cam.width * cam.height
+
+
+@pytest.mark.parametrize("mode", ["frustum", "pixel"])
+def test_threads_bitwise_identical(sphere_grid, mode):
+    cam = Camera((0.9, 0.7, 2.6), (0.0, 0.0, 0.0), width=160, height=120)
+    a = render(sphere_grid, cam, mode=mode, threads=1, ao=True)
+    b = render(sphere_grid, cam, mode=mode, threads=2, ao=True)
+    for key in ("rgb", "depth", "normal", "mask", "queries"):
+        assert a[key].tobytes() == b[key].tobytes(), key
+    assert a["frustum_queries"] == b["frustum_queries"]
+
+
+def test_offset_grows_the_sphere(sphere_grid):
+    cam = CAMERAS["perspective"]
+    out = render(sphere_grid, cam, offset=0.05)
+    o, d = cam.rays()
+    t_ref = ray_sphere(o, d, SPHERE_R + 0.05)
+    p = o + np.where(np.isfinite(t_ref), t_ref, 0)[..., None] * d
+    core = np.isfinite(t_ref) & (-np.einsum("...i,...i", p / (SPHERE_R + 0.05), d) > 0.3)
+    assert np.abs(out["depth"][core] - t_ref[core]).max() / sphere_grid.voxel_size < 0.05
+
+
+def test_sample_matches_oracle(sphere_grid):
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-1, 1, (2000, 3))
+    r = np.linalg.norm(p, axis=1)
+    near = np.abs(r - SPHERE_R) < 2 * sphere_grid.voxel_size
+    v = _core.sample(sphere_grid.tensors, sphere_grid.resolution, sphere_grid.voxel_size,
+                     sphere_grid.origin, p[near])
+    assert np.abs(v - (r[near] - SPHERE_R)).max() < 0.02 * sphere_grid.voxel_size
+    far = _core.sample(sphere_grid.tensors, sphere_grid.resolution, sphere_grid.voxel_size,
+                       sphere_grid.origin, p[~near])
+    # far regions are lower bounds; an interpolant of exact samples is within √3/2 voxel of d
+    assert (np.abs(far) <= np.abs(r[~near] - SPHERE_R) + 0.8661 * sphere_grid.voxel_size + 1e-6).all()
+    assert (np.sign(far) == np.sign(r[~near] - SPHERE_R)).all()
+    out = _core.sample(sphere_grid.tensors, sphere_grid.resolution, sphere_grid.voxel_size,
+                       sphere_grid.origin, np.array([[3.0, 0.0, 0.0]]))
+    assert out[0] == pytest.approx(2.0)
+
+
+def test_frustum_step_containment():
+    """Brute force: the frustum slab [t, t + step] lies in the ball of radius R at the centre."""
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        k = rng.uniform(0, 1.5) * rng.integers(0, 2)
+        a = rng.uniform(0, 2) * rng.integers(0, 2)
+        t = rng.uniform(0, 10)
+        rho = a + k * t
+        R = rho + rng.uniform(0.01, 5)
+        step = _core.frustum_step(R, a, k, t)
+        assert step > 0
+        s = t + step * np.sqrt(rng.uniform(0, 1, 4000))  # along the axis, biased to the far end
+        s[:50] = t + step
+        phi = rng.uniform(0, 2 * np.pi, s.size)
+        rad = (a + k * s) * np.sqrt(rng.uniform(0, 1, s.size))
+        rad[:50] = a + k * s[:50]  # the rim of the far cap, where the bound is tight
+        dist = np.sqrt((s - t) ** 2 + rad**2)
+        assert dist.max() <= R * (1 + 1e-5)
+    # a wrong step (ignoring the cone's growth over the step) leaves the ball
+    k, a, t, R = 1.0, 0.0, 1.0, 3.0
+    naive = R - k * t
+    assert math.hypot(naive, k * (t + naive)) > R
+
+
+@pytest.mark.parametrize("orthographic", [False, True])
+def test_frustum_cone_bounds_the_pixel_rays(orthographic):
+    rng = np.random.default_rng(2)
+    cam = Camera((0.4, 1.0, 3.0), (0.0, 0.1, 0.0), width=200, height=150, fov_deg=50.0,
+                 orthographic=orthographic, ortho_height=2.0)
+    o, d = cam.rays()
+    for _ in range(50):
+        x0, y0 = rng.integers(0, 150), rng.integers(0, 100)
+        x1, y1 = x0 + rng.integers(1, 50), y0 + rng.integers(1, 50)
+        origin, cdir, a, k = _core.frustum_cone(cam.eye, cam.target, cam.up, cam.fov_deg, cam.width,
+                                                cam.height, cam.orthographic, cam.ortho_height,
+                                                int(x0), int(y0), int(x1), int(y1))
+        origin, cdir = np.asarray(origin), np.asarray(cdir)
+        ro, rd = o[y0:y1, x0:x1].reshape(-1, 3), d[y0:y1, x0:x1].reshape(-1, 3)
+        for t in (0.5, 2.0, 7.0):
+            # the point of each pixel ray whose projection on the centre ray is t
+            tj = (t - np.einsum("ij,j", ro - origin, cdir)) / (rd @ cdir)
+            q = ro + tj[:, None] * rd
+            radial = np.linalg.norm(q - (origin + t * cdir), axis=1)
+            assert radial.max() <= (a + k * t) * (1 + 1e-6) + 1e-9
+            assert (tj >= t - 1e-9).all()  # pixel rays start at the parent's t safely
+
+
+def test_binding_errors(sphere_grid):
+    g = sphere_grid
+    bad = dict(g.tensors, brick_scale=g.tensors["brick_scale"].astype(np.float64))
+    with pytest.raises(TypeError, match="brick_scale"):
+        _core.render(bad, g.resolution, g.voxel_size, g.origin, eye=(0, 0, 3), target=(0, 0, 0))
+    missing = {k: v for k, v in g.tensors.items() if k != "tile_value"}
+    with pytest.raises(ValueError, match="tile_value"):
+        _core.render(missing, g.resolution, g.voxel_size, g.origin, eye=(0, 0, 3), target=(0, 0, 0))
+    with pytest.raises(ValueError, match="mode"):
+        _core.render(g.tensors, g.resolution, g.voxel_size, g.origin, eye=(0, 0, 3), target=(0, 0, 0),
+                     mode="cone")
+    with pytest.raises(ValueError, match="bits"):
+        _core.render(g.tensors, g.resolution, g.voxel_size, g.origin, bits=8, eye=(0, 0, 3), target=(0, 0, 0))
+    corrupt = dict(g.tensors, node_child=np.full_like(g.tensors["node_child"], 10**6))
+    with pytest.raises(ValueError, match="node_child"):
+        _core.render(corrupt, g.resolution, g.voxel_size, g.origin, eye=(0, 0, 3), target=(0, 0, 0))
