@@ -293,6 +293,7 @@ def run_tetwild(
             proc = subprocess.run(
                 [sys.executable, "-c", _TETWILD_CHILD, str(src), str(dst)],
                 capture_output=True, text=True, timeout=cfg.tetwild_timeout_s,
+                cwd=tmp,  # fTetWild leaves scratch files in its working folder
             )  # fmt: skip
         except subprocess.TimeoutExpired:
             raise BakeError(

@@ -1,0 +1,199 @@
+"""Validation: independent references (Embree renders, libigl distances) against the baked grid.
+
+Closed forms first (an analytic sphere seen by analytic rays), then the whole adapter on a tiny
+result folder, and grids that are deliberately wrong, so every check is shown able to fail.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meshes import icosphere
+from sdfbake.pipeline import validate as val
+from sdfbake.pipeline.config import RenderConfig, ValidateConfig
+from sdfbake.pipeline.grid import load_grid
+from sdfbake.pipeline.meshio import save_ply
+from sdfbake.pipeline.sdf import build_sparse
+from sdfbake.pipeline.tile import quantize, write_grid
+from sdfbake.pipeline.workflow import summary_row
+from sdfbake.renderer.camera import turntable
+
+R = 0.3  # sphere radius, canonical
+C = np.array([0.5, 0.5, 0.5])
+# world = 2 · canonical + (−1, 0.5, 3): a non-trivial frame, so a missed mapping shows
+WFC = np.array([[2.0, 0, 0, -1.0], [0, 2.0, 0, 0.5], [0, 0, 2.0, 3.0], [0, 0, 0, 1.0]])
+RENDER = RenderConfig(frames=6, size=96, ambient_occlusion=False)
+
+
+def _sphere_frame(cam, center, radius) -> val.Frame:
+    """Closed-form ray–sphere hit (stable: b² − c with unit directions)."""
+    o, d = cam.rays()
+    oc = o - center
+    b = np.einsum("...i,...i->...", oc, d)
+    disc = b * b - (np.einsum("...i,...i->...", oc, oc) - radius * radius)
+    hit = disc > 0
+    t = -b - np.sqrt(np.maximum(disc, 0.0))
+    n = (o + t[..., None] * d - center) / radius
+    return val.Frame(hit, np.where(hit, t, np.inf), n)
+
+
+def _bake_dir(d: Path, grid_radius: float, mesh_radius: float, resolution: int = 64) -> Path:
+    """A result folder as the earlier stages leave it: grid of a sphere of ``grid_radius``,
+    repaired mesh (canonical) of ``mesh_radius``, repair.json, the original mesh, the turntable."""
+    from sdfbake.renderer.turntable import render_turntable
+
+    d.mkdir(parents=True, exist_ok=True)
+    sparse = build_sparse(lambda p: np.linalg.norm(p - C, axis=1) - grid_radius, resolution)
+    tensors, meta, _ = quantize(sparse, 8, WFC)
+    write_grid(d / "sdf.safetensors", tensors, meta)
+    V, F = icosphere(4, mesh_radius, C)
+    save_ply(d / "repaired.ply", V, F)
+    save_ply(d / "original.ply", val.to_world(V, WFC), F)
+    (d / "repair.json").write_text(json.dumps({"source": str(d / "original.ply"),
+                                               "world_from_canonical": WFC.tolist(),
+                                               "report": {"path": "clean"}}))
+    (d / "bake.json").write_text(json.dumps({"resolution": resolution, "seconds": {"sdf": 1.0, "tile": 0.1}}))
+    render_turntable(d / "sdf.safetensors", d / "turntable", RENDER)
+    return d
+
+
+@pytest.fixture(scope="module")
+def good_dir(tmp_path_factory) -> Path:
+    return _bake_dir(tmp_path_factory.mktemp("good") / "sphere", R, R)
+
+
+@pytest.fixture(scope="module")
+def wrong_dir(tmp_path_factory) -> Path:
+    """The grid of a sphere of radius r validated against a mesh of radius 1.2 r."""
+    return _bake_dir(tmp_path_factory.mktemp("wrong") / "sphere", R, 1.2 * R)
+
+
+# ---- closed forms ----------------------------------------------------------------------------------
+
+
+def test_embree_reference_matches_closed_form_sphere():
+    V, F = icosphere(5, 1.0)
+    caster = val.ReferenceCaster(V, F)
+    cam = turntable((0, 0, 0), 1.0, 1, size=96)[0]
+    ref = caster.render(cam)
+    exact = _sphere_frame(cam, np.zeros(3), 1.0)
+    _, dirs = cam.rays()
+    m, _ = val.compare_frame(exact, ref, dirs, voxel_size=0.01)
+    assert m["iou"] > 0.99
+    # the icosphere (5 subdivisions) is inside the sphere by at most ~1.2e-3
+    assert m["depth_p99_voxels"] < 0.5 and m["normal_p95_deg"] < 2.0
+    # normals are oriented toward the camera, whatever the winding
+    flipped = caster.render(cam)
+    flipped.normal = -flipped.normal
+    assert val.compare_frame(ref, flipped, dirs, 0.01)[0]["normal_mean_deg"] < 1e-6
+
+
+def test_compare_frame_detects_shift_and_scale():
+    cam = turntable((0, 0, 0), 1.0, 1, size=96)[0]
+    _, dirs = cam.rays()
+    base = _sphere_frame(cam, np.zeros(3), 1.0)
+    big = _sphere_frame(cam, np.zeros(3), 1.2)
+    m, heat = val.compare_frame(big, base, dirs, voxel_size=0.01)
+    assert m["iou"] == pytest.approx(1 / 1.2**2, abs=0.03)  # area ratio of the silhouettes
+    assert m["depth_max_voxels"] > 15
+    assert heat.shape == (96, 96, 3) and heat.dtype == np.uint8
+    assert (heat == val.MISMATCH_RGB).all(axis=-1).sum() == (big.hit ^ base.hit).sum()
+
+
+def test_field_check_against_closed_form():
+    V, F = icosphere(5, R, C)
+    rng = np.random.default_rng(1)
+    cfg = ValidateConfig(samples=4000)
+    h = 1 / 64
+    exact = lambda p: np.linalg.norm(p - C, axis=1) - R  # noqa: E731
+    good = val.field_check(exact, V, F, np.zeros(3), np.ones(3), h, 3 * h, cfg, rng)
+    assert good["field_max_error_voxels"] < 0.1 and good["sign_errors"] == 0
+    assert good["conservative_violations"] == 0 and good["samples_in_band"] > 1000
+    # wrong sign everywhere
+    flipped = val.field_check(lambda p: -exact(p), V, F, np.zeros(3), np.ones(3), h, 3 * h, cfg, rng)
+    assert flipped["sign_error_rate"] > 0.99
+    # a far field that overestimates |d| is not conservative
+    over = val.field_check(lambda p: 1.5 * exact(p), V, F, np.zeros(3), np.ones(3), h, 3 * h, cfg, rng)
+    assert over["conservative_violations"] > 100
+    reasons = val.judge({**over, "iou_min": 1.0, "depth_p99_voxels": 0.0}, cfg)
+    assert any("overestimate" in r for r in reasons) and any("field error" in r for r in reasons)
+
+
+def test_hausdorff_of_known_offset():
+    V, F = icosphere(4, 1.0)
+    V2, F2 = icosphere(4, 1.1)
+    hd = val.sampled_hausdorff(V, F, V2, F2, 2000, np.random.default_rng(0))
+    assert hd["hausdorff"] == pytest.approx(0.1, abs=0.01)
+
+
+def test_judge_needs_every_number():
+    assert any("could not be measured" in r for r in val.judge({}, ValidateConfig()))
+
+
+# ---- the adapter, on real files ----------------------------------------------------------------------
+
+
+def test_cameras_are_the_turntables(good_dir):
+    render = json.loads((good_dir / "turntable" / "render.json").read_text())
+    cams = val.cameras_from_render_json(render)
+    b = render["bounds"]
+    expect = turntable(b["center"], b["radius"], RENDER.frames, RENDER.elevation, RENDER.fov, RENDER.size)
+    assert len(cams) == RENDER.frames
+    for a, e in zip(cams, expect):
+        np.testing.assert_allclose(a.rays()[1], e.rays()[1], atol=1e-12)
+
+
+def test_good_grid_passes(good_dir):
+    r = val.main_validate(good_dir, ValidateConfig(samples=6000))
+    assert r["passed"], r["reasons"]
+    assert r["iou_min"] > 0.98 and r["depth_p99_voxels"] < 1.0 and r["field_max_error_voxels"] < 0.5
+    assert r["repair_hausdorff_voxels"] < 1e-6  # original = repaired mesh here
+    on_disk = json.loads((good_dir / "validation.json").read_text())
+    for key in ("iou_min", "depth_p99_voxels", "field_max_error_voxels", "passed", "reasons", "seconds"):
+        assert key in on_disk
+    assert len(on_disk["per_frame"]) == RENDER.frames
+    for i in range(RENDER.frames):
+        assert (good_dir / "validation" / f"diff_{i:03d}.png").is_file()
+    from PIL import Image
+
+    panel = np.asarray(Image.open(good_dir / "validation" / "panel.png"))
+    # PANEL_FRAMES rows of three 256-pixel cells, 4-pixel white gaps
+    assert panel.shape == (val.PANEL_FRAMES * 260 - 4, 3 * 256 + 8, 3) and panel.std() > 10
+    row = summary_row("sphere", good_dir / "original.ply", good_dir)
+    assert row["status"] == "ok" and row["validation"] == "pass"
+
+
+def test_wrong_grid_fails_and_is_flagged_invalid(wrong_dir):
+    """Grid of radius r, mesh of radius 1.2 r: validation fails, the stage itself succeeds."""
+    rc = val.main(["--out-dir", str(wrong_dir), "--src", str(wrong_dir / "original.ply"),
+                   "--cfg", json.dumps({"samples": 6000})])
+    assert rc == 0 and not (wrong_dir / "error.json").exists()
+    r = json.loads((wrong_dir / "validation.json").read_text())
+    assert not r["passed"]
+    text = " ".join(r["reasons"])
+    assert "IoU" in text and "depth" in text and "field error" in text
+    # the silhouette area ratio of the two spheres, seen from outside
+    assert r["iou_min"] < 0.85 and r["field_max_error_voxels"] > 0.05 * 2 / (2 / 64) * R
+    row = summary_row("sphere", wrong_dir / "original.ply", wrong_dir)
+    assert row["status"] == "invalid" and "IoU" in row["reason"] and row["validation"] == "fail"
+
+
+def test_missing_input_is_a_stage_error(tmp_path):
+    d = tmp_path / "empty"
+    d.mkdir()
+    assert val.main(["--out-dir", str(d), "--src", "x.obj"]) == 1
+    err = json.loads((d / "error.json").read_text())
+    assert err["stage"] == "validate" and "missing input" in err["message"]
+
+
+def test_grid_loader_agrees_with_world_frame(good_dir):
+    """The repaired mesh mapped by world_from_canonical lies on the grid's zero set."""
+    grid = load_grid(good_dir / "sdf.safetensors")
+    from sdfbake.pipeline.meshio import load_mesh
+
+    V, _ = load_mesh(good_dir / "repaired.ply")
+    assert np.abs(grid.sample(val.to_world(V, grid.world_from_canonical))).max() < 0.2 * grid.voxel_size
