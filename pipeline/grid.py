@@ -93,16 +93,48 @@ def load_grid(path: str | Path, verify: bool = True) -> Grid:
     return _load_safetensors(path, verify)
 
 
-def _load_vdb(path: Path) -> Any:
-    """Dispatch to the C++ OpenVDB reader (``sdfbake.renderer.vdb.read_level_set``)."""
+def _load_vdb(path: Path, bits: int = 16) -> Grid:
+    """An OpenVDB level set (Houdini, Blender, ours) as a Grid, held in memory.
+
+    The C++ reader lays the level set out in our bricks; its far field is
+    ``±(background − √3/2·h)``, a lower bound on |d| beyond the narrow band. The samples are
+    quantized to ``bits`` like a bake (16 by default: a VDB is half floats already).
+    """
+    import hashlib
+
+    from sdfbake.pipeline.sdf import SparseSdf
+    from sdfbake.pipeline.tile import quantize
+    from sdfbake.renderer.vdb import read_level_set
+
     try:
-        from sdfbake.renderer.vdb import read_level_set
-    except ImportError as exc:
-        raise RuntimeError(
-            f"{path}: reading .vdb files needs sdfbake.renderer.vdb.read_level_set, which this "
-            f"build does not provide ({exc}); open the .safetensors grid instead"
-        ) from None
-    return read_level_set(path)
+        ls = read_level_set(path)
+    except (RuntimeError, ValueError) as exc:
+        raise GridFormatError(path, str(exc).removeprefix(f"{path}: ")) from None
+    n, h = int(ls["resolution"]), float(ls["voxel_size"])
+    scale = n * h  # canonical unit cube → world
+    world_from_canonical = np.eye(4)
+    world_from_canonical[:3, :3] *= scale
+    world_from_canonical[:3, 3] = np.asarray(ls["origin"], dtype=np.float64)
+    # Dividing by `scale` can round a far bound up by an ulp: shrink it a hair to stay conservative.
+    shrink = 1.0 - 1e-6
+    n_bricks = int(ls["brick_values"].shape[0])
+    sparse = SparseSdf(
+        resolution=n,
+        voxel_size=1.0 / n,
+        band_voxels=float(ls["far_bound"]) / h * 0.999,
+        tile_child=ls["tile_child"],
+        tile_value=(ls["tile_value"] / scale * shrink).astype(np.float32),
+        node_coord=ls["node_coord"],
+        node_child=ls["node_child"],
+        node_value=(ls["node_value"] / scale * shrink).astype(np.float32),
+        brick_coord=_brick_coords(ls["node_coord"], ls["node_child"], n_bricks).astype(np.int32),
+        brick_values=(ls["brick_values"] / scale).astype(np.float32),
+    )
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    tensors, metadata, _ = quantize(
+        sparse, bits, world_from_canonical, source_sha256=digest, source_name=path.name
+    )
+    return Grid(path, _parse_metadata(path, metadata), tensors)
 
 
 # ---- parsing ---------------------------------------------------------------------------------------

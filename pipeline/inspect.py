@@ -52,8 +52,8 @@ def load_inputs(path: str | Path) -> SceneInputs:
     """``path``: a result folder (``results/<name>``) or a grid file (its folder's meshes are used
     when present). The repaired mesh is mapped canonical → world; the original is found through
     ``repair.json``'s ``source``."""
-    from sdfbake.pipeline.grid import load_grid
     from sdfbake.pipeline.errors import BakeError
+    from sdfbake.pipeline.grid import load_grid
     from sdfbake.pipeline.meshio import load_mesh
     from sdfbake.pipeline.validate import to_world
 
@@ -182,8 +182,8 @@ def build_scene(plotter: Any, inputs: SceneInputs, show_far: bool = False, inter
     iso = isosurface(grid, vol if grid.resolution <= DENSE_MAX_N else None)
     # colour range: symmetric about 0, a quarter of the domain (far bounds beyond saturate)
     c = 0.25 * float((hi - lo).max())
-    slice_kw = dict(scalars="distance", cmap="RdBu", clim=(-c, c), show_scalar_bar=True,
-                    scalar_bar_args={"title": "signed distance (world)"})
+    slice_kw = {"scalars": "distance", "cmap": "RdBu", "clim": (-c, c), "show_scalar_bar": True,
+                "scalar_bar_args": {"title": "signed distance (world)"}}
     actors: dict[str, Any] = {}
     if iso.n_points:
         actors["isosurface"] = plotter.add_mesh(iso, color=COLORS["isosurface"], smooth_shading=True)
@@ -214,9 +214,9 @@ def build_scene(plotter: Any, inputs: SceneInputs, show_far: bool = False, inter
 
 
 def _describe(grid: Any, inputs: SceneInputs) -> str:
-    lines = [f"{Path(str(grid.path)).name}: N={grid.resolution}, h={grid.voxel_size:.4g}, "
-             f"{grid.n_bricks} bricks"]
-    return "\n".join(lines + inputs.notes)
+    head = (f"{Path(str(grid.path)).name}: N={grid.resolution}, h={grid.voxel_size:.4g}, "
+            f"{grid.n_bricks} bricks")
+    return "\n".join([head, *inputs.notes])
 
 
 def _add_toggles(plotter: Any, actors: dict[str, Any], show_far: bool) -> None:

@@ -29,12 +29,12 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
-
 from sdfbake.pipeline.atomic import atomic_path, write_json
 from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
@@ -224,7 +224,7 @@ def field_check(
     beyond = np.abs(true) > h
     sign_wrong = (stored[beyond] < 0) != (true[beyond] < 0)
     return {
-        "samples": int(len(points)),
+        "samples": len(points),
         "samples_in_band": int(in_band.sum()),
         "band_voxels": band / h,
         "field_max_error_voxels": _stat(err, np.max),

@@ -10,12 +10,12 @@ import pytest
 
 pv = pytest.importorskip("pyvista")
 
-from meshes import icosphere  # noqa: E402
-from sdfbake.pipeline import inspect as insp  # noqa: E402
-from sdfbake.pipeline.grid import load_grid  # noqa: E402
-from sdfbake.pipeline.meshio import save_ply  # noqa: E402
-from sdfbake.pipeline.sdf import build_sparse  # noqa: E402
-from sdfbake.pipeline.tile import quantize, write_grid  # noqa: E402
+from meshes import icosphere
+from sdfbake.pipeline import inspect as insp
+from sdfbake.pipeline.grid import load_grid
+from sdfbake.pipeline.meshio import save_ply
+from sdfbake.pipeline.sdf import build_sparse
+from sdfbake.pipeline.tile import quantize, write_grid
 
 pv.OFF_SCREEN = True
 RADIUS = 0.3  # canonical
@@ -135,7 +135,7 @@ def test_far_cells_and_bricks_cover_the_domain(tmp_path, resolution):
     """Stored bricks and far cells tile the domain exactly once (80: the last tile is partial)."""
     _bake(tmp_path, resolution, np.eye(4))
     grid = load_grid(tmp_path / "sdf.safetensors")
-    lo, size = insp.far_cells(grid)
+    _, size = insp.far_cells(grid)
     n, h = grid.resolution, grid.voxel_size
     volume = size.prod(axis=1).sum() + grid.n_bricks * (8 * h) ** 3
     assert volume == pytest.approx((n * h) ** 3, rel=1e-9)

@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-
 from sdfbake.pipeline.report import render_html, report_row, write_report
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -92,7 +91,7 @@ def test_render_html_handles_no_meshes():
 def _dump_dom(page: Path) -> str:
     cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
            "--no-first-run", "--virtual-time-budget=5000", "--dump-dom", page.resolve().as_uri()]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    res = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr[-2000:]
     return res.stdout
 

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from meshes import icosphere
 from sdfbake.pipeline import validate as val
 from sdfbake.pipeline.config import RenderConfig, ValidateConfig
@@ -109,7 +108,7 @@ def test_field_check_against_closed_form():
     rng = np.random.default_rng(1)
     cfg = ValidateConfig(samples=4000)
     h = 1 / 64
-    exact = lambda p: np.linalg.norm(p - C, axis=1) - R  # noqa: E731
+    exact = lambda p: np.linalg.norm(p - C, axis=1) - R
     good = val.field_check(exact, V, F, np.zeros(3), np.ones(3), h, 3 * h, cfg, rng)
     assert good["field_max_error_voxels"] < 0.1 and good["sign_errors"] == 0
     assert good["conservative_violations"] == 0 and good["samples_in_band"] > 1000

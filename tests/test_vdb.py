@@ -428,3 +428,35 @@ def test_write_vdb_from_a_loaded_grid_agrees_with_its_sampler(tmp_path, sphere_t
     assert active.sum() > 1000
     np.testing.assert_allclose(values[active], ref[active], rtol=HALF_EPS, atol=1e-5)
     np.testing.assert_array_equal(np.sign(values[~active]), np.sign(ref[~active]))
+
+
+def test_load_grid_opens_a_vdb_level_set_as_a_grid(tmp_path):
+    """A .vdb from OpenVDB's own mesher (what Houdini/Blender write) loads and samples as a Grid."""
+    import sdfbake
+    from meshes import icosphere
+
+    V, F = icosphere(4)
+    V = V * 0.4 + 0.5
+    path = tmp_path / "ico.vdb"
+    vdb.mesh_to_level_set(V, F, 1 / 128, 3.0, path=str(path))
+    grid = sdfbake.load_grid(path)
+    assert grid.bits == 16 and grid.n_bricks > 0
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = 0.4 + rng.uniform(-0.015, 0.015, len(d))
+    got = grid.sample(0.5 + d * r[:, None])
+    # the icosphere is within 0.1 voxel of the sphere; OpenVDB's band is exact to ~0.05 voxel
+    assert np.abs(got - (r - 0.4)).max() < 0.2 / 128
+    deep = grid.sample(0.5 + d[:50] * 0.05)
+    assert np.all(deep < 0) and np.all(np.abs(deep) <= 0.35 + 1e-9)  # conservative inside
+
+
+def test_load_grid_refuses_a_fog_volume_with_a_clear_error(tmp_path):
+    import sdfbake
+    from sdfbake.pipeline.grid import GridFormatError
+
+    path = tmp_path / "fog.vdb"
+    _core._write_test_fixture(str(path), "fog")
+    with pytest.raises(GridFormatError, match="fog.vdb"):
+        sdfbake.load_grid(path)
