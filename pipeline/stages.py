@@ -150,7 +150,7 @@ def stage_tile(args: argparse.Namespace) -> None:
         "resolution": n,
         "voxel_size": grid.voxel_size,
         "bits": cfg.bits,
-        "seconds": {"repair": repair.get("report", {}).get("seconds"),
+        "seconds": {"repair": repair.get("report", {}).get("timings", {}).get("total_s"),
                     "sdf": sdf_report.get("seconds"), "tile": t_tile, "vdb": t_vdb},
         "counts": {"bricks": n_bricks, "nodes": int(grid.tensors["node_child"].shape[0]),
                    "queries": sdf_report.get("queries")},

@@ -52,8 +52,8 @@ MISMATCH_RGB = (0, 255, 255)  # silhouette XOR pixels in the heatmap (cyan)
 
 @dataclass
 class Frame:
-    """One rendered view. ``hit`` (H, W) bool; ``depth`` (H, W) float64, ray parameter ``t`` along
-    the unit direction, world units (undefined where not hit); ``normal`` (H, W, 3) float64 unit,
+    """One rendered view. ``hit`` (H, W) bool; ``depth`` (H, W) float, ray parameter ``t`` along
+    the unit direction, world units (inf where not hit); ``normal`` (H, W, 3) float unit,
     world; ``rgb`` (H, W, 3) float32 in [0, 1] or None."""
 
     hit: np.ndarray
@@ -75,18 +75,20 @@ class ReferenceCaster:
         self._F = np.ascontiguousarray(F, dtype=np.int32)
         self._mesh = TriangleMesh(self.scene, self._V, self._F)
 
-    def render(self, camera: Any) -> Frame:
-        """Cast ``camera.rays()`` (H, W, 3 each); the geometric normal, oriented toward the camera."""
-        origins, dirs = camera.rays()
+    def render(self, camera: Any, rays: tuple[np.ndarray, np.ndarray] | None = None) -> Frame:
+        """Cast ``camera.rays()`` (or the given ``rays``: origins, unit directions, (H, W, 3)
+        each); the geometric normal, oriented toward the camera, where hit."""
+        origins, dirs = rays if rays is not None else camera.rays()
         h, w = origins.shape[:2]
         o = np.ascontiguousarray(origins.reshape(-1, 3), dtype=np.float32)
         d = np.ascontiguousarray(dirs.reshape(-1, 3), dtype=np.float32)
         res = self.scene.run(o, d, output=1)
         hit = res["primID"] >= 0
-        depth = np.where(hit, res["tfar"].astype(np.float64), np.inf)
-        n = res["Ng"].astype(np.float64)
-        n = orient_toward(n, dirs.reshape(-1, 3))
-        return Frame(hit.reshape(h, w), depth.reshape(h, w), n.reshape(h, w, 3))
+        depth = np.full(hit.shape, np.inf)
+        depth[hit] = res["tfar"][hit]
+        normal = np.zeros((len(hit), 3))
+        normal[hit] = orient_toward(res["Ng"][hit], d[hit])
+        return Frame(hit.reshape(h, w), depth.reshape(h, w), normal.reshape(h, w, 3))
 
 
 def orient_toward(normals: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -306,9 +308,9 @@ def validate(
     caster = ReferenceCaster(V, F)
     per_frame, diffs, refs = [], [], []
     for i, (ours, cam) in enumerate(zip(frames, cameras)):
-        ref = caster.render(cam)
-        _, dirs = cam.rays()
-        metrics, diff = compare_frame(ours, ref, dirs, h)
+        rays = cam.rays()
+        ref = caster.render(cam, rays)
+        metrics, diff = compare_frame(ours, ref, rays[1], h)
         per_frame.append({"frame": i, **metrics})
         diffs.append(diff)
         refs.append(ref)
@@ -388,16 +390,16 @@ def read_frame_exr(path: Path) -> Frame:
         raise BakeError(path, STAGE, "cannot read the frame's pixels")
     pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
 
-    def ch(name: str) -> np.ndarray:
-        if name not in names:
-            raise BakeError(path, STAGE, f"the frame has no {name!r} channel (has {', '.join(names)})")
-        return pixels[..., names.index(name)].astype(np.float64)
+    def ch(*want: str) -> np.ndarray:
+        missing = [c for c in want if c not in names]
+        if missing:
+            raise BakeError(path, STAGE, f"the frame has no {missing[0]!r} channel (has {', '.join(names)})")
+        idx = [names.index(c) for c in want]
+        return pixels[..., idx[0]] if len(idx) == 1 else pixels[..., idx]
 
     z = ch("Z")
     hit = np.isfinite(z) & (z > 0) & (z < 1e30)
-    normal = np.stack([ch("N.x"), ch("N.y"), ch("N.z")], axis=-1)
-    rgb = np.stack([ch("R"), ch("G"), ch("B")], axis=-1).astype(np.float32)
-    return Frame(hit, np.where(hit, z, np.inf), normal, rgb)
+    return Frame(hit, np.where(hit, z, np.inf), ch("N.x", "N.y", "N.z"), ch("R", "G", "B"))
 
 
 def _to_uint8(rgb: np.ndarray) -> np.ndarray:

@@ -79,7 +79,7 @@ def summary_row(name: str, source: str | Path, mesh_dir: Path) -> dict[str, Any]
         watertight_before=before.get("watertight", ""),
         faces_before=before.get("faces", ""),
         faces_after=after.get("faces", ""),
-        repair_s=_fmt(rep.get("seconds")),
+        repair_s=_fmt(rep.get("timings", {}).get("total_s")),
     )
     if bake:
         sizes, secs, errs = bake.get("sizes", {}), bake.get("seconds", {}), bake.get("errors", {})

@@ -1,0 +1,110 @@
+"""End to end through Snakemake: good and bad meshes in one batch, summary, atomic outputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meshes import icosphere
+
+pytestmark = pytest.mark.slow
+
+
+def _write_obj(path: Path, V: np.ndarray, F: np.ndarray) -> Path:
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in V]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _sdfbake(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "sdfbake.pipeline.cli", *args]
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    root = tmp_path_factory.mktemp("batch")
+    meshes = root / "meshes"
+    meshes.mkdir()
+    V, F = icosphere(3)
+    _write_obj(meshes / "ball.obj", V, F)
+    (meshes / "noise.ply").write_bytes(np.random.default_rng(0).bytes(3000))
+    (meshes / "empty.stl").write_bytes(b"")
+    manifest = root / "list.txt"
+    manifest.write_text(f"{meshes}\n{root / 'missing.obj'}\n")
+    out = root / "out"
+    proc = _sdfbake("bake", str(manifest), "-o", str(out), "-j", "2", "--until", "tile",
+                    "--resolution", "64", cwd=root)
+    return proc, out
+
+
+def test_batch_finishes_the_good_mesh_and_reports_the_bad_ones(batch):
+    proc, out = batch
+    assert proc.returncode == 2, proc.stdout + proc.stderr  # some meshes failed, batch finished
+    rows = {r["name"]: r for r in csv.DictReader(open(out / "summary.csv"))}
+    assert set(rows) == {"ball", "noise", "empty", "missing"}
+    assert rows["ball"]["status"] == "ok"
+    for name, problem in [("noise", "noise.ply"), ("empty", "empty"), ("missing", "not found")]:
+        assert rows[name]["status"] == "failed"
+        assert rows[name]["failed_stage"] == "repair"
+        assert problem in rows[name]["reason"].lower()
+        assert f"{name}." in rows[name]["reason"]  # names the file
+
+
+def test_failed_meshes_leave_no_partial_outputs(batch):
+    _, out = batch
+    for name in ("noise", "empty", "missing"):
+        left = sorted(p.name for p in (out / name).iterdir() if p.is_file())
+        assert left == ["error.json"], left
+    leftovers = [p for p in out.rglob(".*") if p.is_file() and p.name.startswith(".") and
+                 not p.name.startswith(".sdfbake") and ".snakemake" not in p.parts]
+    assert leftovers == []
+
+
+def test_good_mesh_has_every_output_and_a_loadable_grid(batch):
+    import sdfbake
+
+    _, out = batch
+    d = out / "ball"
+    for f in ("repaired.ply", "repair.json", "sdf.json", "sdf.safetensors", "sdf.vdb", "bake.json"):
+        assert (d / f).is_file(), f
+    assert not (d / "sdf_exact.npz").exists()  # temp() hand-over removed
+    bake = json.loads((d / "bake.json").read_text())
+    assert bake["resolution"] == 64 and bake["counts"]["bricks"] > 0
+    assert bake["errors"]["quant_max_error_voxels"] <= 0.1
+    grid = sdfbake.load_grid(d / "sdf.safetensors")
+    # the unit icosphere's centre (world origin) is inside, at depth ~1
+    assert grid.sample(np.zeros((1, 3)))[0] < 0
+    assert grid.sample(np.array([[0.0, 0.0, 0.999]]))[0] == pytest.approx(0.0, abs=2 * grid.voxel_size)
+    info = _sdfbake("info", str(d / "sdf.safetensors"), cwd=out)
+    assert info.returncode == 0 and "64³" in info.stdout
+
+
+def test_bad_config_is_a_clear_error(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("sdf: {resolution: 65}\ninputs: [x.obj]\n")
+    proc = _sdfbake("bake", "--config", str(cfg), "-o", str(tmp_path / "o"), cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "sdf.resolution" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_snakefile_runs_directly_with_snakemake(tmp_path):
+    """`snakemake -c2` with a config file works without the CLI (dry run)."""
+    V, F = icosphere(2)
+    mesh = _write_obj(tmp_path / "s.obj", V, F)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"inputs: [{mesh}]\noutput: res\nsdf: {{resolution: 64}}\n")
+    snakefile = Path(__file__).parents[1] / "Snakefile"
+    proc = subprocess.run([sys.executable, "-m", "snakemake", "-s", str(snakefile), "--configfile",
+                           str(cfg), "-n", "-c2"], cwd=tmp_path, capture_output=True, text=True,
+                          env={**os.environ}, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "repair" in proc.stdout and "tile" in proc.stdout
