@@ -17,9 +17,19 @@ validate(config, str(PIPELINE / "schema.yaml"))
 
 
 include: str(PIPELINE / "rules" / "common.smk")
-include: str(PIPELINE / "rules" / "repair.smk")
-include: str(PIPELINE / "rules" / "sdf.smk")
-include: str(PIPELINE / "rules" / "tile.smk")
+
+
+if SHARDED:  # large batches: one job per shard of meshes
+
+    include: str(PIPELINE / "rules" / "shard.smk")
+
+else:  # one job per mesh and stage
+
+    include: str(PIPELINE / "rules" / "repair.smk")
+    include: str(PIPELINE / "rules" / "sdf.smk")
+    include: str(PIPELINE / "rules" / "tile.smk")
+    include: str(PIPELINE / "rules" / "turntable.smk")
+    include: str(PIPELINE / "rules" / "validate.smk")
 
 
 rule all:

@@ -22,6 +22,18 @@ class ConfigError(ValueError):
 
 
 @dataclass(frozen=True)
+class BatchConfig:
+    shard_size: int = 0
+    auto_shard_above: int = 500
+
+    def shard_size_for(self, n_meshes: int) -> int:
+        """Meshes per job for a batch of ``n_meshes`` (1: one job per mesh and stage)."""
+        if self.shard_size:
+            return self.shard_size
+        return 200 if n_meshes > self.auto_shard_above else 1
+
+
+@dataclass(frozen=True)
 class RepairConfig:
     padding: float = 0.05
     merge_tolerance: float = 1.0e-6
@@ -70,6 +82,7 @@ class Config:
     inputs: tuple[str, ...] = ()
     output: str = "results"
     stop_after: str = "validate"
+    batch: BatchConfig = field(default_factory=BatchConfig)
     repair: RepairConfig = field(default_factory=RepairConfig)
     sdf: SdfConfig = field(default_factory=SdfConfig)
     tile: TileConfig = field(default_factory=TileConfig)
@@ -83,6 +96,7 @@ class Config:
 
 
 _SECTIONS = {
+    "batch": BatchConfig,
     "repair": RepairConfig,
     "sdf": SdfConfig,
     "tile": TileConfig,

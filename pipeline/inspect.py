@@ -13,8 +13,9 @@ The scene, all in **world** units:
 - checkboxes (bottom left) toggling each layer, and a readout (top left) of the stored distance
   under the cursor.
 
-``--screenshot`` renders the same layers off-screen (static slices through the centre instead
-of the widgets) and writes a PNG.
+``--screenshot`` renders the same layers off-screen and writes a PNG: static slices through the
+centre instead of the widgets, and the isosurface cut away in the octant facing the camera so
+the slices show the inside.
 """
 
 from __future__ import annotations
@@ -180,11 +181,19 @@ def build_scene(plotter: Any, inputs: SceneInputs, show_far: bool = False, inter
     lo, hi = (np.asarray(b, dtype=np.float64) for b in grid.bounds)
     vol = field_volume(grid)
     iso = isosurface(grid, vol if grid.resolution <= DENSE_MAX_N else None)
-    # colour range: symmetric about 0, a quarter of the domain (far bounds beyond saturate)
-    c = 0.25 * float((hi - lo).max())
+    # colour range: symmetric about 0, as deep as the deepest inside point (so the inside spans
+    # the whole red half); the outside saturates at that distance
+    values = np.asarray(vol.point_data["distance"])
+    finite = values[np.isfinite(values)]
+    deepest = float(-finite.min()) if finite.size and finite.min() < 0 else 0.0
+    c = max(deepest, 4.0 * _band_voxels(grid) * grid.voxel_size)
     slice_kw = {"scalars": "distance", "cmap": "RdBu", "clim": (-c, c), "show_scalar_bar": True,
                 "scalar_bar_args": {"title": "signed distance (world)"}}
     actors: dict[str, Any] = {}
+    if iso.n_points and not interactive:
+        # a cutaway: the octant facing the 'iso' camera is removed so the slices show inside
+        mid = 0.5 * (lo + hi)
+        iso = iso.clip_box((mid[0], hi[0], mid[1], hi[1], mid[2], hi[2]), invert=True).extract_surface(algorithm="dataset_surface")
     if iso.n_points:
         actors["isosurface"] = plotter.add_mesh(iso, color=COLORS["isosurface"], smooth_shading=True)
     if interactive:
@@ -211,6 +220,11 @@ def build_scene(plotter: Any, inputs: SceneInputs, show_far: bool = False, inter
     plotter.camera_position = "iso"
     plotter.reset_camera()
     return actors
+
+
+def _band_voxels(grid: Any) -> float:
+    v = grid.metadata.get("band_voxels", 3.0)
+    return float(json.loads(v) if isinstance(v, str) else v)
 
 
 def _describe(grid: Any, inputs: SceneInputs) -> str:

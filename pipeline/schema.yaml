@@ -19,6 +19,23 @@ properties:
     description: Last stage of the chain repair → sdf → tile → turntable → validate (the report is always written).
     enum: [repair, sdf, tile, turntable, validate]
     default: validate
+  batch:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      shard_size:
+        description: >
+          Meshes per job. 0 = automatic: one job per mesh and stage for up to auto_shard_above
+          meshes, shards of 200 meshes above (a cluster then sees tens of jobs, not thousands).
+        type: integer
+        minimum: 0
+        default: 0
+      auto_shard_above:
+        description: With shard_size 0, batches larger than this are sharded.
+        type: integer
+        minimum: 1
+        default: 500
   repair:
     type: object
     additionalProperties: false

@@ -451,8 +451,10 @@ class MeshOracle:
         if self._pool is None:
             import multiprocessing as mp
 
-            # spawn: safe whatever threads the caller runs, and each worker reads IGL_NUM_THREADS
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+            # fork where there is one: no re-import of the caller's __main__ (scripts need no
+            # main guard) and no interpreter start-up per worker
+            start = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context(start),
                                              initializer=_worker_init, initargs=(self.V, self.F))
         chunk = max(4096, min(CHUNK_POINTS, -(-n // (4 * self.workers))))
         fn = _worker_unsigned if method == "unsigned_distance" else _worker_inside

@@ -10,18 +10,20 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from sdfbake.pipeline.atomic import atomic_path, write_json
+from sdfbake.pipeline.atomic import atomic_path, write_bytes, write_json
 from sdfbake.pipeline.errors import BakeError
 
 log = logging.getLogger("sdfbake.stages")
@@ -92,44 +94,42 @@ def load_sparse(path: Path) -> Any:
     return SparseSdf(**arrays, **scalars)
 
 
-# ---- stages --------------------------------------------------------------------------------------
+# ---- stages: each takes (src, mesh_dir, config section, threads) ------------------------------
 
-def stage_repair(args: argparse.Namespace) -> None:
+def stage_repair(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import RepairConfig
     from sdfbake.pipeline.repair import repair_file
 
-    cfg = RepairConfig(**json.loads(args.cfg))
-    repair_file(args.src, args.out_dir / "repaired.ply", args.out_dir / "repair.json", cfg)
+    repair_file(src, d / "repaired.ply", d / "repair.json", RepairConfig(**section))
 
 
-def stage_sdf(args: argparse.Namespace) -> None:
+def stage_sdf(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import SdfConfig
     from sdfbake.pipeline.meshio import load_mesh
     from sdfbake.pipeline.sdf import compute_sdf
 
-    cfg = dataclasses.replace(SdfConfig(**json.loads(args.cfg)), workers=args.threads)
+    cfg = dataclasses.replace(SdfConfig(**section), workers=threads)
     t0 = time.perf_counter()
-    V, F = load_mesh(args.out_dir / "repaired.ply")
-    sparse = compute_sdf(V, F, cfg, path=args.src, progress=_progress("sdf"))
+    V, F = load_mesh(d / "repaired.ply")
+    sparse = compute_sdf(V, F, cfg, path=src, progress=_progress("sdf"))
     seconds = time.perf_counter() - t0
-    save_sparse(args.out_dir / "sdf_exact.npz", sparse)
-    write_json(args.out_dir / "sdf.json", {"seconds": seconds, "config": dataclasses.asdict(cfg),
-                                          **_jsonable(sparse.report)})
+    save_sparse(d / "sdf_exact.npz", sparse)
+    write_json(d / "sdf.json", {"seconds": seconds, "config": dataclasses.asdict(cfg),
+                                **_jsonable(sparse.report)})
 
 
-def stage_tile(args: argparse.Namespace) -> None:
+def stage_tile(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import TileConfig
     from sdfbake.pipeline.grid import load_grid
     from sdfbake.pipeline.tile import tile_file
 
-    cfg = TileConfig(**json.loads(args.cfg))
-    d = args.out_dir
+    cfg = TileConfig(**section)
     repair = json.loads((d / "repair.json").read_text())
     sdf_report = json.loads((d / "sdf.json").read_text())
     world_from_canonical = np.asarray(repair["world_from_canonical"], dtype=np.float64)
     sparse = load_sparse(d / "sdf_exact.npz")
     t0 = time.perf_counter()
-    tile_report = tile_file(sparse, d / "sdf.safetensors", world_from_canonical, cfg.bits, args.src)
+    tile_report = tile_file(sparse, d / "sdf.safetensors", world_from_canonical, cfg.bits, src)
     t_tile = time.perf_counter() - t0
     grid = load_grid(d / "sdf.safetensors")
     t_vdb = None
@@ -140,11 +140,10 @@ def stage_tile(args: argparse.Namespace) -> None:
         write_vdb(d / "sdf.vdb", grid)
         t_vdb = time.perf_counter() - t0
     n = grid.resolution
-    n_bricks = int(grid.tensors["brick_data"].shape[0])
     grid_bytes = (d / "sdf.safetensors").stat().st_size
     bake = {
         "name": d.name,
-        "source": args.src,
+        "source": src,
         "source_sha256": repair.get("source_sha256"),
         "repair_path": repair.get("report", {}).get("path"),
         "resolution": n,
@@ -152,23 +151,92 @@ def stage_tile(args: argparse.Namespace) -> None:
         "bits": cfg.bits,
         "seconds": {"repair": repair.get("report", {}).get("timings", {}).get("total_s"),
                     "sdf": sdf_report.get("seconds"), "tile": t_tile, "vdb": t_vdb},
-        "counts": {"bricks": n_bricks, "nodes": int(grid.tensors["node_child"].shape[0]),
+        "counts": {"bricks": grid.n_bricks, "nodes": grid.n_nodes,
                    "queries": sdf_report.get("queries")},
         "sizes": {"grid_bytes": grid_bytes,
                   "vdb_bytes": (d / "sdf.vdb").stat().st_size if cfg.vdb else None,
                   "bytes_per_dense_voxel": grid_bytes / float(n) ** 3,
-                  "bytes_per_brick_voxel": grid_bytes / max(1, n_bricks * 512)},
+                  "bytes_per_brick_voxel": grid_bytes / max(1, grid.n_bricks * 512)},
         "errors": _jsonable(tile_report),
         "grid_sha256": sha256_file(d / "sdf.safetensors"),
     }
     write_json(d / "bake.json", bake)
 
 
-STAGES: dict[str, Callable[[argparse.Namespace], None]] = {
-    "repair": stage_repair,
-    "sdf": stage_sdf,
-    "tile": stage_tile,
+def stage_turntable(src: str, d: Path, section: dict, threads: int) -> None:
+    from sdfbake.pipeline.config import RenderConfig
+    from sdfbake.renderer.turntable import render_turntable
+
+    render_turntable(d / "sdf.safetensors", d / "turntable", RenderConfig(**section),
+                     threads=threads, progress=_progress("turntable"))
+
+
+def stage_validate(src: str, d: Path, section: dict, threads: int) -> None:
+    from sdfbake.pipeline.config import ValidateConfig
+    from sdfbake.pipeline.validate import main_validate
+
+    main_validate(d, ValidateConfig(**section), source=src)
+
+
+# stage → (function, config section, the file that marks it complete)
+STAGES: dict[str, tuple[Callable[[str, Path, dict, int], None], str, str]] = {
+    "repair": (stage_repair, "repair", "repair.json"),
+    "sdf": (stage_sdf, "sdf", "sdf.json"),
+    "tile": (stage_tile, "tile", "bake.json"),
+    "turntable": (stage_turntable, "render", "turntable/render.json"),
+    "validate": (stage_validate, "validate", "validation.json"),
 }
+ORDER = list(STAGES)
+
+
+def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threads: int) -> dict:
+    """Every stage of one mesh up to ``stop_after``, skipping those already complete for this
+    config (a shard job after a crash redoes only what was unfinished). Returns a status dict."""
+    key = config_key(config)
+    stamps = d / ".stages"
+    for stage in ORDER[: ORDER.index(stop_after) + 1]:
+        fn, section, marker = STAGES[stage]
+        stamp = stamps / f"{stage}.key"
+        done = (d / marker).exists() and stamp.exists() and stamp.read_text() == key
+        # the sdf → tile hand-over is temporary: a finished tile needs no sdf_exact.npz
+        if stage == "sdf" and done and not (d / "sdf_exact.npz").exists():
+            done = (d / "bake.json").exists() and (stamps / "tile.key").exists() and \
+                (stamps / "tile.key").read_text() == key
+        if done:
+            continue
+        body = functools.partial(fn, src, d, config.get(section, {}), threads)
+        rc = run_guarded(stage, d, src, body)
+        if rc != 0:
+            return {"name": name, "status": "failed", "stage": stage}
+        stamps.mkdir(exist_ok=True)
+        write_bytes(stamp, key.encode())
+        # a stage that reran invalidates what follows
+        for later in ORDER[ORDER.index(stage) + 1:]:
+            (stamps / f"{later}.key").unlink(missing_ok=True)
+    if ORDER.index(stop_after) >= ORDER.index("tile"):
+        (d / "sdf_exact.npz").unlink(missing_ok=True)
+    return {"name": name, "status": "ok"}
+
+
+def config_key(config: dict) -> str:
+    stable = {k: v for k, v in config.items() if k not in ("inputs", "output", "stop_after")}
+    return hashlib.sha256(json.dumps(stable, sort_keys=True).encode()).hexdigest()
+
+
+def run_shard(shard_file: Path, config_file: Path, out: Path, threads: int) -> int:
+    """A shard job: the chain for each of its meshes in turn; ``out`` lists how each ended."""
+    import yaml
+
+    meshes = json.loads(shard_file.read_text())
+    config = yaml.safe_load(config_file.read_text())
+    stop_after = config.get("stop_after", "validate")
+    root = out.parent.parent  # <output>/shards/<k>.json
+    statuses = []
+    for i, (name, src) in enumerate(meshes):
+        log.info("shard %s: mesh %d/%d: %s", shard_file.stem, i + 1, len(meshes), name)
+        statuses.append(run_chain(name, src, root / name, config, stop_after, threads))
+    write_json(out, {"meshes": statuses})
+    return 0
 
 
 def _progress(stage: str) -> Callable[[int, int, str], None]:
@@ -189,14 +257,26 @@ def _jsonable(obj: Any) -> Any:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sdfbake.pipeline.stages", description=__doc__)
-    p.add_argument("stage", choices=sorted(STAGES))
-    p.add_argument("--src", required=True, help="the original mesh file")
-    p.add_argument("--out-dir", type=Path, required=True, help="results/<name>")
-    p.add_argument("--cfg", default="{}", help="the stage's config section, JSON")
-    p.add_argument("--threads", type=int, default=1)
+    sub = p.add_subparsers(dest="command", required=True)
+    for name in ORDER:
+        q = sub.add_parser(name, help=f"the {name} stage of one mesh")
+        q.add_argument("--src", required=True, help="the original mesh file")
+        q.add_argument("--out-dir", type=Path, required=True, help="<output>/<name>")
+        q.add_argument("--cfg", default="{}", help="the stage's config section, JSON")
+        q.add_argument("--threads", type=int, default=1)
+    sh = sub.add_parser("shard", help="every stage of a shard of meshes")
+    sh.add_argument("--shard-file", type=Path, required=True, help="JSON list of [name, source]")
+    sh.add_argument("--config", type=Path, required=True, help="the workflow config (YAML)")
+    sh.add_argument("--out", type=Path, required=True, help="<output>/shards/<k>.json")
+    sh.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return run_guarded(args.stage, args.out_dir, args.src, lambda: STAGES[args.stage](args))
+    if args.command == "shard":
+        return run_shard(args.shard_file, args.config, args.out, args.threads)
+    fn = STAGES[args.command][0]
+    section = json.loads(args.cfg)
+    return run_guarded(args.command, args.out_dir, args.src,
+                       lambda: fn(args.src, args.out_dir, section, args.threads))
 
 
 if __name__ == "__main__":

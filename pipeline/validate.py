@@ -29,12 +29,13 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from sdfbake.pipeline.atomic import atomic_path, write_json
 from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
@@ -290,30 +291,32 @@ def judge(numbers: dict[str, Any], cfg: ValidateConfig) -> list[str]:
 def validate(
     grid: Any,
     repaired: tuple[np.ndarray, np.ndarray],
-    frames: list[Frame],
+    frames: Sequence[Frame],
     cameras: list[Any],
     cfg: ValidateConfig,
     original: tuple[np.ndarray, np.ndarray] | None = None,
     seed: int = 0,
-) -> tuple[dict[str, Any], list[np.ndarray], list[Frame]]:
+    keep: Sequence[int] = (),
+) -> tuple[dict[str, Any], list[np.ndarray], dict[int, Frame]]:
     """The pure core: grid (``.sample``, ``.voxel_size``, ``.resolution``, ``.origin``,
-    ``.metadata['band_voxels']``), the repaired mesh in **world** coordinates, our frames and
-    their cameras. Returns the numbers (with ``passed``/``reasons``), the diff heatmaps and the
-    reference frames."""
+    ``.metadata['band_voxels']``), the repaired mesh in **world** coordinates, our frames (read
+    one at a time, so a lazy sequence keeps memory flat) and their cameras. Returns the numbers
+    (with ``passed``/``reasons``), the diff heatmaps and the reference frames listed in ``keep``."""
     if len(frames) != len(cameras):
         raise ValueError(f"{len(frames)} frames but {len(cameras)} cameras")
     V, F = repaired
     h = float(grid.voxel_size)
     rng = np.random.default_rng(seed)
     caster = ReferenceCaster(V, F)
-    per_frame, diffs, refs = [], [], []
-    for i, (ours, cam) in enumerate(zip(frames, cameras)):
+    per_frame, diffs, refs = [], [], {}
+    for i, cam in enumerate(cameras):
         rays = cam.rays()
         ref = caster.render(cam, rays)
-        metrics, diff = compare_frame(ours, ref, rays[1], h)
+        metrics, diff = compare_frame(frames[i], ref, rays[1], h)
         per_frame.append({"frame": i, **metrics})
         diffs.append(diff)
-        refs.append(ref)
+        if i in keep:
+            refs[i] = ref
     numbers: dict[str, Any] = summarize_frames(per_frame)
     if per_frame:
         numbers["iou_min_frame"] = int(np.argmin([f["iou"] for f in per_frame]))
@@ -402,6 +405,19 @@ def read_frame_exr(path: Path) -> Frame:
     return Frame(hit, np.where(hit, z, np.inf), ch("N.x", "N.y", "N.z"), ch("R", "G", "B"))
 
 
+class _ExrFrames(Sequence):
+    """Our frames, read from their EXR files on access (one in memory at a time)."""
+
+    def __init__(self, paths: list[Path]):
+        self.paths = paths
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i: int) -> Frame:  # type: ignore[override]
+        return read_frame_exr(self.paths[i])
+
+
 def _to_uint8(rgb: np.ndarray) -> np.ndarray:
     """Display RGB in [0, 1] (what the tracer writes) → 8 bits."""
     return (np.clip(np.nan_to_num(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
@@ -423,7 +439,7 @@ def panel_image(ours: list[np.ndarray], refs: list[np.ndarray], diffs: list[np.n
         return np.asarray(Image.fromarray(a).resize((max(1, round(w * cell / h)), cell), Image.BILINEAR))
 
     rows = []
-    for a, b, c in zip(ours, refs, diffs):
+    for a, b, c in zip(ours, refs, diffs, strict=True):
         cells = [fit(a), fit(b), fit(c)]
         gap = np.full((cell, 4, 3), 255, np.uint8)
         rows.append(np.hstack([cells[0], gap, cells[1], gap, cells[2]]))
@@ -462,17 +478,19 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
     except BakeError as exc:  # the source may have moved since the bake: report, don't fail
         log.warning("original mesh unavailable, no Hausdorff distance: %s", exc)
     cameras = cameras_from_render_json(render)
-    frames = [read_frame_exr(d / "turntable" / f"frame_{i:03d}.exr") for i in range(len(cameras))]
+    frames = _ExrFrames([d / "turntable" / f"frame_{i:03d}.exr" for i in range(len(cameras))])
+    for f in frames.paths:
+        if not f.exists():
+            raise BakeError(f, STAGE, "missing turntable frame", "re-run the turntable stage")
+    pick = sorted(set(np.linspace(0, len(cameras), PANEL_FRAMES, endpoint=False).astype(int).tolist()))
     t_inputs = time.perf_counter() - t0
-    numbers, diffs, refs = validate(grid, (V, F), frames, cameras, cfg, original)
+    numbers, diffs, refs = validate(grid, (V, F), frames, cameras, cfg, original, keep=pick)
 
     vdir = d / "validation"
     for i, img in enumerate(diffs):
         write_png(vdir / f"diff_{i:03d}.png", img)
-    pick = sorted(set(np.linspace(0, len(frames), PANEL_FRAMES, endpoint=False).astype(int).tolist()))
-    if frames:
-        ours_imgs = [_to_uint8(frames[i].rgb) if frames[i].rgb is not None else shade(frames[i], cameras[i].rays()[1])
-                     for i in pick]
+    if cameras:
+        ours_imgs = [_to_uint8(frames[i].rgb) for i in pick]
         ref_imgs = [shade(refs[i], cameras[i].rays()[1]) for i in pick]
         write_png(vdir / "panel.png", panel_image(ours_imgs, ref_imgs, [diffs[i] for i in pick]))
     seconds = time.perf_counter() - t0
@@ -487,7 +505,7 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
         "seconds_inputs": t_inputs,
         "bake_render_seconds": produce_s or None,
         "cost_ratio": seconds / produce_s if produce_s else None,
-        "panel": "validation/panel.png" if frames else None,
+        "panel": "validation/panel.png" if cameras else None,
         "config": dataclasses.asdict(cfg),
         **numbers,
     }

@@ -7,10 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-pv = pytest.importorskip("pyvista")
-
+import pyvista as pv
 from meshes import icosphere
+
 from sdfbake.pipeline import inspect as insp
 from sdfbake.pipeline.grid import load_grid
 from sdfbake.pipeline.meshio import save_ply
@@ -56,8 +55,7 @@ def result_dir(tmp_path_factory) -> Path:
     M = np.eye(4)
     M[:3, :3] *= 2.0
     M[:3, 3] = [-1.0, 0.5, 3.0]
-    tensors, meta, _ = quantize(build_sparse(_torus, 64), 8, M)
-    write_grid(d / "sdf.safetensors", tensors, meta)
+    _bake(d, 64, M)
     V, F = _torus_mesh()
     save_ply(d / "repaired.ply", V, F)
     Vs, Fs = icosphere(2, 0.2, CENTER)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+
 from sdfbake.pipeline.report import render_html, report_row, write_report
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from meshes import icosphere
+
 from sdfbake.pipeline import validate as val
 from sdfbake.pipeline.config import RenderConfig, ValidateConfig
 from sdfbake.pipeline.grid import load_grid
@@ -108,7 +109,10 @@ def test_field_check_against_closed_form():
     rng = np.random.default_rng(1)
     cfg = ValidateConfig(samples=4000)
     h = 1 / 64
-    exact = lambda p: np.linalg.norm(p - C, axis=1) - R
+
+    def exact(p):
+        return np.linalg.norm(p - C, axis=1) - R
+
     good = val.field_check(exact, V, F, np.zeros(3), np.ones(3), h, 3 * h, cfg, rng)
     assert good["field_max_error_voxels"] < 0.1 and good["sign_errors"] == 0
     assert good["conservative_violations"] == 0 and good["samples_in_band"] > 1000
@@ -142,7 +146,7 @@ def test_cameras_are_the_turntables(good_dir):
     b = render["bounds"]
     expect = turntable(b["center"], b["radius"], RENDER.frames, RENDER.elevation, RENDER.fov, RENDER.size)
     assert len(cams) == RENDER.frames
-    for a, e in zip(cams, expect):
+    for a, e in zip(cams, expect, strict=True):
         np.testing.assert_allclose(a.rays()[1], e.rays()[1], atol=1e-12)
 
 

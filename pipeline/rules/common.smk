@@ -1,6 +1,7 @@
 # Shared by every rule: the typed config, the mesh table, paths, and the batch summary.
 import json
 import sys
+from pathlib import Path
 
 from sdfbake.pipeline.config import from_dict
 from sdfbake.pipeline.sources import resolve_inputs
@@ -10,10 +11,14 @@ CFG = from_dict(config, "workflow config")
 OUT = CFG.output.rstrip("/") or "."
 PY = sys.executable
 SOURCES = {s.name: s.path for s in resolve_inputs(CFG.inputs)}
+SHARD_SIZE = CFG.batch.shard_size_for(len(SOURCES))
+SHARDED = SHARD_SIZE > 1
 STAGE_OUTPUT = {
     "repair": "repair.json",
     "sdf": "sdf.json",
     "tile": "bake.json",
+    "turntable": "turntable/render.json",
+    "validate": "validation.json",
 }
 
 wildcard_constraints:
@@ -25,8 +30,9 @@ def mesh_dir(name):
 
 
 def final_targets():
-    last = CFG.stop_after if CFG.stop_after in STAGE_OUTPUT else "tile"
-    return [f"{mesh_dir(n)}/{STAGE_OUTPUT[last]}" for n in SOURCES]
+    if SHARDED:
+        return [f"{OUT}/shards/{k}.json" for k in SHARDS]
+    return [f"{mesh_dir(n)}/{STAGE_OUTPUT[CFG.stop_after]}" for n in SOURCES]
 
 
 def source_input(wildcards):
@@ -48,3 +54,9 @@ def stage_cmd(stage):
 
 def finish_batch():
     wf.write_summary(OUT, SOURCES)
+    try:
+        from sdfbake.pipeline.report import write_report
+
+        write_report(OUT, SOURCES)
+    except Exception as exc:  # the report must never hide the summary
+        print(f"sdfbake: report not written: {exc}", file=sys.stderr)
