@@ -3,6 +3,8 @@
     sdfbake bake INPUT... -o OUT [--config F] [-j N] [--until STAGE]
     sdfbake info FILE
     sdfbake render GRID [-o DIR] [--frames 36] [--size 512] [--elevation 20] [--mode frustum|pixel]
+    sdfbake validate RESULT_DIR...
+    sdfbake inspect RESULT_DIR_OR_GRID [--screenshot out.png]
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from pathlib import Path
 import yaml
 
 from sdfbake.pipeline.config import ConfigError, load_config
+from sdfbake.pipeline.errors import BakeError
 
 log = logging.getLogger("sdfbake")
 
@@ -69,6 +72,46 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_render(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from sdfbake.pipeline.config import RenderConfig, load_config
+    from sdfbake.renderer.turntable import render_turntable
+
+    base = load_config(args.config).render if args.config else RenderConfig()
+    changes = {k: v for k, v in (("frames", args.frames), ("size", args.size),
+                                 ("elevation", args.elevation), ("mode", args.mode)) if v is not None}
+    cfg = dataclasses.replace(base, **changes)
+    grid = Path(args.grid)
+    out = Path(args.output) if args.output else grid.parent / "turntable"
+    stats = render_turntable(grid, out, cfg, threads=args.threads)
+    print(f"{cfg.frames} frames in {stats.get('total_seconds', 0):.2f} s → {out}")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from sdfbake.pipeline.config import load_config
+    from sdfbake.pipeline.validate import main_validate
+
+    cfg = load_config(args.config).validate if args.config else None
+    worst = 0
+    for d in args.result_dirs:
+        v = main_validate(d, cfg, threads=args.threads)
+        verdict = "pass" if v["passed"] else "FAIL: " + "; ".join(v.get("reasons", []))
+        print(f"{d}: {verdict}")
+        worst = max(worst, 0 if v["passed"] else 1)
+    return worst
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from sdfbake.pipeline.inspect import inspect
+
+    shot = inspect(args.path, screenshot=args.screenshot, show_far=args.far)
+    if shot:
+        print(shot)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sdfbake", description="Bake meshes into sparse quantized SDF grids.")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -89,6 +132,29 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="print a grid file's metadata and sizes")
     i.add_argument("files", nargs="+")
     i.set_defaults(func=cmd_info)
+
+    r = sub.add_parser("render", help="render a turntable of a grid with the compiled tracer")
+    r.add_argument("grid", help="sdf.safetensors or an OpenVDB .vdb level set")
+    r.add_argument("-o", "--output", help="folder (default: turntable/ beside the grid)")
+    r.add_argument("--config", help="take the render section of this config")
+    r.add_argument("--frames", type=int)
+    r.add_argument("--size", type=int)
+    r.add_argument("--elevation", type=float)
+    r.add_argument("--mode", choices=["frustum", "pixel"])
+    r.add_argument("--threads", type=int, default=0, help="0 = all cores")
+    r.set_defaults(func=cmd_render)
+
+    v = sub.add_parser("validate", help="check result folders against their meshes")
+    v.add_argument("result_dirs", nargs="+", help="results/<name> folders")
+    v.add_argument("--config", help="take the validate section (thresholds) of this config")
+    v.add_argument("--threads", type=int, default=2)
+    v.set_defaults(func=cmd_validate)
+
+    n = sub.add_parser("inspect", help="look into a grid in a pyvista window")
+    n.add_argument("path", help="a results/<name> folder or a grid file")
+    n.add_argument("--screenshot", help="render the scene off-screen to this PNG instead")
+    n.add_argument("--far", action="store_true", help="also outline the coarse far-field cells")
+    n.set_defaults(func=cmd_inspect)
     return p
 
 
@@ -98,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(message)s")
     try:
         return args.func(args)
+    except BakeError as exc:
+        print(f"sdfbake: error: {exc}", file=sys.stderr)
+        return 2
     except (ConfigError, ValueError, OSError) as exc:
         # Errors a user can act on; everything from the stages already names its file.
         print(f"sdfbake: error: {exc}", file=sys.stderr)

@@ -182,67 +182,75 @@ def _sample_keys(brick_coord: np.ndarray, n_cells: int) -> np.ndarray:
     return base[:, None] + local.reshape(1, -1)
 
 
-def _keys_to_points(keys: np.ndarray, n_cells: int) -> tuple[np.ndarray, np.ndarray]:
-    """(integer sample coords (n,3) int64, canonical positions (n,3) float64)."""
+def _keys_to_points(keys: np.ndarray, n_cells: int) -> np.ndarray:
+    """Canonical positions (n,3) float64 of linear sample indices."""
     n1 = n_cells + 1
     ijk = np.stack([keys // (n1 * n1), (keys // n1) % n1, keys % n1], axis=1)
-    return ijk, ijk / float(n_cells)
+    return ijk / float(n_cells)
 
 
-def _stride_level(ijk: np.ndarray) -> np.ndarray:
-    """Largest s ∈ {1, 2, 4, 8} dividing all three coordinates of each sample."""
-    level = np.full(len(ijk), 8, dtype=np.int64)
-    for s in (4, 2, 1):
-        level[np.any(ijk % (2 * s) != 0, axis=1)] = s
-    return level
-
-
-def _propagate_signs(keys: np.ndarray, ijk: np.ndarray, points: np.ndarray, unsigned: np.ndarray,
-                     voxel_size: float, inside: Callable[[np.ndarray], np.ndarray]
-                     ) -> tuple[np.ndarray, int]:
-    """Side (True = inside) of every brick sample, querying ``inside`` for only a few.
+def _propagate_signs(inverse: np.ndarray, first: np.ndarray, points: np.ndarray,
+                     unsigned: np.ndarray, voxel_size: float,
+                     inside: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, int]:
+    """Side (True = inside) of every unique brick sample, querying ``inside`` for only a few.
 
     Samples are visited coarse to fine (lattices of stride 8, 4, 2, 1 inside each brick). A
-    sample q takes the side of a coarser neighbour p (one of the ≤ 8 corners of its stride-2s
-    cell) when ``|d(p)| > |p − q|`` — q then lies in p's surface-free ball, so it is on p's side
-    — and ``|d(p)| ≥ |d(q)|``, so the side always comes from a winding-number query at least as
-    far from the surface as q (where it is most reliable). Otherwise q is queried itself. Every
-    hop stays inside an empty ball, so the result can differ from per-point queries only where
-    the winding number crosses 0.5 off the surface: within a few voxels of a hole wider than
-    about two voxels. ``keys`` must be sorted. Returns (inside (n,) bool, queries made).
+    sample q takes the side of a coarser neighbour p (a corner of its stride-2s cell) when
+    ``|d(p)| > |p − q|`` — q then lies in p's surface-free ball, so it is on p's side — and
+    ``|d(p)| ≥ |d(q)|``, so the side always comes from a winding-number query at least as far
+    from the surface as q (where it is most reliable); of those, the farthest p. Otherwise q is
+    queried itself. Each hop stays in an empty ball, so the result can differ from per-point
+    queries only where the winding number crosses 0.5 off the surface: within a few voxels of
+    a hole wider than about two voxels.
+
+    Works on the (nb, 9, 9, 9) brick layout with strided slices. A sample shared by bricks has
+    the same candidate parents in each (they lie on the shared face or edge), so every copy
+    reaches the same decision and unresolved samples are queried once each.
+
+    ``inverse`` (nb, 729): unique index of each brick sample; ``first``: flat position in
+    ``inverse`` of each unique sample's first copy. Returns (inside (n_unique,) bool, queries).
     """
-    level = _stride_level(ijk)
-    side = np.zeros(len(keys), dtype=bool)
+    nb = inverse.shape[0]
+    inv = inverse.reshape(nb, 9, 9, 9)
+    dist = unsigned[inv]  # (nb, 9, 9, 9)
+    side = np.zeros((nb, 9, 9, 9), dtype=bool)
+    scratch = np.zeros(len(unsigned), dtype=bool)
     queried = 0
-    coarse = np.flatnonzero(level == 8)
-    side[coarse] = inside(points[coarse])
-    queried += len(coarse)
-    n1 = int(round(1.0 / voxel_size)) + 1
+
+    def query(uids: np.ndarray) -> np.ndarray:
+        nonlocal queried
+        u = np.unique(uids)
+        scratch[u] = inside(points[u])
+        queried += len(u)
+        return scratch[uids]
+
+    corners = (slice(None), slice(None, None, 8), slice(None, None, 8), slice(None, None, 8))
+    side[corners] = query(inv[corners].reshape(-1)).reshape(nb, 2, 2, 2)
     for s in (4, 2, 1):
-        q = np.flatnonzero(level == s)
-        if len(q) == 0:
-            continue
-        qc = ijk[q]
-        odd = (qc % (2 * s)) != 0  # axes on which q sits between two coarser samples
-        hop = voxel_size * s * np.sqrt(odd.sum(axis=1))
-        best_d = np.full(len(q), -1.0)
-        best_side = np.zeros(len(q), dtype=bool)
-        for corner in range(8):
-            sgn = np.array([1 if corner & 4 else -1, 1 if corner & 2 else -1, 1 if corner & 1 else -1])
-            pc = qc + odd * (sgn * s)
-            pk = (pc[:, 0] * n1 + pc[:, 1]) * n1 + pc[:, 2]
-            pi = np.searchsorted(keys, pk)
-            dp = unsigned[pi]
-            ok = (dp > hop * (1.0 + 1e-9)) & (dp >= unsigned[q]) & (dp > best_d)
-            best_d[ok] = dp[ok]
-            best_side[ok] = side[pi[ok]]
-        resolved = best_d >= 0.0
-        side[q[resolved]] = best_side[resolved]
-        rest = q[~resolved]
-        if len(rest):
-            side[rest] = inside(points[rest])
-            queried += len(rest)
-    return side, queried
+        view = (slice(None),) + (slice(None, None, s),) * 3
+        d_s, side_s, inv_s = dist[view], side[view], inv[view]
+        for pat in range(1, 8):
+            odd = [(pat >> (2 - axis)) & 1 for axis in range(3)]
+            target = (slice(None),) + tuple(slice(1, None, 2) if o else slice(0, None, 2) for o in odd)
+            hop = voxel_size * s * math.sqrt(sum(odd)) * (1.0 + 1e-9)
+            dq = d_s[target]
+            best_d = np.full(dq.shape, -1.0)
+            best_side = np.zeros(dq.shape, dtype=bool)
+            for corner in range(8):
+                if any((corner >> (2 - axis)) & 1 and not odd[axis] for axis in range(3)):
+                    continue  # even axes have one parent position only
+                parent = (slice(None),) + tuple(
+                    (slice(2, None, 2) if (corner >> (2 - axis)) & 1 else slice(0, -1, 2))
+                    if odd[axis] else slice(0, None, 2) for axis in range(3))
+                dp = d_s[parent]
+                ok = (dp > hop) & (dp >= dq) & (dp > best_d)
+                best_d[ok] = dp[ok]
+                best_side[ok] = side_s[parent][ok]
+            rest = best_d < 0.0
+            if rest.any():
+                best_side[rest] = query(inv_s[target][rest])
+            side_s[target] = best_side
+    return side.reshape(-1)[first], queried
 
 
 def build_sparse(oracle: Callable[[np.ndarray], np.ndarray], resolution: int,
@@ -340,14 +348,15 @@ def build_sparse(oracle: Callable[[np.ndarray], np.ndarray], resolution: int,
     # (c) every sample of every active brick, each shared sample once
     t0 = time.perf_counter()
     keys = _sample_keys(brick_coord, n_cells)
-    ukeys, inverse = np.unique(keys, return_inverse=True)
+    ukeys, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
     del keys
-    ijk, pts = _keys_to_points(ukeys, n_cells)
+    pts = _keys_to_points(ukeys, n_cells)
     if split:
         unsigned = np.asarray(oracle.unsigned_distance(pts), dtype=np.float64)
         note("samples", t0, len(pts))
         t0 = time.perf_counter()
-        side, sign_queries = _propagate_signs(ukeys, ijk, pts, unsigned, h, oracle.inside)
+        side, sign_queries = _propagate_signs(inverse.reshape(-1, 729), first, pts, unsigned, h,
+                                              oracle.inside)
         signed = np.where(side, -unsigned, unsigned)
         report["sign_queries"] = int(sign_queries + queries)
         note("signs", t0, sign_queries)

@@ -175,7 +175,7 @@ def stage_validate(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import ValidateConfig
     from sdfbake.pipeline.validate import main_validate
 
-    main_validate(d, ValidateConfig(**section), source=src)
+    main_validate(d, ValidateConfig(**section), source=src, threads=threads)
 
 
 # stage → (function, config section, the file that marks it complete)

@@ -30,6 +30,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -189,6 +190,25 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generato
     return p, normal
 
 
+def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Signed distance (n,) of points (n, 3) to the mesh V (m, 3), F: the magnitude is libigl's
+    exact point–triangle distance, the sign the exact generalized winding number (inside where
+    w > 1/2), negative inside.
+
+    Not ``igl.signed_distance``: with winding-number signs it returns ``w · |d|`` (w unclamped:
+    3 where a repaired mesh overlaps itself three times), and its pseudonormal sign assumes a
+    surface without self-intersections, which repair does not guarantee.
+    """
+    import igl
+
+    V = np.ascontiguousarray(V, np.float64)
+    F = np.ascontiguousarray(F, np.int64)
+    P = np.ascontiguousarray(points, np.float64)
+    d2, _, _ = igl.point_mesh_squared_distance(P, V, F)
+    w = igl.winding_number(V, F, P)
+    return np.where(w > 0.5, -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0))
+
+
 def field_check(
     sample: Callable[[np.ndarray], np.ndarray],
     V: np.ndarray,
@@ -200,14 +220,13 @@ def field_check(
     cfg: ValidateConfig,
     rng: np.random.Generator,
 ) -> dict[str, Any]:
-    """Compare ``sample(points (n, 3) world) -> (n,)`` with libigl's exact signed distance of the
-    (closed, outward) mesh V (world), F.
+    """Compare ``sample(points (n, 3) world) -> (n,)`` with the exact signed distance
+    (:func:`exact_signed_distance`) of the closed mesh V (world), F.
 
     Half of ``cfg.samples`` points are uniform in the box ``[box_lo, box_hi]``, half on the surface
     offset along the face normal by U(−band, band). All distances world units; errors reported
     in voxels. Conservativeness tolerance: ``cfg.max_field_error_voxels`` voxels.
     """
-    import igl
 
     n_uniform = cfg.samples // 2
     n_near = cfg.samples - n_uniform
@@ -215,7 +234,7 @@ def field_check(
     on, normal = sample_surface(V, F, n_near, rng)
     near = np.clip(on + normal * rng.uniform(-band, band, n_near)[:, None], box_lo, box_hi)
     points = np.vstack([uniform, near])
-    true, _, _, _ = igl.signed_distance(points, np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64))
+    true = exact_signed_distance(points, V, F)
     stored = np.asarray(sample(points), dtype=np.float64)
     h = voxel_size
     in_band = np.abs(true) <= band
@@ -297,26 +316,34 @@ def validate(
     original: tuple[np.ndarray, np.ndarray] | None = None,
     seed: int = 0,
     keep: Sequence[int] = (),
+    threads: int = 1,
 ) -> tuple[dict[str, Any], list[np.ndarray], dict[int, Frame]]:
     """The pure core: grid (``.sample``, ``.voxel_size``, ``.resolution``, ``.origin``,
     ``.metadata['band_voxels']``), the repaired mesh in **world** coordinates, our frames (read
     one at a time, so a lazy sequence keeps memory flat) and their cameras. Returns the numbers
-    (with ``passed``/``reasons``), the diff heatmaps and the reference frames listed in ``keep``."""
+    (with ``passed``/``reasons``), the diff heatmaps and the reference frames listed in ``keep``.
+    ``threads``: frames compared at once (results do not depend on it)."""
     if len(frames) != len(cameras):
         raise ValueError(f"{len(frames)} frames but {len(cameras)} cameras")
     V, F = repaired
     h = float(grid.voxel_size)
     rng = np.random.default_rng(seed)
     caster = ReferenceCaster(V, F)
-    per_frame, diffs, refs = [], [], {}
-    for i, cam in enumerate(cameras):
-        rays = cam.rays()
-        ref = caster.render(cam, rays)
+
+    def one(i: int) -> tuple[dict[str, Any], np.ndarray, Frame]:
+        rays = cameras[i].rays()
+        ref = caster.render(cameras[i], rays)
         metrics, diff = compare_frame(frames[i], ref, rays[1], h)
-        per_frame.append({"frame": i, **metrics})
-        diffs.append(diff)
-        if i in keep:
-            refs[i] = ref
+        return {"frame": i, **metrics}, diff, ref
+
+    per_frame, diffs, refs = [], [], {}
+    # Embree, OpenImageIO and most numpy kernels release the GIL: frames overlap in threads
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        for i, (metrics, diff, ref) in enumerate(pool.map(one, range(len(cameras)))):
+            per_frame.append(metrics)
+            diffs.append(diff)
+            if i in keep:
+                refs[i] = ref
     numbers: dict[str, Any] = summarize_frames(per_frame)
     if per_frame:
         numbers["iou_min_frame"] = int(np.argmin([f["iou"] for f in per_frame]))
@@ -427,7 +454,7 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
     from PIL import Image
 
     with atomic_path(path) as tmp:
-        Image.fromarray(rgb).save(tmp, format="PNG")
+        Image.fromarray(rgb).save(tmp, format="PNG", compress_level=1)  # speed over size
 
 
 def panel_image(ours: list[np.ndarray], refs: list[np.ndarray], diffs: list[np.ndarray], cell: int = 256) -> np.ndarray:
@@ -450,7 +477,7 @@ def panel_image(ours: list[np.ndarray], refs: list[np.ndarray], diffs: list[np.n
 
 
 def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
-                  source: str | Path | None = None) -> dict[str, Any]:
+                  source: str | Path | None = None, threads: int = 1) -> dict[str, Any]:
     """Validate ``result_dir`` (= ``results/<name>``): read the grid, the repaired mesh, the
     original (``source``, default: the one repair.json names) and the turntable; write
     ``validation.json``, ``validation/diff_%03d.png`` and ``validation/panel.png``; return what
@@ -484,7 +511,8 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
             raise BakeError(f, STAGE, "missing turntable frame", "re-run the turntable stage")
     pick = sorted(set(np.linspace(0, len(cameras), PANEL_FRAMES, endpoint=False).astype(int).tolist()))
     t_inputs = time.perf_counter() - t0
-    numbers, diffs, refs = validate(grid, (V, F), frames, cameras, cfg, original, keep=pick)
+    numbers, diffs, refs = validate(grid, (V, F), frames, cameras, cfg, original, keep=pick,
+                                    threads=threads)
 
     vdir = d / "validation"
     for i, img in enumerate(diffs):
@@ -503,6 +531,7 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
         "reasons": numbers.pop("reasons"),
         "seconds": seconds,
         "seconds_inputs": t_inputs,
+        "threads": threads,
         "bake_render_seconds": produce_s or None,
         "cost_ratio": seconds / produce_s if produce_s else None,
         "panel": "validation/panel.png" if cameras else None,
@@ -538,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = ValidateConfig(**json.loads(args.cfg))
-    return run_guarded(STAGE, args.out_dir, args.src or str(args.out_dir), lambda: main_validate(args.out_dir, cfg, args.src or None))
+    return run_guarded(STAGE, args.out_dir, args.src or str(args.out_dir), lambda: main_validate(args.out_dir, cfg, args.src or None, args.threads))
 
 
 if __name__ == "__main__":

@@ -95,7 +95,7 @@ def summary_row(name: str, source: str | Path, mesh_dir: Path) -> dict[str, Any]
             tile_s=_fmt(secs.get("tile")),
         )
     if render:
-        row["render_s"] = _fmt(render.get("seconds"))
+        row["render_s"] = _fmt(render.get("total_seconds", render.get("seconds")))
     if validation:
         row.update(
             iou_min=_fmt(validation.get("iou_min")),

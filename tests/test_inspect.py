@@ -137,3 +137,25 @@ def test_far_cells_and_bricks_cover_the_domain(tmp_path, resolution):
     n, h = grid.resolution, grid.voxel_size
     volume = size.prod(axis=1).sum() + grid.n_bricks * (8 * h) ** 3
     assert volume == pytest.approx((n * h) ** 3, rel=1e-9)
+
+
+def test_interactive_scene_builds_and_reads_out(result_dir):
+    """The window's scene (plane widgets, checkboxes, hover readout), driven off-screen."""
+    inputs = insp.load_inputs(result_dir)
+    p = pv.Plotter(off_screen=True, window_size=(400, 300))
+    actors = insp.build_scene(p, inputs, interactive=True)
+    assert len(actors["slices"]) == 3 and len(p.widgets.plane_widgets) == 3
+    buttons = p.widgets.button_widgets
+    assert len(buttons) == len([k for k in actors if k in insp.COLORS])
+    # the first checkbox is the isosurface's: unticking it hides the layer
+    assert actors["isosurface"].GetVisibility()
+    buttons[0].GetRepresentation().SetState(0)
+    buttons[0].InvokeEvent("StateChangedEvent")
+    assert not actors["isosurface"].GetVisibility()
+    p.render()
+    iren = p.iren.interactor
+    iren.SetEventPosition(200, 150)  # the image centre: on the centre slices
+    iren.InvokeEvent("MouseMoveEvent")
+    text = p.renderer.actors["readout"].GetText(2)
+    assert "d = " in text and "voxels" in text, text
+    p.close()

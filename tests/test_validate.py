@@ -126,6 +126,17 @@ def test_field_check_against_closed_form():
     assert any("overestimate" in r for r in reasons) and any("field error" in r for r in reasons)
 
 
+def test_reference_distance_on_a_self_overlapping_mesh():
+    """Two overlapping closed spheres (winding number 2 where they overlap): the reference keeps
+    |d| exact and the sign inside, where igl.signed_distance would scale |d| by w."""
+    Va, Fa = icosphere(5, 1.0, (-0.5, 0.0, 0.0))
+    Vb, Fb = icosphere(5, 1.0, (0.5, 0.0, 0.0))
+    V, F = np.vstack([Va, Vb]), np.vstack([Fa, Fb + len(Va)])
+    p = np.array([[0.0, 0.0, 0.0], [-1.2, 0.0, 0.0], [0.0, 0.0, 3.0]])
+    expect = [-0.5, -0.3, np.hypot(3.0, 0.5) - 1.0]
+    np.testing.assert_allclose(val.exact_signed_distance(p, V, F), expect, atol=2e-3)
+
+
 def test_hausdorff_of_known_offset():
     V, F = icosphere(4, 1.0)
     V2, F2 = icosphere(4, 1.1)

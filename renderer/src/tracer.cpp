@@ -308,7 +308,8 @@ private:
                 r = s_.locate_cell(cell);
                 brick_key = key;
             }
-            ++queries;
+            // The first cell is the one the caller's query just read (same corners): not recounted.
+            if (iter > 0) ++queries;
             if (r.kind != RegionKind::Brick) {
                 t = t_in;
                 return kResume;
