@@ -317,7 +317,7 @@ def build_sparse(oracle: Callable[[np.ndarray], np.ndarray], resolution: int,
     centres = (bcoord[in_grid] * BRICK + BRICK / 2) * h
     d_brick[in_grid] = oracle(centres)
     queries += len(centres)
-    brick_bound = np.abs(d_brick) - brick_radius
+    brick_bound = np.abs(d_brick) - 0.5 * brick_radius
     active = in_grid & (brick_bound <= band)
     node_val = np.where(in_grid, np.sign(d_brick) * brick_bound, np.inf)
     node_val[active] = 0.0

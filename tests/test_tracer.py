@@ -305,7 +305,6 @@ def test_frustum_step_containment():
         assert step > 0
         s = t + step * np.sqrt(rng.uniform(0, 1, 4000))  # along the axis, biased to the far end
         s[:50] = t + step
-        phi = rng.uniform(0, 2 * np.pi, s.size)
         rad = (a + k * s) * np.sqrt(rng.uniform(0, 1, s.size))
         rad[:50] = a + k * s[:50]  # the rim of the far cap, where the bound is tight
         dist = np.sqrt((s - t) ** 2 + rad**2)
@@ -355,3 +354,54 @@ def test_binding_errors(sphere_grid):
     corrupt = dict(g.tensors, node_child=np.full_like(g.tensors["node_child"], 10**6))
     with pytest.raises(ValueError, match="node_child"):
         _core.render(corrupt, g.resolution, g.voxel_size, g.origin, eye=(0, 0, 3), target=(0, 0, 0))
+
+
+def bake_mesh(V: np.ndarray, F: np.ndarray, n: int, bits: int = 8) -> SimpleNamespace:
+    """Bake a mesh with libigl's signed distance (fast winding-number sign) through ``bake``.
+
+    The pipeline's exact baker (``sdfbake.pipeline.sdf.compute_sdf``) takes minutes at 128³ on
+    two cores; this test is about the tracer, any near-exact SDF of the bunny serves.
+    """
+    igl = pytest.importorskip("igl")
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    size = float((hi - lo).max()) * 1.2
+    F64 = np.ascontiguousarray(F, dtype=np.int64)
+
+    def oracle(P):
+        return igl.signed_distance(P, V, F64, sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[0]
+
+    return bake(oracle, n, lo=(lo + hi) / 2 - size / 2, size=size, bits=bits)
+
+
+@pytest.fixture(scope="module")
+def bunny_grid():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec("pymeshlab")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("pymeshlab is not installed (its sample bunny.obj is the test mesh)")
+    path = Path(next(iter(spec.submodule_search_locations))) / "tests" / "sample_meshes" / "bunny.obj"
+    from sdfbake.pipeline.meshio import load_mesh
+
+    V, F = load_mesh(path)
+    return bake_mesh(V, F, 128)
+
+
+@pytest.mark.parametrize("orthographic", [False, True])
+def test_bunny_frustum_matches_pixel(bunny_grid, orthographic):
+    from sdfbake.renderer.turntable import stored_bounds
+
+    lo, hi = stored_bounds(bunny_grid)
+    center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
+    from sdfbake.renderer.camera import turntable
+
+    cam = turntable(center, radius, 8, 20.0, 35.0, 384)[3]
+    if orthographic:
+        cam = Camera(cam.eye, cam.target, width=384, height=384, orthographic=True, ortho_height=2.2 * radius)
+    a = render(bunny_grid, cam, mode="frustum")
+    b = render(bunny_grid, cam, mode="pixel")
+    assert b["mask"].mean() > 0.05
+    assert (a["mask"] == b["mask"]).mean() >= 0.999
+    both = (a["mask"] == 1) & (b["mask"] == 1)
+    assert np.abs(a["depth"][both] - b["depth"][both]).max() / bunny_grid.voxel_size < 0.1

@@ -19,10 +19,11 @@ namespace {
 
 constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr float kSqrtHalf3 = 0.8660254f;  // √3 / 2: max of corner_spread
-constexpr float kSwitch = 1.0f;           // voxels: below this clearance, go cell by cell
+constexpr float kSqrt3 = 1.7320508f;
+constexpr float kSwitch = 0.5f;           // voxels: below this clearance, go cell by cell
 constexpr float kNudge = 1e-3f;           // voxels: push past a region face
 constexpr int kMaxSteps = 4096;
-constexpr float kMinAdvance = 0.5f;       // voxels: frustum steps below this split instead
+constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this split instead
 
 struct Vec3 {
     double x, y, z;
@@ -217,7 +218,16 @@ private:
         Sampler::local(r, p, l, f);
         s_.corners(r.brick, l[0], l[1], l[2], c);
         const float v = interp(c, f) - offset_;
-        return v - corner_spread(f[0], f[1], f[2]) - s_.brick_quant_error(r.brick) - e_max_;
+        const float e = s_.brick_quant_error(r.brick);
+        // (1) 1-Lipschitz d, the interpolant within spread + e of it, the surface within E.
+        const float via_d = v - corner_spread(f[0], f[1], f[2]) - e - e_max_;
+        // (2) Inside one brick the interpolant itself is Lipschitz: each partial derivative is a
+        // blend of edge differences |Δ| ≤ 1 + 2e, so |∇I| ≤ √3 (1 + 2e); valid for a ball that
+        // stays in this brick (continuous, piecewise trilinear / tetrahedral there).
+        float inner = kInf;
+        for (int a = 0; a < 3; ++a) inner = std::min(inner, std::min(p[a] - r.lo[a], r.hi[a] - p[a]));
+        const float via_lipschitz = std::min(v / (kSqrt3 * (1 + 2 * e)), std::max(inner, 0.0f));
+        return std::max(via_d, via_lipschitz);
     }
 
     float interp(const float c[8], const float f[3]) const {
@@ -517,6 +527,15 @@ private:
             dc[a] = float(cw.dir[a]);
         }
         const float a0 = float(cw.a / h_), k = float(cw.k);
+        // No domain point (so no surface) projects on the centre ray before the nearest box
+        // corner's projection: a linear function over the box is smallest at a vertex.
+        float t_box = kInf;
+        for (int i = 0; i < 8; ++i) {
+            const float corner[3] = {(i & 4) ? n_ : 0.0f, (i & 2) ? n_ : 0.0f, (i & 1) ? n_ : 0.0f};
+            t_box = std::min(t_box, (corner[0] - oc[0]) * dc[0] + (corner[1] - oc[1]) * dc[1] +
+                                        (corner[2] - oc[2]) * dc[2]);
+        }
+        t = std::max(t, t_box - kNudge);
         bool split = false;
         for (int step = 0; step < kMaxSteps; ++step) {
             if (t > t_far_) {  // the whole frustum is past the domain: every pixel misses
