@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import argparse
+import fcntl
 import logging
 import subprocess
 import sys
@@ -52,7 +53,15 @@ def cmd_bake(args: argparse.Namespace) -> int:
     data["output"] = "."
     configfile = out / ".sdfbake-config.yaml"
     configfile.write_text(yaml.safe_dump(data, sort_keys=False))
-    cmd = workflow.snakemake_command(configfile, out, args.jobs or workflow.cpu_count(), args.snakemake_args)
+    # One bake per output folder at a time. The kernel drops this lock when the process dies,
+    # even by SIGKILL, so a rerun after a crash never meets a stale Snakemake lock.
+    lock = open(out / ".sdfbake.lock", "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise ConfigError(f"{out}: another sdfbake bake is running on this folder") from None
+    cmd = workflow.snakemake_command(configfile, out, args.jobs or workflow.cpu_count(),
+                                     ["--nolock", *args.snakemake_args])
     log.info("running: %s", " ".join(cmd))
     rc = subprocess.call(cmd)
     summary = out / "summary.csv"

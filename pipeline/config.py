@@ -34,6 +34,16 @@ class BatchConfig:
 
 
 @dataclass(frozen=True)
+class LimitsConfig:
+    repair_s: float = 900
+    sdf_s: float = 3600
+    tile_s: float = 900
+    turntable_s: float = 1800
+    validate_s: float = 1800
+    mem_mb: int = 0
+
+
+@dataclass(frozen=True)
 class RepairConfig:
     padding: float = 0.05
     merge_tolerance: float = 1.0e-6
@@ -83,6 +93,7 @@ class Config:
     output: str = "results"
     stop_after: str = "validate"
     batch: BatchConfig = field(default_factory=BatchConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
     repair: RepairConfig = field(default_factory=RepairConfig)
     sdf: SdfConfig = field(default_factory=SdfConfig)
     tile: TileConfig = field(default_factory=TileConfig)
@@ -97,6 +108,7 @@ class Config:
 
 _SECTIONS = {
     "batch": BatchConfig,
+    "limits": LimitsConfig,
     "repair": RepairConfig,
     "sdf": SdfConfig,
     "tile": TileConfig,

@@ -36,6 +36,42 @@ properties:
         type: integer
         minimum: 1
         default: 500
+  limits:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: A stage that exceeds its wall-clock limit or the memory limit is killed and recorded as failed.
+    properties:
+      repair_s:
+        description: Wall-clock limit of the repair stage, seconds (fTetWild has its own, smaller one).
+        type: number
+        exclusiveMinimum: 0
+        default: 900
+      sdf_s:
+        description: Wall-clock limit of the sdf stage, seconds.
+        type: number
+        exclusiveMinimum: 0
+        default: 3600
+      tile_s:
+        description: Wall-clock limit of the tile stage, seconds.
+        type: number
+        exclusiveMinimum: 0
+        default: 900
+      turntable_s:
+        description: Wall-clock limit of the turntable stage, seconds.
+        type: number
+        exclusiveMinimum: 0
+        default: 1800
+      validate_s:
+        description: Wall-clock limit of the validate stage, seconds.
+        type: number
+        exclusiveMinimum: 0
+        default: 1800
+      mem_mb:
+        description: Resident memory limit of any stage (the process and its workers), MB; 0 = sdf.mem_budget_mb.
+        type: integer
+        minimum: 0
+        default: 0
   repair:
     type: object
     additionalProperties: false

@@ -155,7 +155,7 @@ class SparseSdf:
                     else:
                         v = self.node_value[tc, bx % TILE, by % TILE, bz % TILE]
                     dense[8 * bx:8 * bx + 9, 8 * by:8 * by + 9, 8 * bz:8 * bz + 9] = v
-        for (bx, by, bz), vals in zip(self.brick_coord, self.brick_values):
+        for (bx, by, bz), vals in zip(self.brick_coord, self.brick_values, strict=True):
             dense[8 * bx:8 * bx + 9, 8 * by:8 * by + 9, 8 * bz:8 * bz + 9] = vals
         return dense
 
@@ -317,7 +317,7 @@ def build_sparse(oracle: Callable[[np.ndarray], np.ndarray], resolution: int,
     centres = (bcoord[in_grid] * BRICK + BRICK / 2) * h
     d_brick[in_grid] = oracle(centres)
     queries += len(centres)
-    brick_bound = np.abs(d_brick) - 0.5 * brick_radius
+    brick_bound = np.abs(d_brick) - brick_radius
     active = in_grid & (brick_bound <= band)
     node_val = np.where(in_grid, np.sign(d_brick) * brick_bound, np.inf)
     node_val[active] = 0.0
@@ -470,7 +470,7 @@ class MeshOracle:
         starts = range(0, n, chunk)
         futures = [self._pool.submit(fn, points[s:s + chunk]) for s in starts]
         out = []
-        for s, fut in zip(starts, futures):
+        for s, fut in zip(starts, futures, strict=True):
             out.append(fut.result())
             if self.progress is not None:
                 self.progress(min(s + chunk, n), n, phase)

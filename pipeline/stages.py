@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import hashlib
 import json
 import logging
@@ -42,6 +41,7 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
 def run_guarded(stage: str, mesh_dir: Path, source: str, body: Callable[[], None]) -> int:
     """Run ``body``; on failure record ``error.json`` in ``mesh_dir`` and return 1."""
     mesh_dir.mkdir(parents=True, exist_ok=True)
+    sweep_temporaries(mesh_dir)  # a previous run may have been killed mid-write
     stale = mesh_dir / ERROR_FILE
     if stale.exists():
         stale.unlink()
@@ -67,6 +67,63 @@ def run_guarded(stage: str, mesh_dir: Path, source: str, body: Callable[[], None
         return 1
     log.info("%s done in %.2f s", stage, time.perf_counter() - t0)
     return 0
+
+
+def sweep_temporaries(mesh_dir: Path) -> None:
+    """Remove what a killed atomic write left behind (``.<name>.<random>``, see atomic.py)."""
+    if not mesh_dir.is_dir():
+        return
+    for p in [mesh_dir, *(q for q in mesh_dir.rglob("*") if q.is_dir())]:
+        for f in p.iterdir():
+            if f.is_file() and f.name.startswith(".") and f.name.count(".") >= 2:
+                f.unlink(missing_ok=True)
+
+
+def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
+                   timeout_s: float, mem_mb: float, log_file: Path | None = None) -> int:
+    """Run one stage in a child process that is killed past ``timeout_s`` or ``mem_mb``.
+
+    The child (with its worker processes) runs in its own session so the whole tree is
+    stopped; the stop is recorded in ``error.json`` like any other failure.
+    """
+    import os
+    import signal
+    import subprocess
+
+    import psutil
+
+    cmd = [sys.executable, "-m", "sdfbake.pipeline.stages", stage, "--src", src,
+           "--out-dir", str(d), "--cfg", json.dumps(section), "--threads", str(threads)]
+    out = open(log_file, "ab") if log_file else None
+    t0 = time.monotonic()
+    try:
+        child = subprocess.Popen(cmd, start_new_session=True, stdout=out, stderr=out)
+        peak, problem = 0.0, None
+        while child.poll() is None:
+            time.sleep(0.2)
+            try:
+                tree = [psutil.Process(child.pid), *psutil.Process(child.pid).children(recursive=True)]
+                rss = sum(p.memory_info().rss for p in tree) / 2**20
+            except psutil.Error:
+                continue
+            peak = max(peak, rss)
+            if time.monotonic() - t0 > timeout_s:
+                problem = f"exceeded the wall-clock limit of {timeout_s:g} s"
+            elif mem_mb and rss > mem_mb:
+                problem = f"exceeded the memory limit of {mem_mb:g} MB (resident {rss:.0f} MB)"
+            if problem:
+                os.killpg(child.pid, signal.SIGKILL)
+                child.wait()
+                sweep_temporaries(d)
+                msg = f"{src}: {stage}: {problem}"
+                log.error("%s", msg)
+                write_json(d / ERROR_FILE, {"stage": stage, "source": src, "problem": problem,
+                                            "message": msg, "hint": "raise limits.* or lower sdf.resolution"})
+                return 1
+        return child.returncode
+    finally:
+        if out:
+            out.close()
 
 
 # ---- sparse exact SDF on disk (the hand-over between the sdf and tile stages) -----------------
@@ -194,6 +251,8 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
     config (a shard job after a crash redoes only what was unfinished). Returns a status dict."""
     key = config_key(config)
     stamps = d / ".stages"
+    log_dir = d / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
     for stage in ORDER[: ORDER.index(stop_after) + 1]:
         fn, section, marker = STAGES[stage]
         stamp = stamps / f"{stage}.key"
@@ -204,8 +263,8 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
                 (stamps / "tile.key").read_text() == key
         if done:
             continue
-        body = functools.partial(fn, src, d, config.get(section, {}), threads)
-        rc = run_guarded(stage, d, src, body)
+        rc = run_supervised(stage, src, d, config.get(section, {}), threads,
+                            *stage_limits(config, stage), log_file=log_dir / f"{stage}.log")
         if rc != 0:
             return {"name": name, "status": "failed", "stage": stage}
         stamps.mkdir(exist_ok=True)
@@ -216,6 +275,15 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
     if ORDER.index(stop_after) >= ORDER.index("tile"):
         (d / "sdf_exact.npz").unlink(missing_ok=True)
     return {"name": name, "status": "ok"}
+
+
+def stage_limits(config: dict, stage: str) -> tuple[float, float]:
+    """(wall-clock seconds, resident MB) allowed to ``stage`` by the config."""
+    from sdfbake.pipeline.config import from_dict
+
+    cfg = from_dict(config, "config")
+    mem = cfg.limits.mem_mb or cfg.sdf.mem_budget_mb
+    return float(getattr(cfg.limits, f"{stage}_s")), float(mem)
 
 
 def config_key(config: dict) -> str:
@@ -264,6 +332,8 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--out-dir", type=Path, required=True, help="<output>/<name>")
         q.add_argument("--cfg", default="{}", help="the stage's config section, JSON")
         q.add_argument("--threads", type=int, default=1)
+        q.add_argument("--timeout-s", type=float, default=0, help="kill the stage past this")
+        q.add_argument("--mem-mb", type=float, default=0, help="kill the stage past this RSS")
     sh = sub.add_parser("shard", help="every stage of a shard of meshes")
     sh.add_argument("--shard-file", type=Path, required=True, help="JSON list of [name, source]")
     sh.add_argument("--config", type=Path, required=True, help="the workflow config (YAML)")
@@ -275,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         return run_shard(args.shard_file, args.config, args.out, args.threads)
     fn = STAGES[args.command][0]
     section = json.loads(args.cfg)
+    if args.timeout_s > 0:
+        return run_supervised(args.command, args.src, args.out_dir, section, args.threads,
+                              args.timeout_s, args.mem_mb)
     return run_guarded(args.command, args.out_dir, args.src,
                        lambda: fn(args.src, args.out_dir, section, args.threads))
 

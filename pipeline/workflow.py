@@ -45,6 +45,8 @@ def snakemake_command(configfile: Path, workdir: Path, cores: int, extra: list[s
         "--cores", str(cores),
         "--keep-going",          # one bad mesh never stops the batch
         "--rerun-incomplete",    # after a crash, redo what was unfinished
+        # not "code": a different -j (hence {threads}) or an edit of ours must not rebake a batch
+        "--rerun-triggers", "mtime", "params", "input",
         "--printshellcmds",
         *extra,
     ]

@@ -191,7 +191,8 @@ void add_tracer_bindings(nb::module_& m) {
             sdfbake::RenderOptions opt;
             if (mode == "frustum") opt.mode = sdfbake::TraceMode::Frustum;
             else if (mode == "pixel") opt.mode = sdfbake::TraceMode::Pixel;
-            else throw nb::value_error(("mode must be 'frustum' or 'pixel', got '" + mode + "'").c_str());
+            else if (mode == "sphere") opt.mode = sdfbake::TraceMode::Sphere;
+            else throw nb::value_error(("mode must be 'frustum', 'pixel' or 'sphere', got '" + mode + "'").c_str());
             opt.interpolation = parse_interpolation(interpolation);
             if (threads < 0) throw nb::value_error("threads must be >= 0 (0: all cores)");
             opt.threads = threads, opt.offset = offset, opt.ambient_occlusion = ao, opt.tile_size = tile_size;
@@ -226,7 +227,8 @@ void add_tracer_bindings(nb::module_& m) {
         "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "tile_size"_a = 16,
         "Sphere-trace a grid (dict of FORMAT.md tensors, borrowed zero-copy; resolution N,\n"
         "voxel_size, origin world units; bits 0 = from brick_data's dtype) with the camera of\n"
-        "renderer/camera.py. mode 'frustum' | 'pixel', interpolation 'trilinear' | 'tetrahedral',\n"
+        "renderer/camera.py. mode 'frustum' | 'pixel' | 'sphere' (plain sphere tracing, the baseline),\n"
+        "interpolation 'trilinear' | 'tetrahedral',\n"
         "threads 0 = all cores, offset (world) renders d - offset = 0, ao = ambient occlusion.\n"
         "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"

@@ -204,7 +204,7 @@ def test_sample_and_dense_agree_with_stored_values():
     sdf = build_sparse(oracle, 64)
     dense = sdf.to_dense()
     assert dense.shape == (65, 65, 65)
-    for (bx, by, bz), vals in zip(sdf.brick_coord, sdf.brick_values):
+    for (bx, by, bz), vals in zip(sdf.brick_coord, sdf.brick_values, strict=True):
         np.testing.assert_array_equal(dense[8 * bx:8 * bx + 9, 8 * by:8 * by + 9, 8 * bz:8 * bz + 9], vals)
     grid = np.stack(np.meshgrid(*[np.arange(65) / 64] * 3, indexing="ij"), -1).reshape(-1, 3)
     truth = oracle(grid).reshape(65, 65, 65)

@@ -9,6 +9,7 @@ from sdfbake.pipeline import workflow as wf
 
 CFG = from_dict(config, "workflow config")
 OUT = CFG.output.rstrip("/") or "."
+P = "" if OUT == "." else f"{OUT}/"  # path prefix of every output (Snakemake dislikes "./")
 PY = sys.executable
 SOURCES = {s.name: s.path for s in resolve_inputs(CFG.inputs)}
 SHARD_SIZE = CFG.batch.shard_size_for(len(SOURCES))
@@ -26,12 +27,12 @@ wildcard_constraints:
 
 
 def mesh_dir(name):
-    return f"{OUT}/{name}"
+    return f"{P}{name}"
 
 
 def final_targets():
     if SHARDED:
-        return [f"{OUT}/shards/{k}.json" for k in SHARDS]
+        return [f"{P}shards/{k}.json" for k in SHARDS]
     return [f"{mesh_dir(n)}/{STAGE_OUTPUT[CFG.stop_after]}" for n in SOURCES]
 
 
@@ -45,10 +46,21 @@ def stage_cfg(section):
     return json.dumps(config.get(section, {}), sort_keys=True)
 
 
+MEM_LIMIT_MB = CFG.limits.mem_mb or CFG.sdf.mem_budget_mb
+
+
+def runtime_min(stage):
+    """The scheduler's runtime (minutes) for a stage: its wall-clock limit, rounded up."""
+    return int(getattr(CFG.limits, f"{stage}_s") // 60) + 1
+
+
 def stage_cmd(stage):
+    # The stage supervises itself: killed and recorded past its wall-clock or memory limit.
+    limit_s = getattr(CFG.limits, f"{stage}_s")
     return (
         f"{PY} -m sdfbake.pipeline.stages {stage} --src {{params.src:q}} "
-        "--out-dir {params.out_dir:q} --cfg {params.cfg:q} --threads {threads} > {log:q} 2>&1"
+        "--out-dir {params.out_dir:q} --cfg {params.cfg:q} --threads {threads} "
+        f"--timeout-s {limit_s:g} --mem-mb {MEM_LIMIT_MB} > {{log:q}} 2>&1"
     )
 
 

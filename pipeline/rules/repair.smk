@@ -3,10 +3,10 @@ rule repair:
     input:
         source_input,
     output:
-        ply=f"{OUT}/{{name}}/repaired.ply",
-        report=f"{OUT}/{{name}}/repair.json",
+        ply=f"{P}{{name}}/repaired.ply",
+        report=f"{P}{{name}}/repair.json",
     log:
-        f"{OUT}/{{name}}/logs/repair.log",
+        f"{P}{{name}}/logs/repair.log",
     params:
         src=lambda wc: str(SOURCES[wc.name]),
         out_dir=lambda wc: mesh_dir(wc.name),
@@ -16,6 +16,6 @@ rule repair:
     threads: 1
     resources:
         mem_mb=2000,
-        runtime=lambda wc: int(CFG.repair.tetwild_timeout_s / 60) + 10,
+        runtime=runtime_min("repair"),
     shell:
         stage_cmd("repair")

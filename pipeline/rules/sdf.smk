@@ -1,13 +1,13 @@
 rule sdf:
     """Stage 2: exact sparse signed distance (libigl distances, winding-number sign)."""
     input:
-        ply=f"{OUT}/{{name}}/repaired.ply",
-        report=f"{OUT}/{{name}}/repair.json",
+        ply=f"{P}{{name}}/repaired.ply",
+        report=f"{P}{{name}}/repair.json",
     output:
-        exact=temp(f"{OUT}/{{name}}/sdf_exact.npz"),
-        report=f"{OUT}/{{name}}/sdf.json",
+        exact=temp(f"{P}{{name}}/sdf_exact.npz"),
+        report=f"{P}{{name}}/sdf.json",
     log:
-        f"{OUT}/{{name}}/logs/sdf.log",
+        f"{P}{{name}}/logs/sdf.log",
     params:
         src=lambda wc: str(SOURCES[wc.name]),
         out_dir=lambda wc: mesh_dir(wc.name),
@@ -17,6 +17,6 @@ rule sdf:
     threads: max(1, CFG.sdf.workers) if CFG.sdf.workers else 2
     resources:
         mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution),
-        runtime=60,
+        runtime=runtime_min("sdf"),
     shell:
         stage_cmd("sdf")

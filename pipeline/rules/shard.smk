@@ -4,7 +4,7 @@ import yaml
 
 from sdfbake.pipeline.atomic import write_bytes
 
-SHARD_DIR = f"{OUT}/shards"
+SHARD_DIR = f"{P}shards"
 
 
 def _write_if_changed(path, text):

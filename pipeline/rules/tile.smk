@@ -1,18 +1,18 @@
-TILE_OUTPUTS = {"grid": f"{OUT}/{{name}}/sdf.safetensors", "bake": f"{OUT}/{{name}}/bake.json"}
+TILE_OUTPUTS = {"grid": f"{P}{{name}}/sdf.safetensors", "bake": f"{P}{{name}}/bake.json"}
 if CFG.tile.vdb:
-    TILE_OUTPUTS["vdb"] = f"{OUT}/{{name}}/sdf.vdb"
+    TILE_OUTPUTS["vdb"] = f"{P}{{name}}/sdf.vdb"
 
 
 rule tile:
     """Stage 3: quantize & tile into sdf.safetensors, write sdf.vdb, record bake.json."""
     input:
-        exact=f"{OUT}/{{name}}/sdf_exact.npz",
-        sdf=f"{OUT}/{{name}}/sdf.json",
-        repair=f"{OUT}/{{name}}/repair.json",
+        exact=f"{P}{{name}}/sdf_exact.npz",
+        sdf=f"{P}{{name}}/sdf.json",
+        repair=f"{P}{{name}}/repair.json",
     output:
         **TILE_OUTPUTS,
     log:
-        f"{OUT}/{{name}}/logs/tile.log",
+        f"{P}{{name}}/logs/tile.log",
     params:
         src=lambda wc: str(SOURCES[wc.name]),
         out_dir=lambda wc: mesh_dir(wc.name),
@@ -22,6 +22,6 @@ rule tile:
     threads: 1
     resources:
         mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution),
-        runtime=30,
+        runtime=runtime_min("tile"),
     shell:
         stage_cmd("tile")

@@ -3,15 +3,15 @@ rule validate:
     libigl distances). A grid that fails its thresholds still succeeds here: validation.json
     says passed=false and why, and the summary flags the mesh "invalid"."""
     input:
-        grid=f"{OUT}/{{name}}/sdf.safetensors",
-        bake=f"{OUT}/{{name}}/bake.json",
-        ply=f"{OUT}/{{name}}/repaired.ply",
-        repair=f"{OUT}/{{name}}/repair.json",
-        render=f"{OUT}/{{name}}/turntable/render.json",
+        grid=f"{P}{{name}}/sdf.safetensors",
+        bake=f"{P}{{name}}/bake.json",
+        ply=f"{P}{{name}}/repaired.ply",
+        repair=f"{P}{{name}}/repair.json",
+        render=f"{P}{{name}}/turntable/render.json",
     output:
-        report=f"{OUT}/{{name}}/validation.json",
+        report=f"{P}{{name}}/validation.json",
     log:
-        f"{OUT}/{{name}}/logs/validate.log",
+        f"{P}{{name}}/logs/validate.log",
     params:
         src=lambda wc: str(SOURCES[wc.name]),
         out_dir=lambda wc: mesh_dir(wc.name),
@@ -22,6 +22,6 @@ rule validate:
     resources:
         # measured: 360 MB peak for a 10k-face mesh at 512² × 36 (frames are read one at a time)
         mem_mb=lambda wc: int(1000 + 4 * CFG.render.frames * (CFG.render.size / 512) ** 2),
-        runtime=30,
+        runtime=runtime_min("validate"),
     shell:
         stage_cmd("validate")

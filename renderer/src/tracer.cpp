@@ -24,6 +24,7 @@ constexpr float kSwitch = 0.5f;           // voxels: below this clearance, go ce
 constexpr float kNudge = 1e-3f;           // voxels: push past a region face
 constexpr int kMaxSteps = 4096;
 constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this split instead
+constexpr float kInsideSolid = -1.0f;     // clearance marker: a far bound says "inside the solid"
 
 struct Vec3 {
     double x, y, z;
@@ -47,31 +48,38 @@ void camera_basis(const Camera& c, Vec3& fwd, Vec3& right, Vec3& up) {
     up = cross(right, fwd);
 }
 
-}  // namespace
-
-void pixel_ray(const Camera& c, double xs, double ys, double o[3], double d[3]) {
-    Vec3 f, r, u;
-    camera_basis(c, f, r, u);
-    const double aspect = double(c.width) / c.height;
-    const double sx = (2.0 * xs / c.width - 1.0) * aspect, sy = 1.0 - 2.0 * ys / c.height;
-    if (c.orthographic) {
-        const double half = c.ortho_height / 2;
-        o[0] = c.eye[0] + half * (sx * r.x + sy * u.x);
-        o[1] = c.eye[1] + half * (sx * r.y + sy * u.y);
-        o[2] = c.eye[2] + half * (sx * r.z + sy * u.z);
-        d[0] = f.x, d[1] = f.y, d[2] = f.z;
-    } else {
-        const double k = std::tan(c.fov_deg * M_PI / 360.0);
-        Vec3 v{f.x + k * (sx * r.x + sy * u.x), f.y + k * (sx * r.y + sy * u.y), f.z + k * (sx * r.z + sy * u.z)};
-        v = scale(v, 1.0 / norm(v));
-        o[0] = c.eye[0], o[1] = c.eye[1], o[2] = c.eye[2];
-        d[0] = v.x, d[1] = v.y, d[2] = v.z;
+/// pixel_ray with the camera basis computed once (the per-ray part only).
+struct RayGen {
+    explicit RayGen(const Camera& c) : cam(c) {
+        Vec3 f, r, u;
+        camera_basis(c, f, r, u);
+        fwd[0] = f.x, fwd[1] = f.y, fwd[2] = f.z;
+        right[0] = r.x, right[1] = r.y, right[2] = r.z;
+        up[0] = u.x, up[1] = u.y, up[2] = u.z;
+        aspect = double(c.width) / c.height;
+        half = c.ortho_height / 2;
+        k = std::tan(c.fov_deg * M_PI / 360.0);
     }
-}
+    void ray(double xs, double ys, double o[3], double d[3]) const {
+        const double sx = (2.0 * xs / cam.width - 1.0) * aspect, sy = 1.0 - 2.0 * ys / cam.height;
+        if (cam.orthographic) {
+            for (int a = 0; a < 3; ++a) o[a] = cam.eye[a] + half * (sx * right[a] + sy * up[a]), d[a] = fwd[a];
+        } else {
+            double v[3];
+            for (int a = 0; a < 3; ++a) v[a] = fwd[a] + k * (sx * right[a] + sy * up[a]);
+            const double inv = 1.0 / std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+            for (int a = 0; a < 3; ++a) o[a] = cam.eye[a], d[a] = v[a] * inv;
+        }
+    }
+    const Camera& cam;
+    double fwd[3], right[3], up[3];
+    double aspect, half, k;
+};
 
-Cone frustum_cone(const Camera& c, int x0, int y0, int x1, int y1) {
+Cone cone_of(const RayGen& rg, int x0, int y0, int x1, int y1) {
+    const Camera& c = rg.cam;
     Cone cone;
-    pixel_ray(c, 0.5 * (x0 + x1), 0.5 * (y0 + y1), cone.origin, cone.dir);
+    rg.ray(0.5 * (x0 + x1), 0.5 * (y0 + y1), cone.origin, cone.dir);
     const double xs[2] = {x0 + 0.5, x1 - 0.5}, ys[2] = {y0 + 0.5, y1 - 0.5};
     cone.a = 0;
     cone.k = 0;
@@ -79,7 +87,7 @@ Cone frustum_cone(const Camera& c, int x0, int y0, int x1, int y1) {
     for (double x : xs)
         for (double y : ys) {
             double o[3], d[3];
-            pixel_ray(c, x, y, o, d);
+            rg.ray(x, y, o, d);
             if (c.orthographic) {  // parallel rays: a cylinder of the corners' distance
                 const double e[3] = {o[0] - cone.origin[0], o[1] - cone.origin[1], o[2] - cone.origin[2]};
                 cone.a = std::max(cone.a, std::sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]));
@@ -97,6 +105,12 @@ Cone frustum_cone(const Camera& c, int x0, int y0, int x1, int y1) {
     return cone;
 }
 
+}  // namespace
+
+void pixel_ray(const Camera& c, double xs, double ys, double o[3], double d[3]) { RayGen(c).ray(xs, ys, o, d); }
+
+Cone frustum_cone(const Camera& c, int x0, int y0, int x1, int y1) { return cone_of(RayGen(c), x0, y0, x1, y1); }
+
 namespace {
 
 struct Hit {
@@ -113,7 +127,7 @@ struct TileCounters {
 class Tracer {
 public:
     Tracer(const GridView& g, const Camera& cam, const RenderOptions& opt, RenderImages& img)
-        : s_(g), g_(g), cam_(cam), opt_(opt), img_(img), n_(float(g.resolution)) {
+        : s_(g), g_(g), cam_(cam), rg_(cam), opt_(opt), img_(img), n_(float(g.resolution)) {
         h_ = g.voxel_size;
         offset_ = float(opt.offset / h_);
         // A point q of the rendered surface has d(q) − offset ≤ spread + quantization error.
@@ -128,6 +142,8 @@ public:
             footprint0_ = 0;
             footprint_slope_ = float(2 * std::tan(cam.fov_deg * M_PI / 360.0) / cam.height);
         }
+        nb_ = g.resolution / kBrickCells;
+        build_brick_map();
         boundary_clearance_ = compute_boundary_clearance();
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
@@ -144,7 +160,7 @@ public:
     }
 
     void render_tile(int x0, int y0, int x1, int y1, TileCounters& tc) const {
-        if (opt_.mode == TraceMode::Pixel) {
+        if (opt_.mode != TraceMode::Frustum) {
             for (int y = y0; y < y1; ++y)
                 for (int x = x0; x < x1; ++x) trace_and_shade(x, y, 0.0f, tc);
         } else {
@@ -156,7 +172,7 @@ private:
     // ---- rays -------------------------------------------------------------------------
     void voxel_ray(double xs, double ys, float o[3], float d[3]) const {
         double wo[3], wd[3];
-        pixel_ray(cam_, xs, ys, wo, wd);
+        rg_.ray(xs, ys, wo, wd);
         for (int a = 0; a < 3; ++a) {
             o[a] = float((wo[a] - g_.origin[a]) / h_);
             d[a] = float(wd[a]);
@@ -192,7 +208,137 @@ private:
         return te;
     }
 
+    // ---- brick map: flat per-render tables at brick resolution ---------------------------
+    /// Fills brick_ (stored brick of each brick cell, −1: none), clear_ (cells without a stored
+    /// brick: a clearance valid on the whole closed cell box, kInsideSolid where the far value says
+    /// the box is inside the solid) and tile_clear_ (the same for far tiles; −1 for tiles with a
+    /// node). See docs/TRACING.md "Brick map".
+    void build_brick_map() {
+        const int nb = nb_, nt = g_.tiles;
+        const size_t cells = size_t(nb) * nb * nb;
+        brick_.assign(cells, -1);
+        clear_.assign(cells, 0.0f);
+        tile_clear_.assign(size_t(nt) * nt * nt, -1.0f);
+        const float inv_h = s_.inv_voxel_size();
+        auto far_clear = [&](float value_voxels) {  // the far bound's own clearance
+            const float v = value_voxels - offset_;
+            return v > 0 ? std::max(v - e_max_, 0.0f) : kInsideSolid;
+        };
+        for (int tx = 0; tx < nt; ++tx)
+            for (int ty = 0; ty < nt; ++ty)
+                for (int tz = 0; tz < nt; ++tz) {
+                    const size_t tile = (size_t(tx) * nt + ty) * nt + tz;
+                    const int node = g_.tile_child[tile];
+                    const float tile_c = node < 0 ? far_clear(g_.tile_value[tile] * inv_h) : 0.0f;
+                    for (int i = 0; i < 8 && 8 * tx + i < nb; ++i)
+                        for (int j = 0; j < 8 && 8 * ty + j < nb; ++j)
+                            for (int k = 0; k < 8 && 8 * tz + k < nb; ++k) {
+                                const size_t cell = (size_t(8 * tx + i) * nb + 8 * ty + j) * nb + 8 * tz + k;
+                                if (node < 0) {
+                                    clear_[cell] = tile_c;
+                                    continue;
+                                }
+                                const size_t slot = size_t(node) * 512 + (i * 8 + j) * 8 + k;
+                                const int b = g_.node_child[slot];
+                                brick_[cell] = b;
+                                clear_[cell] = b >= 0 ? 0.0f : far_clear(half_to_float(g_.node_value[slot]) * inv_h);
+                            }
+                }
+        // Distance from each brick cell's box to the nearest stored brick's box: the squared
+        // Euclidean distance transform (Felzenszwalb–Huttenlocher, separable) of the stored mask
+        // dilated by one cell (the gap between boxes i and j along an axis is max(|i − j| − 1, 0)
+        // cells, which is the distance from i to the dilated box of j). Exact integer arithmetic
+        // in double; `big` exceeds every real squared distance.
+        const double big = 3.0 * (nb + 2) * (nb + 2);
+        std::vector<double> f(cells, big);
+        for (int x = 0; x < nb; ++x)
+            for (int y = 0; y < nb; ++y)
+                for (int z = 0; z < nb; ++z) {
+                    if (brick_[(size_t(x) * nb + y) * nb + z] < 0) continue;
+                    for (int i = std::max(x - 1, 0); i <= std::min(x + 1, nb - 1); ++i)
+                        for (int j = std::max(y - 1, 0); j <= std::min(y + 1, nb - 1); ++j)
+                            for (int k = std::max(z - 1, 0); k <= std::min(z + 1, nb - 1); ++k)
+                                f[(size_t(i) * nb + j) * nb + k] = 0;
+                }
+        std::vector<double> line(nb), out(nb), zz(nb + 1);
+        std::vector<int> v(nb);
+        const size_t stride[3] = {size_t(nb) * nb, size_t(nb), 1};
+        for (int axis = 2; axis >= 0; --axis) {
+            const int u = (axis + 1) % 3, w = (axis + 2) % 3;
+            for (int a = 0; a < nb; ++a)
+                for (int b = 0; b < nb; ++b) {
+                    const size_t base = a * stride[u] + b * stride[w];
+                    for (int q = 0; q < nb; ++q) line[q] = f[base + q * stride[axis]];
+                    distance_transform_1d(line.data(), nb, out.data(), v.data(), zz.data());
+                    for (int q = 0; q < nb; ++q) f[base + q * stride[axis]] = out[q];
+                }
+        }
+        for (size_t c = 0; c < cells; ++c)
+            if (brick_[c] < 0 && clear_[c] >= 0)
+                clear_[c] = std::max(clear_[c], float(kBrickCells * std::sqrt(f[c]) * (1 - 1e-6)));
+        for (int tx = 0; tx < nt; ++tx)
+            for (int ty = 0; ty < nt; ++ty)
+                for (int tz = 0; tz < nt; ++tz) {
+                    const size_t tile = (size_t(tx) * nt + ty) * nt + tz;
+                    if (g_.tile_child[tile] >= 0) continue;
+                    float m = kInf;  // the tile box is the union of its cell boxes
+                    for (int i = 0; i < 8 && 8 * tx + i < nb; ++i)
+                        for (int j = 0; j < 8 && 8 * ty + j < nb; ++j)
+                            for (int k = 0; k < 8 && 8 * tz + k < nb; ++k)
+                                m = std::min(m, clear_[(size_t(8 * tx + i) * nb + 8 * ty + j) * nb + 8 * tz + k]);
+                    tile_clear_[tile] = m < 0 ? -1.0f : m;
+                }
+    }
+
+    /// Lower envelope of parabolas (q − p)² + f[p]: out[q] = min_p of it. v, z: scratch (n, n + 1).
+    static void distance_transform_1d(const double* f, int n, double* out, int* v, double* z) {
+        int k = 0;
+        v[0] = 0;
+        z[0] = -kInf;
+        z[1] = kInf;
+        for (int q = 1; q < n; ++q) {
+            double s;
+            for (;;) {
+                const int p = v[k];
+                s = ((f[q] + double(q) * q) - (f[p] + double(p) * p)) / (2.0 * (q - p));
+                if (s > z[k] || k == 0) break;
+                --k;
+            }
+            if (s <= z[k]) {  // k == 0 and the new parabola is lower everywhere
+                v[0] = q;
+                z[1] = kInf;
+                continue;
+            }
+            ++k;
+            v[k] = q;
+            z[k] = s;
+            z[k + 1] = kInf;
+        }
+        k = 0;
+        for (int q = 0; q < n; ++q) {
+            while (z[k + 1] < q) ++k;
+            const double dq = q - v[k];
+            out[q] = dq * dq + f[v[k]];
+        }
+    }
+
+    size_t cell_index(int bx, int by, int bz) const { return (size_t(bx) * nb_ + by) * nb_ + bz; }
+    size_t tile_index(int bx, int by, int bz) const {
+        return (size_t(bx >> 3) * g_.tiles + (by >> 3)) * g_.tiles + (bz >> 3);
+    }
+
     // ---- conservative clearance (radius of a ball free of the rendered surface) ---------
+    /// Cell of voxel point p, clamped into [0, N).
+    void cell_of(const float p[3], int cell[3]) const {
+        for (int a = 0; a < 3; ++a) cell[a] = std::min(std::max(int(std::floor(p[a])), 0), nb_ * 8 - 1);
+    }
+
+    static float inner_distance(const float p[3], const float lo[3], float size) {
+        float inner = kInf;
+        for (int a = 0; a < 3; ++a) inner = std::min(inner, std::min(p[a] - lo[a], lo[a] + size - p[a]));
+        return std::max(inner, 0.0f);
+    }
+
     float ball(const float p[3]) const {
         float out = 0;
         for (int a = 0; a < 3; ++a) {
@@ -200,33 +346,47 @@ private:
             if (e > 0) out += e * e;
         }
         if (out > 0) return std::sqrt(out) + boundary_clearance_;
-        const Region r = s_.locate(p);
-        if (r.kind != RegionKind::Brick) {
-            const float v = r.value - offset_;
-            if (!(v > 0)) return 0;  // inside the solid (or the offset swallows the bound)
-            float inner = kInf;
-            for (int a = 0; a < 3; ++a) inner = std::min(inner, std::min(p[a] - r.lo[a], r.hi[a] - p[a]));
-            return std::max(inner, 0.0f) + std::max(v - e_max_, 0.0f);
+        int cell[3];
+        cell_of(p, cell);
+        const int bx = cell[0] >> 3, by = cell[1] >> 3, bz = cell[2] >> 3;
+        const size_t ci = cell_index(bx, by, bz);
+        const int b = brick_[ci];
+        const float base[3] = {float(bx * 8), float(by * 8), float(bz * 8)};
+        if (b >= 0) return std::max(brick_clearance(b, base, p), 0.0f);
+        const float c = clear_[ci];
+        if (c < 0) return 0;  // inside the solid (or the offset swallows the bound)
+        // The segment to a surface point first leaves the closed box, whose points all have
+        // clearance ≥ c: |p − q| ≥ dist(p, ∂box) + c.
+        float r = inner_distance(p, base, 8.0f) + c;
+        const float tcl = tile_clear_[tile_index(bx, by, bz)];
+        if (tcl >= 0) {
+            const float tlo[3] = {float((bx >> 3) * 64), float((by >> 3) * 64), float((bz >> 3) * 64)};
+            // Unclipped tile box: a segment to a surface point stays in the (convex) domain, so it
+            // leaves the tile through a face inside the domain, which the 64³ box shares.
+            r = std::max(r, inner_distance(p, tlo, 64.0f) + tcl);
         }
-        return std::max(brick_clearance(r, p), 0.0f);
+        return r;
     }
 
-    /// Lower bound on the distance from p (in brick r) to the rendered surface.
-    float brick_clearance(const Region& r, const float p[3]) const {
+    /// Lower bound on the distance from p (in stored brick b, sample (0,0,0) at base) to the
+    /// rendered surface.
+    float brick_clearance(int b, const float base[3], const float p[3]) const {
         int l[3];
         float f[3], c[8];
-        Sampler::local(r, p, l, f);
-        s_.corners(r.brick, l[0], l[1], l[2], c);
+        for (int a = 0; a < 3; ++a) {
+            const float x = std::min(std::max(p[a] - base[a], 0.0f), 8.0f);
+            l[a] = std::min(int(x), 7);
+            f[a] = x - float(l[a]);
+        }
+        s_.corners(b, l[0], l[1], l[2], c);
         const float v = interp(c, f) - offset_;
-        const float e = s_.brick_quant_error(r.brick);
+        const float e = s_.brick_quant_error(b);
         // (1) 1-Lipschitz d, the interpolant within spread + e of it, the surface within E.
         const float via_d = v - corner_spread(f[0], f[1], f[2]) - e - e_max_;
         // (2) Inside one brick the interpolant itself is Lipschitz: each partial derivative is a
         // blend of edge differences |Δ| ≤ 1 + 2e, so |∇I| ≤ √3 (1 + 2e); valid for a ball that
         // stays in this brick (continuous, piecewise trilinear / tetrahedral there).
-        float inner = kInf;
-        for (int a = 0; a < 3; ++a) inner = std::min(inner, std::min(p[a] - r.lo[a], r.hi[a] - p[a]));
-        const float via_lipschitz = std::min(v / (kSqrt3 * (1 + 2 * e)), std::max(inner, 0.0f));
+        const float via_lipschitz = std::min(v / (kSqrt3 * (1 + 2 * e)), inner_distance(p, base, 8.0f));
         return std::max(via_d, via_lipschitz);
     }
 
@@ -235,26 +395,27 @@ private:
                                                               : tetrahedral(c, f[0], f[1], f[2]);
     }
 
+    /// Clearance of every point of the domain's boundary: the minimum over boundary cells.
     float compute_boundary_clearance() const {
-        const int nb = g_.resolution / kBrickCells;
         float best = kInf;
         for (int face = 0; face < 6 && best > 0; ++face) {
             const int axis = face / 2, side = face % 2;
-            for (int i = 0; i < nb && best > 0; ++i)
-                for (int j = 0; j < nb && best > 0; ++j) {
-                    int cell[3];
-                    cell[axis] = side ? g_.resolution - 1 : 0;
-                    cell[(axis + 1) % 3] = i * 8;
-                    cell[(axis + 2) % 3] = j * 8;
-                    const Region r = s_.locate_cell(cell);
-                    const float v = r.kind == RegionKind::Brick ? 0.0f : r.value - offset_;
-                    best = std::min(best, std::max(v - e_max_, 0.0f));
+            for (int i = 0; i < nb_ && best > 0; ++i)
+                for (int j = 0; j < nb_ && best > 0; ++j) {
+                    int bc[3];
+                    bc[axis] = side ? nb_ - 1 : 0;
+                    bc[(axis + 1) % 3] = i;
+                    bc[(axis + 2) % 3] = j;
+                    const size_t ci = cell_index(bc[0], bc[1], bc[2]);
+                    best = std::min(best, brick_[ci] >= 0 ? 0.0f : std::max(clear_[ci], 0.0f));
                 }
         }
         return best;
     }
 
     // ---- per-pixel tracing ----------------------------------------------------------------
+    /// Per-pixel tracing: far cells are left at their exit plus their clearance (one query),
+    /// stored bricks are sphere-stepped, then traversed cell by cell near the surface.
     Hit trace(const float o[3], const float d[3], float t_start, uint32_t& queries) const {
         Hit hit;
         float t0, t1;
@@ -263,21 +424,71 @@ private:
         for (int step = 0; step < kMaxSteps && t <= t1; ++step) {
             float p[3];
             for (int a = 0; a < 3; ++a) p[a] = o[a] + t * d[a];
-            const Region r = s_.locate(p);
+            int cell[3];
+            cell_of(p, cell);
+            const int bx = cell[0] >> 3, by = cell[1] >> 3, bz = cell[2] >> 3;
+            const size_t ci = cell_index(bx, by, bz);
+            const int b = brick_[ci];
             ++queries;
-            if (r.kind != RegionKind::Brick) {
-                const float v = r.value - offset_;
-                if (!(v > 0)) {  // the ray is inside the solid
+            const float base[3] = {float(bx * 8), float(by * 8), float(bz * 8)};
+            if (b < 0) {
+                const float c = clear_[ci];
+                if (c < 0) {  // the ray is inside the solid
                     hit.hit = true, hit.t = t;
                     for (int a = 0; a < 3; ++a) hit.n[a] = -d[a];
                     return hit;
                 }
-                // No stored brick here, so no rendered surface: leave the region, then the
-                // exit point's own ball (its bound holds on the closed region).
-                t = std::max(exit_t(o, d, r.lo, r.hi), t) + std::max(v - e_max_, 0.0f) + kNudge;
+                // No stored brick here, so no rendered surface: leave the cell box, then the exit
+                // point's own ball (every point of the closed box has clearance ≥ c).
+                const float hi[3] = {base[0] + 8, base[1] + 8, base[2] + 8};
+                float t_next = exit_t(o, d, base, hi) + c;
+                const float tcl = tile_clear_[tile_index(bx, by, bz)];
+                if (tcl >= 0) {  // a far tile: its box may be left further on
+                    const float tlo[3] = {float((bx >> 3) * 64), float((by >> 3) * 64), float((bz >> 3) * 64)};
+                    const float thi[3] = {tlo[0] + 64, tlo[1] + 64, tlo[2] + 64};
+                    t_next = std::max(t_next, exit_t(o, d, tlo, thi) + tcl);
+                }
+                t = std::max(t_next, t) + kNudge;
                 continue;
             }
-            const float clearance = brick_clearance(r, p);
+            const float clearance = brick_clearance(b, base, p);
+            if (clearance > std::max(kSwitch, footprint(t))) {
+                t += clearance;
+                continue;
+            }
+            const int status = cells(o, d, t, t1, queries, hit);
+            if (status != kResume) return hit;
+        }
+        return hit;
+    }
+
+    /// Plain sphere tracing (the baseline of docs/TRACING.md "Modes"): every step is the sampled
+    /// clearance C(p) of the point itself (the Sampler's region lookup, no region-exit jumps, no
+    /// brick map); the same cell-by-cell traversal near the surface.
+    Hit trace_sphere(const float o[3], const float d[3], uint32_t& queries) const {
+        Hit hit;
+        float t0, t1;
+        if (!clip(o, d, t0, t1)) return hit;
+        float t = t0;
+        for (int step = 0; step < kMaxSteps && t <= t1; ++step) {
+            float p[3];
+            for (int a = 0; a < 3; ++a) p[a] = o[a] + t * d[a];
+            const Region r = s_.locate(p);
+            ++queries;
+            if (r.kind != RegionKind::Brick) {
+                const float v = r.value - offset_;
+                if (!(v > 0)) {
+                    hit.hit = true, hit.t = t;
+                    for (int a = 0; a < 3; ++a) hit.n[a] = -d[a];
+                    return hit;
+                }
+                float inner = kInf;
+                for (int a = 0; a < 3; ++a) inner = std::min(inner, std::min(p[a] - r.lo[a], r.hi[a] - p[a]));
+                t += std::max(std::max(inner, 0.0f) + std::max(v - e_max_, 0.0f), kNudge);
+                continue;
+            }
+            const float base[3] = {r.lo[0], r.lo[1], r.lo[2]};
+            const float clearance = brick_clearance(r.brick, base, p);
             if (clearance > std::max(kSwitch, footprint(t))) {
                 t += clearance;
                 continue;
@@ -308,29 +519,28 @@ private:
             }
         }
         const float resume_above = kSwitch + 2 * e_max_ + 1;
-        int brick_key = -1;
-        Region r{};
+        size_t brick_key = ~size_t(0);
+        int b = -1;
+        float off = 0, sc = 0;
         float t_in = t;
         for (int iter = 0; iter < 3 * N + 3; ++iter) {
             const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
-            const int key = ((cell[0] >> 3) * 4096 + (cell[1] >> 3)) * 4096 + (cell[2] >> 3);
-            if (key != brick_key) {
-                r = s_.locate_cell(cell);
+            const size_t key = cell_index(cell[0] >> 3, cell[1] >> 3, cell[2] >> 3);
+            if (key != brick_key) {  // the brick is looked up once per brick, not per cell
+                b = brick_[key];
                 brick_key = key;
+                if (b >= 0) off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
             }
             // The first cell is the one the caller's query just read (same corners): not recounted.
             if (iter > 0) ++queries;
-            if (r.kind != RegionKind::Brick) {
+            if (b < 0) {
                 t = t_in;
                 return kResume;
             }
             float c[8];
-            s_.corners(r.brick, cell[0] - r.cell_base[0], cell[1] - r.cell_base[1], cell[2] - r.cell_base[2], c);
-            float cmin = kInf;
-            for (float& v : c) {
-                v -= offset_;
-                cmin = std::min(cmin, v);
-            }
+            s_.corners_affine(b, cell[0] & 7, cell[1] & 7, cell[2] & 7, off, sc, c);
+            float cmin = std::min(std::min(std::min(c[0], c[1]), std::min(c[2], c[3])),
+                                  std::min(std::min(c[4], c[5]), std::min(c[6], c[7])));
             if (cmin <= 0 && solve_cell(o, d, cell, c, t_in, t_out, hit)) return kHit;
             if (t_out >= t_end) {
                 t = t_end;
@@ -475,7 +685,7 @@ private:
         float o[3], d[3];
         voxel_ray(px + 0.5, py + 0.5, o, d);
         uint32_t q = 0;
-        const Hit hit = trace(o, d, t_start, q);
+        const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, t_start, q);
         const size_t i = size_t(py) * img_.width + px;
         img_.queries[i] = q;
         if (!hit.hit) {
@@ -520,7 +730,7 @@ private:
             return;
         }
         ++tc.frustums;
-        const Cone cw = frustum_cone(cam_, x0, y0, x1, y1);
+        const Cone cw = cone_of(rg_, x0, y0, x1, y1);
         float oc[3], dc[3];
         for (int a = 0; a < 3; ++a) {
             oc[a] = float((cw.origin[a] - g_.origin[a]) / h_);
@@ -577,6 +787,7 @@ private:
     Sampler s_;
     const GridView& g_;
     const Camera& cam_;
+    const RayGen rg_;
     const RenderOptions& opt_;
     RenderImages& img_;
     float n_;
@@ -586,6 +797,10 @@ private:
     float footprint0_, footprint_slope_;
     float boundary_clearance_;
     float t_far_;
+    int nb_ = 0;                     // brick cells per axis
+    std::vector<int32_t> brick_;     // (nb, nb, nb) stored brick index, −1: none
+    std::vector<float> clear_;       // (nb, nb, nb) clearance on the closed cell box (no brick)
+    std::vector<float> tile_clear_;  // (T, T, T) clearance on a far tile's box, −1: not far
 };
 
 constexpr float Tracer::kBackground[3];

@@ -14,6 +14,7 @@ namespace sdfbake {
 constexpr int kBrickCells = 8;    ///< cells per brick edge
 constexpr int kBrickSamples = 9;  ///< samples per brick edge (one-sample apron)
 constexpr int kTileBricks = 8;    ///< bricks per tile edge
+constexpr int kMaxResolution = 1 << 16;  ///< largest N a view may have (int arithmetic stays exact)
 
 /// Borrowed arrays of one grid. Owners outlive the view.
 struct GridView {
@@ -33,7 +34,9 @@ struct GridView {
     const float* brick_offset = nullptr;   ///< (n_bricks,)
     const float* brick_scale = nullptr;    ///< (n_bricks,)
 
-    /// Checks sizes and every index (tile → node → brick) against the array bounds.
+    /// Checks sizes, every index (tile → node → brick) against the array bounds, and the values
+    /// the sampler relies on (finite h and origin, no NaN far values, finite brick maps).
+    /// The caller guarantees each array holds as many elements as the counts say.
     /// Returns an empty string when the view is consistent, else what is wrong.
     std::string validate() const;
 };

@@ -139,9 +139,18 @@ public:
         return r;
     }
 
+    /// Dequantization of brick b, voxel units: sample = offset + scale · code.
+    float brick_offset_voxels(int b) const { return g_.brick_offset[b] * inv_h_; }
+    float brick_scale_voxels(int b) const { return g_.brick_scale[b] * inv_h_; }
+
     /// Dequantized corner samples (voxel units) of cell (lx, ly, lz) ∈ [0, 8)^3 of brick b.
     void corners(int b, int lx, int ly, int lz, float c[8]) const {
-        const float off = g_.brick_offset[b] * inv_h_, sc = g_.brick_scale[b] * inv_h_;
+        corners_affine(b, lx, ly, lz, brick_offset_voxels(b), brick_scale_voxels(b), c);
+    }
+
+    /// Corner codes of cell (lx, ly, lz) of brick b mapped by off + sc · code (the caller caches
+    /// the brick's off / sc, e.g. with the render offset already subtracted).
+    void corners_affine(int b, int lx, int ly, int lz, float off, float sc, float c[8]) const {
         const int64_t base = ((int64_t(b) * 9 + lx) * 9 + ly) * 9 + lz;
         static constexpr int kOff[8] = {0, 1, 9, 10, 81, 82, 90, 91};
         if (g_.bits == 8) {

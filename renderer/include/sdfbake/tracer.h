@@ -27,7 +27,10 @@ struct Camera {
     double ortho_height = 1;  ///< world height of the view (orthographic)
 };
 
-enum class TraceMode { Frustum = 0, Pixel = 1 };
+/// Frustum: recursive frustum tracing, per-pixel tracing below; Pixel: per-pixel tracing with
+/// region-exit jumps and the brick map; Sphere: plain per-pixel sphere tracing (steps of the
+/// sampled clearance only), the baseline. All three use the same exact cell solve.
+enum class TraceMode { Frustum = 0, Pixel = 1, Sphere = 2 };
 
 struct RenderOptions {
     TraceMode mode = TraceMode::Frustum;
