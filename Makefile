@@ -33,8 +33,11 @@ $(VENV)/.deps-stamp: pyproject.toml
 install: venv
 	$(PIP) install -q --no-build-isolation --no-deps .
 
+# Exit 1 from `sdfbake bake` means every mesh baked but some failed validation (they are
+# flagged in results/summary.csv and results/report.html): the demo shows that, it is not an error.
 demo: setup
-	$(VENV)/bin/sdfbake bake --config configs/default.yaml -o results -j $(JOBS)
+	$(VENV)/bin/sdfbake bake --config configs/default.yaml -o results -j $(JOBS); rc=$$?; \
+	  if [ $$rc -gt 1 ]; then exit $$rc; fi
 
 test: setup
 	$(VENV)/bin/pytest -q

@@ -13,7 +13,7 @@ inputs:
   - pkg:pyvista/examples/sphere.ply
 output: results
 sdf:
-  resolution: 128
+  resolution: 256
 render:
-  frames: 12
-  size: 256
+  frames: 24
+  size: 384

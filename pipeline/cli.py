@@ -65,12 +65,23 @@ def cmd_bake(args: argparse.Namespace) -> int:
     log.info("running: %s", " ".join(cmd))
     rc = subprocess.call(cmd)
     summary = out / "summary.csv"
-    if summary.exists():
-        rows = summary.read_text().splitlines()[1:]
-        bad = [r for r in rows if ",ok," not in r]
-        print(f"{len(rows)} meshes, {len(rows) - len(bad)} ok; summary: {summary}")
-        return 0 if not bad and rc == 0 else 2
-    return rc or 1
+    if not summary.exists():
+        return rc or 2
+    import csv
+
+    rows = list(csv.DictReader(open(summary)))
+    by_status: dict[str, list[str]] = {}
+    for r in rows:
+        by_status.setdefault(r["status"], []).append(r["name"])
+    print(f"{len(rows)} meshes: " + ", ".join(f"{len(v)} {k}" for k, v in sorted(by_status.items())))
+    for r in rows:
+        if r["status"] != "ok":
+            print(f"  {r['name']}: {r['status']}: {r['reason']}")
+    print(f"summary: {summary}" + (f"\nreport:  {out / 'report.html'}" if (out / "report.html").exists() else ""))
+    # 0: every mesh baked and passed; 1: some baked but failed validation; 2: some failed
+    if by_status.keys() - {"ok", "invalid"} or (rc != 0 and not by_status.get("invalid")):
+        return 2
+    return 1 if "invalid" in by_status else 0
 
 
 def cmd_info(args: argparse.Namespace) -> int:

@@ -12,7 +12,10 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstring>
 #include <limits>
+#include <memory>
+#include <mutex>
 
 namespace sdfbake {
 namespace {
@@ -113,6 +116,178 @@ Cone frustum_cone(const Camera& c, int x0, int y0, int x1, int y1) { return cone
 
 namespace {
 
+/// Tables at brick resolution, built once per grid and offset (docs/TRACING.md "Brick map"):
+/// which stored brick holds each brick cell, and for cells without one a clearance valid on the
+/// whole closed cell box. They replace the tile → node → brick walk in the hot loop.
+struct BrickMap {
+    int nb = 0, nt = 0;
+    std::vector<int32_t> brick;    // (nb, nb, nb) stored brick index, −1: none
+    std::vector<float> clear;      // (nb, nb, nb) no brick: clearance on the closed cell box;
+                                   //   kInsideSolid where the far bound says "inside the solid"
+    std::vector<float> tile_clear; // (T, T, T) far tiles: the same on the tile box; −1: not far
+};
+
+/// Lower envelope of parabolas (q − p)² + f[p]: out[q] = min_p of it (Felzenszwalb–Huttenlocher).
+/// v, z: scratch of n and n + 1 entries.
+void distance_transform_1d(const double* f, int n, double* out, int* v, double* z) {
+    int k = 0;
+    v[0] = 0;
+    z[0] = -kInf;
+    z[1] = kInf;
+    for (int q = 1; q < n; ++q) {
+        double s;
+        for (;;) {
+            const int p = v[k];
+            s = ((f[q] + double(q) * q) - (f[p] + double(p) * p)) / (2.0 * (q - p));
+            if (s > z[k] || k == 0) break;
+            --k;
+        }
+        if (s <= z[k]) {  // k == 0 and the new parabola is lower everywhere
+            v[0] = q;
+            z[1] = kInf;
+            continue;
+        }
+        ++k;
+        v[k] = q;
+        z[k] = s;
+        z[k + 1] = kInf;
+    }
+    k = 0;
+    for (int q = 0; q < n; ++q) {
+        while (z[k + 1] < q) ++k;
+        const double dq = q - v[k];
+        out[q] = dq * dq + f[v[k]];
+    }
+}
+
+/// offset, e_max: voxel units (the render offset, and E of docs/TRACING.md).
+std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset, float e_max) {
+    auto m = std::make_shared<BrickMap>();
+    const int nb = g.resolution / kBrickCells, nt = g.tiles;
+    m->nb = nb, m->nt = nt;
+    const size_t cells = size_t(nb) * nb * nb;
+    m->brick.assign(cells, -1);
+    m->clear.assign(cells, 0.0f);
+    m->tile_clear.assign(size_t(nt) * nt * nt, -1.0f);
+    const float inv_h = float(1.0 / g.voxel_size);
+    auto far_clear = [&](float value_voxels) {  // the far bound's own clearance
+        const float v = value_voxels - offset;
+        return v > 0 ? std::max(v - e_max, 0.0f) : kInsideSolid;
+    };
+    auto index = [nb](int x, int y, int z) { return (size_t(x) * nb + y) * nb + z; };
+    for (int tx = 0; tx < nt; ++tx)
+        for (int ty = 0; ty < nt; ++ty)
+            for (int tz = 0; tz < nt; ++tz) {
+                const size_t tile = (size_t(tx) * nt + ty) * nt + tz;
+                const int node = g.tile_child[tile];
+                const float tile_c = node < 0 ? far_clear(g.tile_value[tile] * inv_h) : 0.0f;
+                for (int i = 0; i < 8 && 8 * tx + i < nb; ++i)
+                    for (int j = 0; j < 8 && 8 * ty + j < nb; ++j)
+                        for (int k = 0; k < 8 && 8 * tz + k < nb; ++k) {
+                            const size_t cell = index(8 * tx + i, 8 * ty + j, 8 * tz + k);
+                            if (node < 0) {
+                                m->clear[cell] = tile_c;
+                                continue;
+                            }
+                            const size_t slot = size_t(node) * 512 + (i * 8 + j) * 8 + k;
+                            const int b = g.node_child[slot];
+                            m->brick[cell] = b;
+                            m->clear[cell] = b >= 0 ? 0.0f : far_clear(half_to_float(g.node_value[slot]) * inv_h);
+                        }
+            }
+    // Distance from each cell's box to the nearest stored brick's box, in cells: the Euclidean
+    // distance transform (separable) of the stored mask dilated by one cell — along an axis the
+    // gap between boxes i and j is max(|i − j| − 1, 0), the distance from i to the dilated j.
+    // Integer-valued doubles (exact); `big` exceeds every real squared distance.
+    const double big = 3.0 * (nb + 2) * (nb + 2);
+    std::vector<double> f(cells, big);
+    for (int x = 0; x < nb; ++x)
+        for (int y = 0; y < nb; ++y)
+            for (int z = 0; z < nb; ++z) {
+                if (m->brick[index(x, y, z)] < 0) continue;
+                for (int i = std::max(x - 1, 0); i <= std::min(x + 1, nb - 1); ++i)
+                    for (int j = std::max(y - 1, 0); j <= std::min(y + 1, nb - 1); ++j)
+                        for (int k = std::max(z - 1, 0); k <= std::min(z + 1, nb - 1); ++k) f[index(i, j, k)] = 0;
+            }
+    std::vector<double> line(nb), out(nb), zz(nb + 1);
+    std::vector<int> v(nb);
+    const size_t stride[3] = {size_t(nb) * nb, size_t(nb), 1};
+    for (int axis = 2; axis >= 0; --axis) {
+        const int u = (axis + 1) % 3, w = (axis + 2) % 3;
+        for (int a = 0; a < nb; ++a)
+            for (int b = 0; b < nb; ++b) {
+                const size_t base = a * stride[u] + b * stride[w];
+                bool any = false;
+                for (int q = 0; q < nb; ++q) any |= (line[q] = f[base + q * stride[axis]]) < big;
+                if (!any) continue;  // nothing to spread along this line
+                distance_transform_1d(line.data(), nb, out.data(), v.data(), zz.data());
+                for (int q = 0; q < nb; ++q) f[base + q * stride[axis]] = out[q];
+            }
+    }
+    for (size_t c = 0; c < cells; ++c)
+        if (m->brick[c] < 0 && m->clear[c] >= 0)
+            m->clear[c] = std::max(m->clear[c], float(kBrickCells * std::sqrt(f[c]) * (1 - 1e-6)));
+    for (int tx = 0; tx < nt; ++tx)
+        for (int ty = 0; ty < nt; ++ty)
+            for (int tz = 0; tz < nt; ++tz) {
+                const size_t tile = (size_t(tx) * nt + ty) * nt + tz;
+                if (g.tile_child[tile] >= 0) continue;
+                float lo = kInf;  // the tile box is the union of its cell boxes
+                for (int i = 0; i < 8 && 8 * tx + i < nb; ++i)
+                    for (int j = 0; j < 8 && 8 * ty + j < nb; ++j)
+                        for (int k = 0; k < 8 && 8 * tz + k < nb; ++k)
+                            lo = std::min(lo, m->clear[index(8 * tx + i, 8 * ty + j, 8 * tz + k)]);
+                m->tile_clear[tile] = lo < 0 ? -1.0f : lo;
+            }
+    return m;
+}
+
+/// 64-bit hash of a byte range (word-wise multiply–xorshift; a cache key, not cryptographic).
+uint64_t hash_bytes(const void* data, size_t n, uint64_t h) {
+    const unsigned char* p = static_cast<const unsigned char*>(data);
+    auto mix = [](uint64_t x) {
+        x ^= x >> 33;
+        x *= 0xff51afd7ed558ccdULL;
+        x ^= x >> 33;
+        return x;
+    };
+    size_t i = 0;
+    for (; i + 8 <= n; i += 8) {
+        uint64_t w;
+        std::memcpy(&w, p + i, 8);
+        h = (h ^ mix(w)) * 0x9e3779b97f4a7c15ULL;
+    }
+    uint64_t tail = 0;
+    std::memcpy(&tail, p + i, n - i);
+    return mix((h ^ mix(tail ^ n)) * 0x9e3779b97f4a7c15ULL);
+}
+
+/// The brick map of (grid, offset, e_max), re-used while the arrays it depends on hold the same
+/// bytes (turntables render one grid many times). The key hashes their contents, not their
+/// addresses, so arrays edited in place get a fresh map.
+std::shared_ptr<const BrickMap> cached_brick_map(const GridView& g, float offset, float e_max) {
+    const size_t nt3 = size_t(g.tiles) * g.tiles * g.tiles, slots = size_t(g.n_nodes) * 512;
+    uint64_t key = hash_bytes(g.tile_child, nt3 * sizeof(int32_t), 0x1234567);
+    key = hash_bytes(g.tile_value, nt3 * sizeof(float), key);
+    key = hash_bytes(g.node_child, slots * sizeof(int32_t), key);
+    key = hash_bytes(g.node_value, slots * sizeof(uint16_t), key);
+    const float params[3] = {offset, e_max, float(g.voxel_size)};
+    const int dims[2] = {g.resolution, g.tiles};
+    key = hash_bytes(params, sizeof(params), key);
+    key = hash_bytes(dims, sizeof(dims), key);
+    static std::mutex mutex;
+    static uint64_t cached_key = 0;
+    static std::shared_ptr<const BrickMap> cached;
+    {
+        std::lock_guard<std::mutex> lock(mutex);
+        if (cached && cached_key == key) return cached;
+    }
+    auto m = build_brick_map(g, offset, e_max);
+    std::lock_guard<std::mutex> lock(mutex);
+    cached_key = key, cached = m;
+    return m;
+}
+
 struct Hit {
     bool hit = false;
     float t = kInf;   // voxel units
@@ -142,8 +317,9 @@ public:
             footprint0_ = 0;
             footprint_slope_ = float(2 * std::tan(cam.fov_deg * M_PI / 360.0) / cam.height);
         }
-        nb_ = g.resolution / kBrickCells;
-        build_brick_map();
+        map_ = cached_brick_map(g, offset_, e_max_);
+        nb_ = map_->nb;
+        brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
         boundary_clearance_ = compute_boundary_clearance();
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
@@ -208,120 +384,6 @@ private:
         return te;
     }
 
-    // ---- brick map: flat per-render tables at brick resolution ---------------------------
-    /// Fills brick_ (stored brick of each brick cell, −1: none), clear_ (cells without a stored
-    /// brick: a clearance valid on the whole closed cell box, kInsideSolid where the far value says
-    /// the box is inside the solid) and tile_clear_ (the same for far tiles; −1 for tiles with a
-    /// node). See docs/TRACING.md "Brick map".
-    void build_brick_map() {
-        const int nb = nb_, nt = g_.tiles;
-        const size_t cells = size_t(nb) * nb * nb;
-        brick_.assign(cells, -1);
-        clear_.assign(cells, 0.0f);
-        tile_clear_.assign(size_t(nt) * nt * nt, -1.0f);
-        const float inv_h = s_.inv_voxel_size();
-        auto far_clear = [&](float value_voxels) {  // the far bound's own clearance
-            const float v = value_voxels - offset_;
-            return v > 0 ? std::max(v - e_max_, 0.0f) : kInsideSolid;
-        };
-        for (int tx = 0; tx < nt; ++tx)
-            for (int ty = 0; ty < nt; ++ty)
-                for (int tz = 0; tz < nt; ++tz) {
-                    const size_t tile = (size_t(tx) * nt + ty) * nt + tz;
-                    const int node = g_.tile_child[tile];
-                    const float tile_c = node < 0 ? far_clear(g_.tile_value[tile] * inv_h) : 0.0f;
-                    for (int i = 0; i < 8 && 8 * tx + i < nb; ++i)
-                        for (int j = 0; j < 8 && 8 * ty + j < nb; ++j)
-                            for (int k = 0; k < 8 && 8 * tz + k < nb; ++k) {
-                                const size_t cell = (size_t(8 * tx + i) * nb + 8 * ty + j) * nb + 8 * tz + k;
-                                if (node < 0) {
-                                    clear_[cell] = tile_c;
-                                    continue;
-                                }
-                                const size_t slot = size_t(node) * 512 + (i * 8 + j) * 8 + k;
-                                const int b = g_.node_child[slot];
-                                brick_[cell] = b;
-                                clear_[cell] = b >= 0 ? 0.0f : far_clear(half_to_float(g_.node_value[slot]) * inv_h);
-                            }
-                }
-        // Distance from each brick cell's box to the nearest stored brick's box: the squared
-        // Euclidean distance transform (Felzenszwalb–Huttenlocher, separable) of the stored mask
-        // dilated by one cell (the gap between boxes i and j along an axis is max(|i − j| − 1, 0)
-        // cells, which is the distance from i to the dilated box of j). Exact integer arithmetic
-        // in double; `big` exceeds every real squared distance.
-        const double big = 3.0 * (nb + 2) * (nb + 2);
-        std::vector<double> f(cells, big);
-        for (int x = 0; x < nb; ++x)
-            for (int y = 0; y < nb; ++y)
-                for (int z = 0; z < nb; ++z) {
-                    if (brick_[(size_t(x) * nb + y) * nb + z] < 0) continue;
-                    for (int i = std::max(x - 1, 0); i <= std::min(x + 1, nb - 1); ++i)
-                        for (int j = std::max(y - 1, 0); j <= std::min(y + 1, nb - 1); ++j)
-                            for (int k = std::max(z - 1, 0); k <= std::min(z + 1, nb - 1); ++k)
-                                f[(size_t(i) * nb + j) * nb + k] = 0;
-                }
-        std::vector<double> line(nb), out(nb), zz(nb + 1);
-        std::vector<int> v(nb);
-        const size_t stride[3] = {size_t(nb) * nb, size_t(nb), 1};
-        for (int axis = 2; axis >= 0; --axis) {
-            const int u = (axis + 1) % 3, w = (axis + 2) % 3;
-            for (int a = 0; a < nb; ++a)
-                for (int b = 0; b < nb; ++b) {
-                    const size_t base = a * stride[u] + b * stride[w];
-                    for (int q = 0; q < nb; ++q) line[q] = f[base + q * stride[axis]];
-                    distance_transform_1d(line.data(), nb, out.data(), v.data(), zz.data());
-                    for (int q = 0; q < nb; ++q) f[base + q * stride[axis]] = out[q];
-                }
-        }
-        for (size_t c = 0; c < cells; ++c)
-            if (brick_[c] < 0 && clear_[c] >= 0)
-                clear_[c] = std::max(clear_[c], float(kBrickCells * std::sqrt(f[c]) * (1 - 1e-6)));
-        for (int tx = 0; tx < nt; ++tx)
-            for (int ty = 0; ty < nt; ++ty)
-                for (int tz = 0; tz < nt; ++tz) {
-                    const size_t tile = (size_t(tx) * nt + ty) * nt + tz;
-                    if (g_.tile_child[tile] >= 0) continue;
-                    float m = kInf;  // the tile box is the union of its cell boxes
-                    for (int i = 0; i < 8 && 8 * tx + i < nb; ++i)
-                        for (int j = 0; j < 8 && 8 * ty + j < nb; ++j)
-                            for (int k = 0; k < 8 && 8 * tz + k < nb; ++k)
-                                m = std::min(m, clear_[(size_t(8 * tx + i) * nb + 8 * ty + j) * nb + 8 * tz + k]);
-                    tile_clear_[tile] = m < 0 ? -1.0f : m;
-                }
-    }
-
-    /// Lower envelope of parabolas (q − p)² + f[p]: out[q] = min_p of it. v, z: scratch (n, n + 1).
-    static void distance_transform_1d(const double* f, int n, double* out, int* v, double* z) {
-        int k = 0;
-        v[0] = 0;
-        z[0] = -kInf;
-        z[1] = kInf;
-        for (int q = 1; q < n; ++q) {
-            double s;
-            for (;;) {
-                const int p = v[k];
-                s = ((f[q] + double(q) * q) - (f[p] + double(p) * p)) / (2.0 * (q - p));
-                if (s > z[k] || k == 0) break;
-                --k;
-            }
-            if (s <= z[k]) {  // k == 0 and the new parabola is lower everywhere
-                v[0] = q;
-                z[1] = kInf;
-                continue;
-            }
-            ++k;
-            v[k] = q;
-            z[k] = s;
-            z[k + 1] = kInf;
-        }
-        k = 0;
-        for (int q = 0; q < n; ++q) {
-            while (z[k + 1] < q) ++k;
-            const double dq = q - v[k];
-            out[q] = dq * dq + f[v[k]];
-        }
-    }
-
     size_t cell_index(int bx, int by, int bz) const { return (size_t(bx) * nb_ + by) * nb_ + bz; }
     size_t tile_index(int bx, int by, int bz) const {
         return (size_t(bx >> 3) * g_.tiles + (by >> 3)) * g_.tiles + (bz >> 3);
@@ -341,11 +403,23 @@ private:
 
     float ball(const float p[3]) const {
         float out = 0;
+        float pc[3];  // p projected onto the domain box
         for (int a = 0; a < 3; ++a) {
             const float e = std::max(-p[a], p[a] - n_);
             if (e > 0) out += e * e;
+            pc[a] = std::min(std::max(p[a], 0.0f), n_);
         }
-        if (out > 0) return std::sqrt(out) + boundary_clearance_;
+        if (out > 0) {
+            // Projection onto a convex set: |p − q|² ≥ |p − pc|² + |pc − q|² for every domain
+            // point q, and |pc − q| ≥ C(pc) for every surface point q.
+            const float c = std::max(inside_ball(pc), boundary_clearance_);
+            return std::sqrt(out + c * c);
+        }
+        return inside_ball(p);
+    }
+
+    /// Clearance of a point of the closed domain box.
+    float inside_ball(const float p[3]) const {
         int cell[3];
         cell_of(p, cell);
         const int bx = cell[0] >> 3, by = cell[1] >> 3, bz = cell[2] >> 3;
@@ -798,9 +872,10 @@ private:
     float boundary_clearance_;
     float t_far_;
     int nb_ = 0;                     // brick cells per axis
-    std::vector<int32_t> brick_;     // (nb, nb, nb) stored brick index, −1: none
-    std::vector<float> clear_;       // (nb, nb, nb) clearance on the closed cell box (no brick)
-    std::vector<float> tile_clear_;  // (T, T, T) clearance on a far tile's box, −1: not far
+    std::shared_ptr<const BrickMap> map_;
+    const int32_t* brick_ = nullptr;      // map_'s arrays
+    const float* clear_ = nullptr;
+    const float* tile_clear_ = nullptr;
 };
 
 constexpr float Tracer::kBackground[3];
