@@ -34,7 +34,8 @@ def dry_run(n: int, shard_size: int, tmp: Path) -> dict:
     seconds = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr[-2000:])
-    jobs = (n + shard_size - 1) // shard_size + 1 if shard_size > 1 else 3 * n + 1
+    # five stages per mesh (repair, sdf, tile, turntable, validate) plus the "all" target
+    jobs = (n + shard_size - 1) // shard_size + 1 if shard_size > 1 else 5 * n + 1
     return {"meshes": n, "shard_size": shard_size, "jobs": jobs, "seconds": seconds}
 
 

@@ -1,18 +1,23 @@
-"""Render benchmark: frustum vs per-pixel sphere tracing of the bunny, and Embree as the anchor.
+"""Render benchmark: frustum vs per-pixel vs plain sphere tracing of the bunny, Embree as anchor.
 
 Bakes pymeshlab's bunny at 256³ and 512³ once (cached under bench/results/tmp/), renders 512²
-and 1024² views and a 36-frame turntable, and writes bench/results/render.json:
-distance queries per pixel (frustum levels, pixel level, total), wall time, Mrays/s per core,
-seconds per turntable, and Embree's ray cast of the repaired mesh for the same camera.
+and 1024² views (threads 1 and 2) and a 36-frame turntable per mode, and writes
+bench/results/render.json and bench/results/render.md: distance queries per pixel (frustum
+levels, pixel level, total), wall time (best of 3 after a warm-up), Mrays/s per core (rays =
+W·H primary rays, Mrays/s divided by the thread count), seconds per turntable, and Embree's ray
+cast of the repaired mesh for the same camera rays (timed without ray generation, one thread).
 
-    .venv/bin/python bench/bench_render.py [--resolutions 256 512] [--sizes 512 1024] [--quick]
+Modes: "frustum" (recursive frustum tracing, per-pixel below), "pixel" (per-pixel tracing with
+region-exit jumps and the brick map), "sphere" (plain per-pixel sphere tracing: steps of the
+sampled clearance only — the baseline of the query-reduction target).
+
+    .venv/bin/python bench/bench_render.py [--resolutions 256 512] [--sizes 512 1024]
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import logging
 import os
 import time
@@ -59,7 +64,7 @@ def bunny_grid(n: int, bits: int = 8):
     if not path.exists():
         V, F, M = repaired_bunny()
         t0 = time.perf_counter()
-        sparse = compute_sdf(V, F, SdfConfig(resolution=n))
+        sparse = compute_sdf(V, F, SdfConfig(resolution=n, workers=2))
         tensors, meta, _ = quantize(sparse, bits, M)
         write_grid(path, tensors, meta)
         log.info("baked bunny %d³ in %.1f s", n, time.perf_counter() - t0)
@@ -86,12 +91,55 @@ def embree_anchor(cam, V: np.ndarray, F: np.ndarray, M: np.ndarray, repeats: int
     return {"seconds": best, "mrays_per_s": o.shape[0] / best / 1e6, "hit": hit, "depth": t}
 
 
+MODES = ("frustum", "pixel", "sphere")
+
+
+def best_of(grid, cam, repeats: int = 3, **kw):
+    from sdfbake.renderer.turntable import render
+
+    render(grid, cam, **kw)  # warm up (page in the mmap, build the brick map)
+    runs = [render(grid, cam, **kw) for _ in range(repeats)]
+    return min(runs, key=lambda x: x.stats["wall_s"])
+
+
+def markdown(results: dict) -> str:
+    rows = ["| grid | image | mode | threads | frustum q/px | pixel q/px | total q/px | wall ms | "
+            "Mrays/s/core | vs sphere (queries) | vs Embree (time, 1 thread) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in results["cases"]:
+        sphere_q = c["modes"]["sphere"]["1"]["total_queries_per_pixel"]
+        for mode in MODES:
+            for th, s in c["modes"][mode].items():
+                rows.append(
+                    f"| {c['resolution']}³ | {c['size']}² | {mode} | {th} | {s['frustum_queries_per_pixel']:.2f} | "
+                    f"{s['pixel_queries_per_pixel']:.2f} | {s['total_queries_per_pixel']:.2f} | "
+                    f"{1e3 * s['wall_s']:.1f} | {s['mrays_per_s_per_core']:.2f} | "
+                    f"{sphere_q / s['total_queries_per_pixel']:.2f}× | "
+                    f"{c['embree']['seconds'] / s['wall_s'] * int(th):.2f}× |")
+        e = c["embree"]
+        rows.append(f"| {c['resolution']}³ | {c['size']}² | Embree (mesh) | 1 | – | – | – | "
+                    f"{1e3 * e['seconds']:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen) | "
+                    f"{e['mrays_per_s']:.2f} | – | 1.00× |")
+    rows += ["", "| grid | mode | frames | size | seconds (wall, all cores) | trace seconds | pixel q/px | total q/px |",
+             "|---|---|---|---|---|---|---|---|"]
+    for t in results["turntables"]:
+        rows.append(f"| {t['resolution']}³ | {t['mode']} | {t['frames']} | {t['size']}² | {t['seconds']:.2f} | "
+                    f"{t['trace_seconds']:.2f} | {t['pixel_queries_per_pixel']:.2f} | {t['total_queries_per_pixel']:.2f} |")
+    if results.get("tile_sizes"):
+        rows += ["", "| grid | image | tile size | total q/px | wall ms (1 thread) |", "|---|---|---|---|---|"]
+        for t in results["tile_sizes"]:
+            rows.append(f"| {t['resolution']}³ | {t['size']}² | {t['tile_size']} | {t['total_queries_per_pixel']:.2f} | "
+                        f"{1e3 * t['wall_s']:.1f} |")
+    return "\n".join(rows) + "\n"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolutions", type=int, nargs="+", default=[256, 512])
     ap.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
     ap.add_argument("--frames", type=int, default=36)
-    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--tile-sizes", type=int, nargs="*", default=[8, 16, 32])
     ap.add_argument("--out", default=str(HERE / "results" / "render.json"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -99,42 +147,53 @@ def main() -> int:
     from sdfbake.renderer.camera import turntable
     from sdfbake.renderer.turntable import render, stored_bounds
 
-    cores = args.threads or os.cpu_count() or 1
     V, F, M = repaired_bunny()
-    results = {"cores": cores, "cases": [], "turntables": []}
+    results = {"cpu_count": os.cpu_count(), "cases": [], "turntables": [], "tile_sizes": []}
     for n in args.resolutions:
         grid = bunny_grid(n)
         lo, hi = stored_bounds(grid)
         center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
         for size in args.sizes:
             cam = turntable(center, radius, 8, 20.0, 35.0, size)[1]
+            t0 = time.perf_counter()
+            cam.rays()
+            raygen = time.perf_counter() - t0
             anchor = embree_anchor(cam, V, F, M)
-            case = {"resolution": n, "size": size, "embree": {k: anchor[k] for k in ("seconds", "mrays_per_s")}}
-            for mode in ("frustum", "pixel"):
-                render(grid, cam, mode=mode, threads=args.threads)  # warm up (page in the mmap)
-                runs = [render(grid, cam, mode=mode, threads=args.threads) for _ in range(3)]
-                r = min(runs, key=lambda x: x.stats["wall_s"])
-                s = {k: v for k, v in r.stats.items() if k != "histogram"}
-                s["mrays_per_s_per_core"] = s["mrays_per_s"] / cores
-                both = (r.mask == 1) & anchor["hit"]
-                s["mask_agreement_vs_embree"] = float(((r.mask == 1) == anchor["hit"]).mean())
-                s["depth_p99_voxels_vs_embree"] = float(
-                    np.percentile(np.abs(r.depth[both] - anchor["depth"][both]), 99) / grid.voxel_size
-                ) if both.any() else None
-                case[mode] = s
-                log.info("%d³ %d² %-7s: %.2f frustum + %.2f pixel = %.2f queries/px, %.1f ms, "
-                         "%.1f Mrays/s/core (embree %.1f Mrays/s)", n, size, mode,
-                         s["frustum_queries_per_pixel"], s["pixel_queries_per_pixel"],
-                         s["total_queries_per_pixel"], 1e3 * s["wall_s"], s["mrays_per_s_per_core"],
-                         anchor["mrays_per_s"])
-            case["query_reduction"] = case["pixel"]["total_queries_per_pixel"] / case["frustum"]["total_queries_per_pixel"]
-            case["speedup_vs_pixel"] = case["pixel"]["wall_s"] / case["frustum"]["wall_s"]
-            case["speedup_vs_embree"] = anchor["seconds"] / case["frustum"]["wall_s"]
+            case = {"resolution": n, "size": size, "modes": {},
+                    "embree": {"seconds": anchor["seconds"], "mrays_per_s": anchor["mrays_per_s"],
+                               "raygen_seconds": raygen, "timed": "scene.run only, one thread, float32 rays"}}
+            for mode in MODES:
+                case["modes"][mode] = {}
+                for th in args.threads:
+                    r = best_of(grid, cam, mode=mode, threads=th)
+                    s = {k: v for k, v in r.stats.items() if k != "histogram"}
+                    s["mrays_per_s_per_core"] = s["mrays_per_s"] / th
+                    both = (r.mask == 1) & anchor["hit"]
+                    s["mask_agreement_vs_embree"] = float(((r.mask == 1) == anchor["hit"]).mean())
+                    s["depth_p99_voxels_vs_embree"] = float(
+                        np.percentile(np.abs(r.depth[both] - anchor["depth"][both]), 99) / grid.voxel_size
+                    ) if both.any() else None
+                    case["modes"][mode][str(th)] = s
+                    log.info("%d³ %d² %-7s %d thr: %.2f frustum + %.2f pixel = %.2f q/px, %.1f ms, "
+                             "%.2f Mrays/s/core (embree %.2f Mrays/s)", n, size, mode, th,
+                             s["frustum_queries_per_pixel"], s["pixel_queries_per_pixel"],
+                             s["total_queries_per_pixel"], 1e3 * s["wall_s"], s["mrays_per_s_per_core"],
+                             anchor["mrays_per_s"])
+            f1 = case["modes"]["frustum"]["1"]
+            case["query_reduction_vs_sphere"] = case["modes"]["sphere"]["1"]["total_queries_per_pixel"] / f1["total_queries_per_pixel"]
+            case["query_reduction_vs_pixel"] = case["modes"]["pixel"]["1"]["total_queries_per_pixel"] / f1["total_queries_per_pixel"]
+            case["speedup_vs_embree_1_thread"] = anchor["seconds"] / f1["wall_s"]
             results["cases"].append(case)
-        for mode in ("frustum", "pixel"):
+            if size == max(args.sizes):
+                for ts in args.tile_sizes:
+                    r = best_of(grid, cam, mode="frustum", threads=1, tile_size=ts)
+                    results["tile_sizes"].append({"resolution": n, "size": size, "tile_size": ts,
+                                                  "total_queries_per_pixel": r.stats["total_queries_per_pixel"],
+                                                  "wall_s": r.stats["wall_s"]})
+        for mode in MODES:
             cams = turntable(center, radius, args.frames, 20.0, 35.0, 512)
             t0 = time.perf_counter()
-            stats = [render(grid, c, mode=mode, threads=args.threads).stats for c in cams]
+            stats = [render(grid, c, mode=mode, threads=0).stats for c in cams]
             results["turntables"].append({
                 "resolution": n, "size": 512, "frames": args.frames, "mode": mode,
                 "seconds": time.perf_counter() - t0,
@@ -146,7 +205,11 @@ def main() -> int:
     results["targets"] = {"pixel_queries_per_pixel_max": 3.0, "query_reduction_min": 4.0,
                           "mrays_per_s_per_core_min_at_1024": 10.0, "faster_than_embree": True}
     write_json(args.out, results)
-    print(json.dumps(results["cases"], indent=1, default=float)[:4000])
+    md = Path(args.out).with_suffix(".md")
+    tmp = md.with_name("." + md.name + ".tmp")
+    tmp.write_text(markdown(results))
+    os.replace(tmp, md)
+    print(md.read_text())
     return 0
 
 

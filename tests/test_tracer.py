@@ -174,7 +174,7 @@ CAMERAS = {
 }
 
 
-@pytest.mark.parametrize("mode", ["frustum", "pixel"])
+@pytest.mark.parametrize("mode", ["frustum", "pixel", "sphere"])
 @pytest.mark.parametrize("cam_name", list(CAMERAS))
 @pytest.mark.parametrize("interpolation", ["trilinear", "tetrahedral"])
 def test_sphere_depth_and_normals(sphere_grid, mode, cam_name, interpolation):
@@ -214,7 +214,7 @@ def test_box_depth_and_normals(box_grid, mode, cam_name):
     assert angle_deg(out["normal"][core], n_ref[core]).max() < 2.0
 
 
-@pytest.mark.parametrize("mode", ["frustum", "pixel"])
+@pytest.mark.parametrize("mode", ["frustum", "pixel", "sphere"])
 @pytest.mark.parametrize("interpolation", ["trilinear", "tetrahedral"])
 def test_thin_plate_grazing_never_missed(mode, interpolation):
     h = 2.0 / 64
@@ -405,3 +405,42 @@ def test_bunny_frustum_matches_pixel(bunny_grid, orthographic):
     assert (a["mask"] == b["mask"]).mean() >= 0.999
     both = (a["mask"] == 1) & (b["mask"] == 1)
     assert np.abs(a["depth"][both] - b["depth"][both]).max() / bunny_grid.voxel_size < 0.1
+
+
+def test_bunny_fast_modes_match_plain_sphere_tracing(bunny_grid):
+    """The brick map (flat lookup + box-distance clearance) against plain sphere tracing, which
+    steps by each point's own sampled clearance only and never reads the map's clearances."""
+    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.turntable import stored_bounds
+
+    lo, hi = stored_bounds(bunny_grid)
+    center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
+    for cam in turntable(center, radius, 4, 20.0, 35.0, 256):
+        ref = render(bunny_grid, cam, mode="sphere")
+        assert ref["mask"].mean() > 0.05
+        for mode in ("frustum", "pixel"):
+            out = render(bunny_grid, cam, mode=mode)
+            assert (out["mask"] == ref["mask"]).mean() >= 0.999, mode
+            both = (out["mask"] == 1) & (ref["mask"] == 1)
+            assert np.abs(out["depth"][both] - ref["depth"][both]).max() / bunny_grid.voxel_size < 0.1, mode
+        fast = render(bunny_grid, cam, mode="frustum")
+        assert fast["frustum_queries"] + fast["pixel_queries"] < ref["pixel_queries"] / 2
+
+
+def test_brick_map_follows_arrays_edited_in_place(sphere_grid):
+    """The per-grid brick map is cached by the arrays' contents: editing them in place between
+    renders must not reuse a stale map."""
+    tensors = {k: np.array(v, copy=True) for k, v in sphere_grid.tensors.items()}
+    grid = SimpleNamespace(**{**vars(sphere_grid), "tensors": tensors})
+    cam = CAMERAS["perspective"]
+    before = render(grid, cam, mode="frustum")
+    assert before["mask"].any()
+    # drop every stored brick: far bricks with a large positive bound, nothing left to render
+    tensors["node_child"][...] = -1
+    tensors["node_value"][...] = np.float16(1.0)
+    after = render(grid, cam, mode="frustum")
+    assert not after["mask"].any()
+    tensors["node_child"][...] = sphere_grid.tensors["node_child"]
+    tensors["node_value"][...] = sphere_grid.tensors["node_value"]
+    again = render(grid, cam, mode="frustum")
+    assert again["depth"].tobytes() == before["depth"].tobytes()

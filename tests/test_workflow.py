@@ -108,3 +108,28 @@ def test_snakefile_runs_directly_with_snakemake(tmp_path):
                           env={**os.environ}, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "repair" in proc.stdout and "tile" in proc.stdout
+
+
+def test_sharded_batch_bakes_every_mesh_and_skips_finished_ones_on_rerun(tmp_path):
+    """Large-batch mode: one job per shard of meshes, the same outputs, the same summary."""
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for i in range(3):
+        V, F = icosphere(2)
+        _write_obj(meshes / f"s{i}.obj", V * (1 + 0.2 * i), F)
+    (meshes / "bad.obj").write_text("v 0 0 0\nf 1 2 3\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"inputs: [{meshes}]\nstop_after: tile\nsdf: {{resolution: 64}}\n"
+                   "batch: {shard_size: 2}\n")
+    out = tmp_path / "out"
+    proc = _sdfbake("bake", "--config", str(cfg), "-o", str(out), "-j", "2", cwd=tmp_path)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert sorted(p.name for p in (out / "shards").glob("*.json") if ".meshes" not in p.name) == \
+        ["00000.json", "00001.json"]
+    rows = {r["name"]: r for r in csv.DictReader(open(out / "summary.csv"))}
+    assert [rows[f"s{i}"]["status"] for i in range(3)] == ["ok"] * 3
+    assert rows["bad"]["status"] == "failed" and "bad.obj" in rows["bad"]["reason"]
+    mtime = (out / "s0" / "bake.json").stat().st_mtime_ns
+    (out / "shards" / "00000.json").unlink()  # force that shard's job to run again
+    proc = _sdfbake("bake", "--config", str(cfg), "-o", str(out), "-j", "2", cwd=tmp_path)
+    assert (out / "s0" / "bake.json").stat().st_mtime_ns == mtime  # finished stages skipped
