@@ -67,4 +67,4 @@ dev: venv
 
 dev-build:
 	@mkdir -p build
-	flock build/.dev.lock sh -c 'cmake -S . -B build/dev -G Ninja -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE=$(CURDIR)/$(PY) >/dev/null && cmake --build build/dev && cp build/dev/_core*.so renderer/'
+	flock build/.dev.lock sh -c 'cmake -S . -B build/dev -G Ninja -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE=$(CURDIR)/$(PY) >/dev/null && cmake --build build/dev && for f in build/dev/_core*.so; do cp $$f renderer/.$${f##*/}.tmp && mv -f renderer/.$${f##*/}.tmp renderer/$${f##*/}; done'

@@ -7,7 +7,6 @@ how each case ended: ``bench/results/hostile.md`` (a table) and ``bench/results/
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import tempfile

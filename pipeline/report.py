@@ -119,9 +119,10 @@ def _bytes(n: float | None) -> str:
     return ""
 
 
-def report_row(name: str, source: str | Path, mesh_dir: Path) -> dict[str, Any]:
+def report_row(name: str, source: str | Path, mesh_dir: Path,
+               stop_after: str = "validate") -> dict[str, Any]:
     """``summary_row`` plus what the page needs: bake seconds, existing image paths."""
-    row = summary_row(name, source, mesh_dir)
+    row = summary_row(name, source, mesh_dir, stop_after)
     parts = [_num(row.get(k)) for k in ("sdf_s", "tile_s")]
     row["bake_s"] = sum(p for p in parts if p is not None) if any(p is not None for p in parts) else ""
     row["thumb"] = next((t for t in THUMBNAILS if (mesh_dir / t).is_file()), None)
@@ -187,10 +188,10 @@ def render_html(rows: list[dict[str, Any]], title: str = "sdfbake batch report")
     )
 
 
-def write_report(out_dir: str | Path, sources: dict[str, Path]) -> Path:
+def write_report(out_dir: str | Path, sources: dict[str, Path], stop_after: str = "validate") -> Path:
     """``<out_dir>/report.html`` for the meshes ``sources`` (name → original file)."""
     out_dir = Path(out_dir)
-    rows = [report_row(name, src, out_dir / name) for name, src in sorted(sources.items())]
+    rows = [report_row(name, src, out_dir / name, stop_after) for name, src in sorted(sources.items())]
     path = out_dir / "report.html"
     write_bytes(path, render_html(rows).encode())
     log.info("report: %d meshes → %s", len(rows), path)

@@ -120,6 +120,14 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
                 write_json(d / ERROR_FILE, {"stage": stage, "source": src, "problem": problem,
                                             "message": msg, "hint": "raise limits.* or lower sdf.resolution"})
                 return 1
+        if child.returncode < 0 and not (d / ERROR_FILE).exists():  # died by a signal
+            sweep_temporaries(d)
+            name = signal.Signals(-child.returncode).name
+            msg = f"{src}: {stage}: crashed ({name})"
+            log.error("%s", msg)
+            write_json(d / ERROR_FILE, {"stage": stage, "source": src, "problem": f"crashed ({name})",
+                                        "message": msg, "hint": "see the stage log"})
+            return 1
         return child.returncode
     finally:
         if out:

@@ -66,7 +66,13 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def summary_row(name: str, source: str | Path, mesh_dir: Path) -> dict[str, Any]:
+# the file whose presence says a mesh went through each stage
+STAGE_MARKERS = {"repair": "repair.json", "sdf": "sdf.json", "tile": "bake.json",
+                 "turntable": "turntable/render.json", "validate": "validation.json"}
+
+
+def summary_row(name: str, source: str | Path, mesh_dir: Path,
+                stop_after: str = "validate") -> dict[str, Any]:
     row: dict[str, Any] = {c: "" for c in SUMMARY_COLUMNS}
     row.update(name=name, source=str(source))
     err = _read_json(mesh_dir / "error.json")
@@ -106,9 +112,10 @@ def summary_row(name: str, source: str | Path, mesh_dir: Path) -> dict[str, Any]
             validation="pass" if validation.get("passed") else "fail",
             validate_s=_fmt(validation.get("seconds")),
         )
+    finished = (mesh_dir / STAGE_MARKERS[stop_after]).exists()
     if err:
         row.update(status="failed", failed_stage=err.get("stage", ""), reason=err.get("message", ""))
-    elif bake:
+    elif bake and finished:
         row["status"] = "ok" if not validation or validation.get("passed") else "invalid"
         if validation and not validation.get("passed"):
             row["reason"] = "; ".join(validation.get("reasons", []))
@@ -117,10 +124,10 @@ def summary_row(name: str, source: str | Path, mesh_dir: Path) -> dict[str, Any]
     return row
 
 
-def write_summary(out_dir: str | Path, sources: dict[str, Path]) -> Path:
+def write_summary(out_dir: str | Path, sources: dict[str, Path], stop_after: str = "validate") -> Path:
     """``<out_dir>/summary.csv``: one row a mesh, the failed ones with their reason."""
     out_dir = Path(out_dir)
-    rows = [summary_row(name, src, out_dir / name) for name, src in sorted(sources.items())]
+    rows = [summary_row(name, src, out_dir / name, stop_after) for name, src in sorted(sources.items())]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS)
     w.writeheader()

@@ -240,6 +240,9 @@ def build_corpus() -> list[Case]:
     add("over_budget_resolution.obj", obj_bytes(V, F), "error", "sdf.resolution = 4096, default budget",
         r"estimated \d+ MB exceeds the memory budget \d+ MB at resolution 4096", "sdf",
         overrides={"sdf": {"resolution": 4096}})
+    # a control last: nothing before it broke the batch
+    add("control_end.ply", ply_binary_bytes(V, F), "ok", "valid binary PLY sphere (control, last)",
+        inside=inside, outside=outside)
     return cases
 
 

@@ -35,6 +35,7 @@ def test_batch_runs_every_case(batch):
     assert all(r["status"]["status"] in ("ok", "failed") for r in batch.values())
     # the controls at both ends bake: nothing before them broke the batch
     assert batch["control_sphere.obj"]["status"]["status"] == "ok"
+    assert CASES[-1].name == "control_end.ply" and batch["control_end.ply"]["status"]["status"] == "ok"
 
 
 @pytest.mark.parametrize("name", [c.name for c in CASES])

@@ -51,3 +51,32 @@ def test_every_rule_declares_its_limits(stage):
     for key in ("threads:", "mem_mb=", "runtime=", "log:"):
         assert key in text, f"{stage}.smk lacks {key}"
     assert "stage_cmd(" in text  # runs under the supervisor (wall-clock + memory limits)
+
+
+def test_a_stage_that_dies_by_a_signal_is_recorded_as_crashed(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    import psutil
+
+    from sdfbake.pipeline.stages import run_supervised
+
+    d = tmp_path / "bunny"
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault(
+        "rc", run_supervised("repair", BUNNY, d, {}, 1, 300, 100000)))
+    t.start()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not result:
+        kids = [p for p in psutil.Process().children(recursive=True) if "stages" in " ".join(p.cmdline())]
+        if kids:
+            os.kill(kids[0].pid, signal.SIGSEGV)
+            break
+        time.sleep(0.01)
+    t.join(60)
+    assert result["rc"] == 1
+    err = json.loads((d / "error.json").read_text())
+    assert err["problem"] == "crashed (SIGSEGV)" and BUNNY in err["message"]
+    assert not (d / "repaired.ply").exists()

@@ -65,10 +65,10 @@ def stage_cmd(stage):
 
 
 def finish_batch():
-    wf.write_summary(OUT, SOURCES)
+    wf.write_summary(OUT, SOURCES, CFG.stop_after)
     try:
         from sdfbake.pipeline.report import write_report
 
-        write_report(OUT, SOURCES)
+        write_report(OUT, SOURCES, CFG.stop_after)
     except Exception as exc:  # the report must never hide the summary
         print(f"sdfbake: report not written: {exc}", file=sys.stderr)

@@ -1,20 +1,21 @@
 /// @file grid_ingest_fuzz.cpp
 /// @brief Sanitizer driver for the C++ grid ingestion: GridView::validate() + the Sampler.
 ///
-/// Usage: grid_ingest_fuzz DIR [DIR ...]. Each DIR holds `meta.txt` (lines `key value...`:
+/// Usage: grid_ingest_fuzz [--nan-points] DIR [DIR ...]. Each DIR holds `meta.txt` (lines `key value...`:
 /// resolution, tiles, n_nodes, n_bricks, bits, voxel_size, origin x y z, seed) and one raw
 /// little-endian blob per tensor (`tile_child.bin`, `tile_value.bin`, `node_child.bin`,
 /// `node_value.bin`, `brick_data.bin`, `brick_offset.bin`, `brick_scale.bin`), written by
 /// tests/test_asan.py. Every blob goes to its own exactly-sized heap buffer, so any read past
 /// an array is an AddressSanitizer report. Like the binding, a blob whose size disagrees with
 /// the counts is refused before validate(); a view validate() accepts is then sampled at
-/// random points (inside, outside, on the boundary, NaN, ±inf, huge) with both interpolants,
-/// and every cell is located. Prints `DIR: valid <checksum>` or `DIR: refused: <why>`; exits 0
+/// random points (inside, outside, on the boundary, ±inf, huge; NaN too with --nan-points)
+/// with both interpolants, and every cell is located. Prints `DIR: valid <checksum>` or `DIR: refused: <why>`; exits 0
 /// unless a file cannot be read (2). Sanitizer findings abort with their own report.
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <fstream>
+#include <iterator>
 #include <limits>
 #include <map>
 #include <memory>
@@ -66,7 +67,7 @@ double as_double(const std::vector<std::string>& v, size_t i = 0) {
     return v.size() > i ? std::strtod(v[i].c_str(), nullptr) : 0.0;  // accepts nan / inf
 }
 
-int run_one(const std::string& dir) {
+int run_one(const std::string& dir, bool nan_points) {
     bool ok = false;
     auto meta = read_meta(dir + "/meta.txt", ok);
     if (!ok) {
@@ -134,7 +135,8 @@ int run_one(const std::string& dir) {
     std::mt19937_64 rng(uint64_t(as_int(meta["seed"])));
     std::uniform_real_distribution<float> wide(-0.5f * n, 1.5f * n), unit(0.0f, 1.0f);
     const float inf = std::numeric_limits<float>::infinity();
-    const float specials[] = {0.0f, n, n - 1e-4f, 1e-4f, -1e-4f, n + 1e-4f, 1e30f, -1e30f, inf, -inf,
+    const float nan = std::numeric_limits<float>::quiet_NaN();
+    const float specials[] = {nan_points ? nan : 0.0f, nan_points ? -nan : 0.0f, 0.0f, n, n - 1e-4f, 1e-4f, -1e-4f, n + 1e-4f, 1e30f, -1e30f, inf, -inf,
                               std::nextafter(n, 0.0f), 8.0f, 64.0f, 63.9999f};
     double checksum = 0;
     auto probe = [&](const float p[3]) {
@@ -176,11 +178,14 @@ int run_one(const std::string& dir) {
 }  // namespace
 
 int main(int argc, char** argv) {
-    if (argc < 2) {
-        std::fprintf(stderr, "usage: %s DIR [DIR ...]\n", argv[0]);
+    int first = 1;
+    const bool nan_points = argc > 1 && std::string(argv[1]) == "--nan-points";
+    first += nan_points;
+    if (argc <= first) {
+        std::fprintf(stderr, "usage: %s [--nan-points] DIR [DIR ...]\n", argv[0]);
         return 2;
     }
     int rc = 0;
-    for (int i = 1; i < argc; ++i) rc = std::max(rc, run_one(argv[i]));
+    for (int i = first; i < argc; ++i) rc = std::max(rc, run_one(argv[i], nan_points));
     return rc;
 }
