@@ -170,6 +170,15 @@ sdfbake::Camera make_camera(std::array<double, 3> eye, std::array<double, 3> tar
     return c;
 }
 
+/// A tracer output image as a numpy array that owns the block (freed with std::free).
+template <class T>
+nb::ndarray<nb::numpy, T> image_to_numpy(sdfbake::ImageBuffer<T>&& buf, std::initializer_list<size_t> shape) {
+    if (buf.data() == nullptr) buf.allocate(1);  // a valid data pointer for a zero-size array
+    T* p = buf.release();
+    nb::capsule capsule(p, [](void* q) noexcept { std::free(q); });
+    return nb::ndarray<nb::numpy, T>(p, shape, capsule);
+}
+
 sdfbake::Interpolation parse_interpolation(const std::string& s) {
     if (s == "trilinear") return sdfbake::Interpolation::Trilinear;
     if (s == "tetrahedral") return sdfbake::Interpolation::Tetrahedral;
@@ -206,11 +215,11 @@ void add_tracer_bindings(nb::module_& m) {
             if (!err.empty()) throw nb::value_error(("render: " + err).c_str());
             const size_t h = size_t(height), w = size_t(width);
             nb::dict d;
-            d["rgb"] = to_numpy(std::move(img.rgb), {h, w, 3});
-            d["depth"] = to_numpy(std::move(img.depth), {h, w});
-            d["normal"] = to_numpy(std::move(img.normal), {h, w, 3});
-            d["mask"] = to_numpy(std::move(img.mask), {h, w});
-            d["queries"] = to_numpy(std::move(img.queries), {h, w});
+            d["rgb"] = image_to_numpy(std::move(img.rgb), {h, w, 3});
+            d["depth"] = image_to_numpy(std::move(img.depth), {h, w});
+            d["normal"] = image_to_numpy(std::move(img.normal), {h, w, 3});
+            d["mask"] = image_to_numpy(std::move(img.mask), {h, w});
+            d["queries"] = image_to_numpy(std::move(img.queries), {h, w});
             std::vector<uint64_t> hist = st.histogram;
             d["histogram"] = to_numpy(std::move(hist), {hist.size()});
             d["frustum_queries"] = st.frustum_queries;

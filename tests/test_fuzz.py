@@ -168,14 +168,14 @@ def test_header_json_edits(small, scratch, data):
             if field == "dtype":
                 entry["dtype"] = data.draw(st.sampled_from(["U8", "I8", "U16", "I16", "F16", "U32", "I32",
                                                             "F32", "U64", "I64", "F64", "BOOL", "Q7", "", 3]))
-            elif field == "shape_dim" and entry["shape"]:
+            elif field == "shape_dim" and isinstance(entry.get("shape"), list) and entry["shape"]:
                 i = data.draw(st.integers(0, len(entry["shape"]) - 1))
                 entry["shape"][i] = data.draw(st.sampled_from([0, 1, 2, 7, 9, 10**6, 2**31, 2**62, -1]))
-            elif field == "offset_shift":
+            elif field == "offset_shift" and isinstance(entry.get("data_offsets"), list):
                 shift = data.draw(st.sampled_from([-8, -4, -1, 1, 4, 8, 729, -729]))
-                entry["data_offsets"] = [max(0, o + shift) if data.draw(st.booleans()) else o
-                                         for o in entry["data_offsets"]]
-            else:
+                entry["data_offsets"] = [max(0, o + shift) if isinstance(o, int) and data.draw(st.booleans())
+                                         else o for o in entry["data_offsets"]]
+            elif field in ("dtype", "shape", "data_offsets"):
                 entry[field] = data.draw(json_values)
     path = scratch()
     path.write_bytes(join(header, body, rechecksum=data.draw(st.booleans())))

@@ -10,6 +10,7 @@
 #include <tbb/task_arena.h>
 
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstring>
@@ -24,6 +25,8 @@ constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr float kSqrtHalf3 = 0.8660254f;  // √3 / 2: max of corner_spread
 constexpr float kSqrt3 = 1.7320508f;
 constexpr float kSwitch = 0.5f;           // voxels: below this clearance, go cell by cell
+constexpr float kJumpMin = 0.25f;         // voxels: in-brick DDA jumps shorter than this are not taken
+constexpr float kJumpBack = 1e-2f;        // voxels: in-brick DDA jumps stop this far before the brick
 constexpr float kNudge = 1e-3f;           // voxels: push past a region face
 constexpr int kMaxSteps = 4096;
 constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this split instead
@@ -321,6 +324,8 @@ public:
         nb_ = map_->nb;
         brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
         boundary_clearance_ = compute_boundary_clearance();
+        lip_.reset(new std::atomic<float>[size_t(std::max(g.n_bricks, 1))]);
+        for (int b = 0; b < g.n_bricks; ++b) lip_[b].store(-1.0f, std::memory_order_relaxed);
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
         for (int a = 0; a < 3; ++a) eye_v[a] = (cam.eye[a] - g.origin[a]) / h_;
@@ -444,7 +449,30 @@ private:
 
     /// Lower bound on the distance from p (in stored brick b, sample (0,0,0) at base) to the
     /// rendered surface.
+    /// Lipschitz bound of brick b's interpolant (Sampler::brick_gradient_bound), computed on
+    /// first use in this render. Any thread may compute it: the value is a pure function of the
+    /// brick, so images stay bitwise independent of the thread count.
+    float lipschitz(int b) const {
+        float l = lip_[b].load(std::memory_order_relaxed);
+        if (l < 0) {
+            l = s_.brick_gradient_bound(b);
+            lip_[b].store(l, std::memory_order_relaxed);
+        }
+        return l;
+    }
+
+    /// The clearance of docs/TRACING.md with the brick's own Lipschitz bound (fast modes).
     float brick_clearance(int b, const float base[3], const float p[3]) const {
+        return brick_clearance(b, base, p, lipschitz(b));
+    }
+
+    /// The same with the a-priori gradient bound √3 (1 + 2e) (1-Lipschitz samples): the plain
+    /// sphere-tracing baseline, kept as it was so its query counts stay comparable.
+    float brick_clearance_apriori(int b, const float base[3], const float p[3]) const {
+        return brick_clearance(b, base, p, kSqrt3 * (1 + 2 * s_.brick_quant_error(b)));
+    }
+
+    float brick_clearance(int b, const float base[3], const float p[3], float lip) const {
         int l[3];
         float f[3], c[8];
         for (int a = 0; a < 3; ++a) {
@@ -457,10 +485,10 @@ private:
         const float e = s_.brick_quant_error(b);
         // (1) 1-Lipschitz d, the interpolant within spread + e of it, the surface within E.
         const float via_d = v - corner_spread(f[0], f[1], f[2]) - e - e_max_;
-        // (2) Inside one brick the interpolant itself is Lipschitz: each partial derivative is a
-        // blend of edge differences |Δ| ≤ 1 + 2e, so |∇I| ≤ √3 (1 + 2e); valid for a ball that
-        // stays in this brick (continuous, piecewise trilinear / tetrahedral there).
-        const float via_lipschitz = std::min(v / (kSqrt3 * (1 + 2 * e)), inner_distance(p, base, 8.0f));
+        // (2) Inside one brick the interpolant itself is Lipschitz with constant lip (its partial
+        // derivatives are blends of edge differences); valid for a surface point in this brick
+        // (the segment stays in the convex box), and one outside is further than the box face.
+        const float via_lipschitz = std::min(v / lip, inner_distance(p, base, 8.0f));
         return std::max(via_d, via_lipschitz);
     }
 
@@ -562,7 +590,7 @@ private:
                 continue;
             }
             const float base[3] = {r.lo[0], r.lo[1], r.lo[2]};
-            const float clearance = brick_clearance(r.brick, base, p);
+            const float clearance = brick_clearance_apriori(r.brick, base, p);
             if (clearance > std::max(kSwitch, footprint(t))) {
                 t += clearance;
                 continue;
@@ -595,7 +623,8 @@ private:
         const float resume_above = kSwitch + 2 * e_max_ + 1;
         size_t brick_key = ~size_t(0);
         int b = -1;
-        float off = 0, sc = 0;
+        float off = 0, sc = 0, lip = kInf;
+        const bool fast = opt_.mode != TraceMode::Sphere;
         float t_in = t;
         for (int iter = 0; iter < 3 * N + 3; ++iter) {
             const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
@@ -603,7 +632,10 @@ private:
             if (key != brick_key) {  // the brick is looked up once per brick, not per cell
                 b = brick_[key];
                 brick_key = key;
-                if (b >= 0) off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
+                if (b >= 0) {
+                    off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
+                    if (fast) lip = lipschitz(b);
+                }
             }
             // The first cell is the one the caller's query just read (same corners): not recounted.
             if (iter > 0) ++queries;
@@ -623,6 +655,34 @@ private:
             if (cmin > resume_above) {
                 t = t_out;
                 return kResume;
+            }
+            // Multi-cell jump (docs/TRACING.md "In-brick jumps"): on the cell's exit face the
+            // interpolant is ≥ cmin (a face point blends that face's four corners), and along the
+            // ray inside this brick it falls by at most lip per voxel, so the ray is free up to
+            // t_out + cmin / lip while it stays in the brick. Stop kJumpBack before the brick's
+            // exit: the DDA then crosses the face itself (no sliver of the next brick skipped).
+            if (fast && cmin > lip * kJumpMin) {
+                float t_brick = kInf;
+                for (int a = 0; a < 3; ++a)
+                    if (stepc[a] != 0)
+                        t_brick = std::min(t_brick, tmax[a] + tdelta[a] * float(stepc[a] > 0 ? 7 - (cell[a] & 7)
+                                                                                              : (cell[a] & 7)));
+                const float t_new = std::min(t_out + cmin / lip, t_brick - kJumpBack);
+                if (t_new >= t_end) {
+                    t = t_end;
+                    return kMiss;
+                }
+                if (t_new > t_out + kJumpMin) {
+                    for (int a = 0; a < 3; ++a) {
+                        const int lo = cell[a] & ~7;
+                        const float pa = o[a] + t_new * d[a];
+                        cell[a] = std::min(std::max(int(std::floor(pa)), lo), lo + 7);
+                        if (stepc[a] > 0) tmax[a] = (float(cell[a] + 1) - o[a]) / d[a];
+                        else if (stepc[a] < 0) tmax[a] = (float(cell[a]) - o[a]) / d[a];
+                    }
+                    t_in = t_new;
+                    continue;
+                }
             }
             const int axis = (tmax[0] < tmax[1]) ? (tmax[0] < tmax[2] ? 0 : 2) : (tmax[1] < tmax[2] ? 1 : 2);
             cell[axis] += stepc[axis];
@@ -876,6 +936,7 @@ private:
     const int32_t* brick_ = nullptr;      // map_'s arrays
     const float* clear_ = nullptr;
     const float* tile_clear_ = nullptr;
+    std::unique_ptr<std::atomic<float>[]> lip_;  // per stored brick: Lipschitz bound, −1: not yet
 };
 
 constexpr float Tracer::kBackground[3];
@@ -893,11 +954,13 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     const auto start = std::chrono::steady_clock::now();
     const size_t np = size_t(cam.width) * cam.height;
     img.width = cam.width, img.height = cam.height;
-    img.rgb.assign(3 * np, 0);
-    img.depth.assign(np, kInf);
-    img.normal.assign(3 * np, 0);
-    img.mask.assign(np, 0);
-    img.queries.assign(np, 0);
+    // Allocated once, not zero-filled: every pixel is written exactly once (trace_and_shade or
+    // miss), by the tile that owns it.
+    img.rgb.allocate(3 * np);
+    img.depth.allocate(np);
+    img.normal.allocate(3 * np);
+    img.mask.allocate(np);
+    img.queries.allocate(np);
 
     const Tracer tracer(grid, cam, opt, img);
     const int ts = opt.tile_size;

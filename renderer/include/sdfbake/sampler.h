@@ -10,6 +10,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 
 #include "sdfbake/grid.h"
 
@@ -162,6 +163,24 @@ public:
         }
     }
 
+    /// Lipschitz constant of brick b's interpolant over the whole closed brick box, voxel units:
+    /// each partial derivative ∂I/∂x_a of either interpolant (trilinear: a convex blend of the
+    /// cell's four a-edge differences; Kuhn: one a-edge difference) is bounded by M_a, the
+    /// largest |difference| of two a-neighbour samples in the brick, so |∇I| ≤ sqrt(Σ M_a²)
+    /// everywhere in the brick and I is continuous there. Computed from the codes (exact
+    /// integers), times |scale|, rounded up for float evaluation. A pure function of the
+    /// brick's bytes and scale (~1 µs).
+    float brick_gradient_bound(int b) const {
+        int m[3] = {0, 0, 0};
+        if (g_.bits == 8)
+            code_edge_max(static_cast<const uint8_t*>(g_.brick_data) + int64_t(b) * 729, m);
+        else
+            code_edge_max(static_cast<const uint16_t*>(g_.brick_data) + int64_t(b) * 729, m);
+        const double l = std::fabs(double(g_.brick_scale[b])) * double(inv_h_) *
+                         std::sqrt(double(m[0]) * m[0] + double(m[1]) * m[1] + double(m[2]) * m[2]);
+        return float(l * (1 + 1e-5) + 1e-6);
+    }
+
     /// The field as stored, voxel units: interpolated in bricks, the conservative value in far
     /// regions, the distance to the domain box outside it (the surface is inside the box).
     float value(const float p[3], Interpolation interp) const {
@@ -192,6 +211,18 @@ public:
     }
 
 private:
+    /// Largest |q[i] − q[j]| over sample pairs of a 9³ brick that are neighbours along x, y, z.
+    template <class Q>
+    static void code_edge_max(const Q* q, int m[3]) {
+        int mx = 0, my = 0, mz = 0;
+        for (int i = 0; i < 8 * 81; ++i) mx = std::max(mx, std::abs(int(q[i + 81]) - int(q[i])));
+        for (int x = 0; x < 9; ++x)
+            for (int i = 0; i < 72; ++i) my = std::max(my, std::abs(int(q[x * 81 + i + 9]) - int(q[x * 81 + i])));
+        for (int r = 0; r < 81; ++r)
+            for (int z = 0; z < 8; ++z) mz = std::max(mz, std::abs(int(q[r * 9 + z + 1]) - int(q[r * 9 + z])));
+        m[0] = mx, m[1] = my, m[2] = mz;
+    }
+
     GridView g_;
     int n_, t_;
     float inv_h_;

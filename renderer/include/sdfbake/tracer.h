@@ -6,9 +6,17 @@
 /// ray direction, world units). Images are row-major (H, W[, 3]), row 0 at the top.
 #pragma once
 
+#include <algorithm>
+#include <cstddef>
 #include <cstdint>
+#include <cstdlib>
+#include <new>
 #include <string>
+#include <utility>
 #include <vector>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 #include "sdfbake/grid.h"
 #include "sdfbake/sampler.h"
@@ -54,13 +62,64 @@ struct RenderStats {
     std::vector<uint64_t> histogram = std::vector<uint64_t>(kQueryHistogramBins, 0);  ///< pixel-level queries per pixel
 };
 
+/// An output image: allocated once, **uninitialised** (the tracer writes every element exactly
+/// once), freed with std::free (release() hands the block to e.g. a numpy capsule). Blocks of
+/// 2 MiB or more are 2 MiB-aligned and advised for transparent huge pages: a 1024² render
+/// writes ~33 MB of fresh memory, and 4 KiB page faults (each zeroing a page) cost as much as
+/// a few percent of the trace.
+template <class T>
+class ImageBuffer {
+public:
+    ImageBuffer() = default;
+    ImageBuffer(const ImageBuffer&) = delete;
+    ImageBuffer& operator=(const ImageBuffer&) = delete;
+    ImageBuffer(ImageBuffer&& o) noexcept : p_(std::exchange(o.p_, nullptr)), n_(std::exchange(o.n_, 0)) {}
+    ImageBuffer& operator=(ImageBuffer&& o) noexcept {
+        std::swap(p_, o.p_), std::swap(n_, o.n_);
+        return *this;
+    }
+    ~ImageBuffer() { std::free(p_); }
+
+    void allocate(size_t n) {
+        std::free(p_);
+        p_ = nullptr, n_ = 0;
+        constexpr size_t kHuge = size_t(2) << 20;
+        const size_t bytes = std::max<size_t>(n, 1) * sizeof(T);
+        void* p = nullptr;
+        if (bytes >= kHuge) {
+            p = std::aligned_alloc(kHuge, (bytes + kHuge - 1) / kHuge * kHuge);
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+            if (p) madvise(p, (bytes + kHuge - 1) / kHuge * kHuge, MADV_HUGEPAGE);  // advice only
+#endif
+        } else {
+            p = std::malloc(bytes);
+        }
+        if (!p) throw std::bad_alloc();
+        p_ = static_cast<T*>(p), n_ = n;
+    }
+    T* data() { return p_; }
+    const T* data() const { return p_; }
+    size_t size() const { return n_; }
+    T& operator[](size_t i) { return p_[i]; }
+    const T& operator[](size_t i) const { return p_[i]; }
+    /// Gives up ownership (free the result with std::free).
+    T* release() {
+        n_ = 0;
+        return std::exchange(p_, nullptr);
+    }
+
+private:
+    T* p_ = nullptr;
+    size_t n_ = 0;
+};
+
 struct RenderImages {
     int width = 0, height = 0;
-    std::vector<float> rgb;          ///< (H, W, 3) headlight Lambert (× AO), display [0, 1]
-    std::vector<float> depth;        ///< (H, W) t along the unit ray, world units; +inf missed
-    std::vector<float> normal;       ///< (H, W, 3) world unit normal; 0 where missed
-    std::vector<uint8_t> mask;       ///< (H, W) 1 where hit
-    std::vector<uint32_t> queries;   ///< (H, W) pixel-level distance queries of each pixel
+    ImageBuffer<float> rgb;          ///< (H, W, 3) headlight Lambert (× AO), display [0, 1]
+    ImageBuffer<float> depth;        ///< (H, W) t along the unit ray, world units; +inf missed
+    ImageBuffer<float> normal;       ///< (H, W, 3) world unit normal; 0 where missed
+    ImageBuffer<uint8_t> mask;       ///< (H, W) 1 where hit
+    ImageBuffer<uint32_t> queries;   ///< (H, W) pixel-level distance queries of each pixel
 };
 
 /// Renders the grid. Returns an empty string on success, else what is wrong (the view is
