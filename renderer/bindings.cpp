@@ -270,6 +270,40 @@ void add_tracer_bindings(nb::module_& m) {
         "interpolated in stored bricks, the conservative value in far regions, the distance to the\n"
         "domain box outside it.");
 
+    m.def(
+        "brick_gradient_bound",
+        [](const nb::dict& tensors, int resolution, double voxel_size, std::array<double, 3> origin,
+           nb::handle points_obj) {
+            BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
+            AnyArray pts = require_array<double>(points_obj, "points", {-1, 3});
+            const size_t n = pts.shape(0);
+            std::vector<int32_t> brick(n, -1);
+            std::vector<float> bound(n, 0.0f);
+            {
+                nb::gil_scoped_release release;
+                const sdfbake::Sampler s(g.view);
+                const double* p = static_cast<const double*>(pts.data());
+                for (size_t i = 0; i < n; ++i) {
+                    float v[3];
+                    bool inside = true;
+                    for (int a = 0; a < 3; ++a) {
+                        v[a] = float((p[3 * i + a] - origin[a]) / voxel_size);
+                        inside &= v[a] >= 0 && v[a] < float(resolution);
+                    }
+                    if (!inside) continue;
+                    const sdfbake::Region r = s.locate(v);
+                    if (r.kind != sdfbake::RegionKind::Brick) continue;
+                    brick[i] = r.brick;
+                    bound[i] = s.brick_gradient_bound(r.brick);
+                }
+            }
+            return nb::make_tuple(to_numpy(std::move(brick), {n}), to_numpy(std::move(bound), {n}));
+        },
+        "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "points"_a,
+        "For world points (n,3) float64: (stored brick index (n,) int32, -1 where none or outside\n"
+        "the domain; that brick's Lipschitz bound (n,) float32 of its interpolant, dimensionless)\n"
+        "(docs/TRACING.md, in-brick jumps).");
+
     m.def("frustum_step", &sdfbake::frustum_step, "R"_a, "a"_a, "k"_a, "t"_a,
           "Frustum advance (R - (a + k t)) / (1 + k) for an empty ball of radius R at centre\n"
           "parameter t; cross-section radius a + k t (docs/TRACING.md).");

@@ -444,3 +444,35 @@ def test_brick_map_follows_arrays_edited_in_place(sphere_grid):
     tensors["node_value"][...] = sphere_grid.tensors["node_value"]
     again = render(grid, cam, mode="frustum")
     assert again["depth"].tobytes() == before["depth"].tobytes()
+
+
+@pytest.mark.parametrize("which", ["sphere", "box", "bunny"])
+def test_brick_gradient_bound_is_a_lipschitz_bound(which, sphere_grid, box_grid, bunny_grid):
+    """Brute force: for random point pairs inside one stored brick, the interpolant (both
+    interpolations) changes by at most the brick's bound times their distance — the bound the
+    in-brick sphere steps and the DDA's multi-cell jumps rely on (docs/TRACING.md)."""
+    g = {"sphere": sphere_grid, "box": box_grid, "bunny": bunny_grid}[which]
+    h, origin = float(g.voxel_size), np.asarray(g.origin, np.float64)
+    args = (g.tensors, g.resolution, h, tuple(origin))
+    rng = np.random.default_rng(7)
+    n = 200_000
+    P = origin + h * rng.uniform(0, g.resolution, (n, 3))
+    bp, lp = _core.brick_gradient_bound(*args, P)
+    P = P[bp >= 0]
+    if len(P) < 1000:  # the sparse grid: sample around points that are in bricks
+        P = np.repeat(P, 1000 // max(len(P), 1) + 1, axis=0)
+    Q = P + h * rng.uniform(-2.5, 2.5, P.shape) * rng.uniform(0, 1, (len(P), 1)) ** 2
+    bp, lp = _core.brick_gradient_bound(*args, P)
+    bq, _ = _core.brick_gradient_bound(*args, Q)
+    same = (bp >= 0) & (bp == bq)
+    assert same.sum() > 500
+    P, Q, lp = P[same], Q[same], lp[same]
+    dist = np.linalg.norm(P - Q, axis=1)
+    for interp in ("trilinear", "tetrahedral"):
+        dv = np.abs(_core.sample(*args, P, interp).astype(np.float64) - _core.sample(*args, Q, interp))
+        slack = 1e-5 * h * (1 + np.abs(_core.sample(*args, P, interp)) / h)  # float32 evaluation
+        assert np.all(dv <= lp * dist + slack), float(np.max(dv - lp * dist))
+    # A sampled distance field is (nearly) 1-Lipschitz per axis: the bound is at most √3 (1 + 2e)
+    # and in practice close to 1, which is what makes it worth computing.
+    assert float(np.max(lp)) <= SQRT3 * 1.1
+    assert float(np.median(lp)) < 1.5
