@@ -1,5 +1,7 @@
 /// @file bindings.cpp
 /// @brief The one binding file: checks dtype/shape, releases the GIL, calls the C++ core.
+#include <cmath>
+
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/array.h>
@@ -165,6 +167,13 @@ sdfbake::Camera make_camera(std::array<double, 3> eye, std::array<double, 3> tar
     c.fov_deg = fov_deg, c.width = width, c.height = height;
     c.orthographic = orthographic, c.ortho_height = ortho_height;
     if (width <= 0 || height <= 0) throw nb::value_error("camera: width and height must be positive");
+    for (int a = 0; a < 3; ++a)
+        if (!std::isfinite(eye[a]) || !std::isfinite(target[a]) || !std::isfinite(up[a]))
+            throw nb::value_error("camera: eye, target and up must be finite");
+    if (!std::isfinite(fov_deg) || !(fov_deg > 0 && fov_deg < 180))
+        throw nb::value_error("camera: fov_deg must be in (0, 180)");
+    if (orthographic && !(std::isfinite(ortho_height) && ortho_height > 0))
+        throw nb::value_error("camera: ortho_height must be positive");
     const double f[3] = {target[0] - eye[0], target[1] - eye[1], target[2] - eye[2]};
     if (f[0] * f[0] + f[1] * f[1] + f[2] * f[2] == 0) throw nb::value_error("camera: eye equals target");
     return c;

@@ -219,10 +219,6 @@ def test_mutated_grids_are_refused_or_sampled_clean(driver, bases, tmp_path):
             assert results[str(folder)].startswith("refused"), (folder, results[str(folder)])
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "Sampler::value() (sampler.h) lets a NaN coordinate through its domain test and "
-    "locate() converts floor(NaN) to int (UB): an out-of-bounds read, a segfault in "
-    "_core.sample; fix there (treat non-finite p as outside) or in bindings.cpp sample"))
 def test_nan_points_sample_clean(driver, bases, tmp_path):
     folders = [write_case(tmp_path / f"base{i}", b, seed=i) for i, b in enumerate(bases)]
     assert_clean(run_driver(driver, folders, "--nan-points"), folders)

@@ -348,12 +348,10 @@ pts[:, 0] = np.nan
 pts[:, 1:] = np.linspace(-1, 3, len(pts))[:, None]
 out = _core.sample(g.tensors, g.resolution, g.voxel_size, tuple(g.origin), pts)
 assert out.shape == (len(pts),)
+assert np.isnan(out).all()  # a non-finite point has no distance
 """
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "Sampler::value() (sampler.h) lets NaN coordinates reach int(floor(NaN)) in locate(): "
-    "an out-of-bounds read that segfaults the process; fix in sampler.h or bindings.cpp"))
 def test_core_sample_nan_point_in_a_subprocess(small):
     import subprocess
     import sys

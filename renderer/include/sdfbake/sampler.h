@@ -9,6 +9,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <cstdint>
 #include <cstdlib>
 
@@ -99,7 +100,11 @@ public:
     /// Region holding voxel point p (clamped into the domain [0, N]^3).
     Region locate(const float p[3]) const {
         int cell[3];
-        for (int a = 0; a < 3; ++a) cell[a] = std::min(std::max(int(std::floor(p[a])), 0), n_ - 1);
+        for (int a = 0; a < 3; ++a) {
+            // clamp in float first: int(floor(x)) is undefined for NaN and out-of-range x
+            const float x = std::floor(p[a]);
+            cell[a] = x >= 0.0f ? (x < float(n_ - 1) ? int(x) : n_ - 1) : 0;
+        }
         return locate_cell(cell);
     }
 
@@ -184,6 +189,8 @@ public:
     /// The field as stored, voxel units: interpolated in bricks, the conservative value in far
     /// regions, the distance to the domain box outside it (the surface is inside the box).
     float value(const float p[3], Interpolation interp) const {
+        if (!(std::isfinite(p[0]) && std::isfinite(p[1]) && std::isfinite(p[2])))
+            return std::numeric_limits<float>::quiet_NaN();
         float out = 0;
         for (int a = 0; a < 3; ++a) {
             const float e = std::max(-p[a], p[a] - float(n_));
