@@ -164,6 +164,7 @@ def _load_safetensors(path: Path, verify: bool) -> Grid:
     header = _parse_header(path, raw_header)
     metadata = _parse_metadata(path, header.pop("__metadata__", None))
     tensors = _map_tensors(path, header, buffer, data_start, size - data_start)
+    tensors = _decode_node_children(path, tensors)
     _check_structure(path, metadata, tensors)
     if verify:
         digest = hashlib.sha256(memoryview(buffer)[data_start:]).hexdigest()
@@ -366,6 +367,30 @@ def _map_tensors(
 
 def _is_count(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 1 << 62
+
+
+def _decode_node_children(path: Path, tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The file's ``node_child_rel`` (uint16, 0xFFFF far) + ``node_first_brick`` (int32) →
+    ``node_child`` (n, 8, 8, 8) int32 brick indices (−1 far), what every reader uses."""
+    rel, first = tensors.get("node_child_rel"), tensors.get("node_first_brick")
+    if rel is None or first is None:
+        missing = "node_child_rel" if rel is None else "node_first_brick"
+        raise GridFormatError(path, f"tensor {missing!r} is missing")
+    if rel.dtype != np.dtype("<u2") or rel.ndim != 4 or rel.shape[1:] != (TILE, TILE, TILE):
+        raise GridFormatError(path, f"tensor 'node_child_rel' has dtype {rel.dtype} and shape "
+                                    f"{rel.shape}, expected uint16 (n, 8, 8, 8)")
+    if first.dtype != np.dtype("<i4") or first.shape != (rel.shape[0],):
+        raise GridFormatError(path, f"tensor 'node_first_brick' has dtype {first.dtype} and "
+                                    f"shape {first.shape}, expected int32 ({rel.shape[0]},)")
+    stored = rel != 0xFFFF
+    if (rel[stored] >= TILE**3).any() or (first < 0).any():
+        raise GridFormatError(path, "node_child_rel / node_first_brick hold an impossible index")
+    absolute = np.where(stored, first.astype(np.int64)[:, None, None, None] + rel, -1)
+    if absolute.size and absolute.max() >= np.iinfo(np.int32).max:
+        raise GridFormatError(path, "node_first_brick holds an impossible index")
+    out = {k: v for k, v in tensors.items() if k not in ("node_child_rel", "node_first_brick")}
+    out["node_child"] = absolute.astype(np.int32)
+    return out
 
 
 def _check_structure(path: Path, meta: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
@@ -649,7 +674,10 @@ def info_text(grid: Grid) -> str:
     size = grid.path.stat().st_size
     stored = grid.n_bricks * BRICK**3
     meta = grid.metadata
-    vec = lambda v: "(" + ", ".join(f"{x:.6g}" for x in v) + ")"
+
+    def vec(v: Any) -> str:
+        return "(" + ", ".join(f"{x:.6g}" for x in v) + ")"
+
     n_blocks = (n // BRICK) ** 3
     lines = [
         f"file            {grid.path}",

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from sdfbake.pipeline.atomic import atomic_path
 from sdfbake.pipeline.errors import BakeError
 
@@ -425,15 +426,47 @@ def _json_float(x: float) -> str:
 # ---- the file ------------------------------------------------------------------------------------
 
 
+NO_BRICK = 0xFFFF  # node_child_rel: far-field slot
+
+
+def encode_node_children(node_child: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """In-memory ``node_child`` (n, 8, 8, 8) int32 brick indices (−1 far) → the file's
+    ``node_child_rel`` (n, 8, 8, 8) uint16 (index − the node's first brick; 0xFFFF far) and
+    ``node_first_brick`` (n,) int32. Bricks are numbered node by node (docs/FORMAT.md), so a
+    node's bricks lie in ``[first, first + 512)`` and two bytes per slot suffice."""
+    node_child = np.asarray(node_child, dtype=np.int64)
+    n = node_child.shape[0]
+    flat = node_child.reshape(n, -1)
+    stored = flat >= 0
+    big = np.iinfo(np.int64).max
+    first = np.where(stored.any(axis=1), np.where(stored, flat, big).min(axis=1), 0) if n else \
+        np.zeros(0, dtype=np.int64)
+    rel = flat - first[:, None]
+    if n and ((rel[stored] < 0).any() or (rel[stored] >= TILE**3).any()):
+        raise TileInputError("a node's bricks are not numbered within 512 of each other")
+    rel = np.where(stored, rel, NO_BRICK).astype("<u2").reshape(node_child.shape)
+    return rel, first.astype("<i4")
+
+
+def file_tensors(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The tensors as the file stores them (``node_child`` encoded; see encode_node_children)."""
+    if "node_child" not in tensors:
+        return dict(tensors)
+    out = {k: v for k, v in tensors.items() if k != "node_child"}
+    out["node_child_rel"], out["node_first_brick"] = encode_node_children(tensors["node_child"])
+    return out
+
+
 def tensor_layout(tensors: dict[str, np.ndarray]) -> list[tuple[str, np.ndarray]]:
-    """The order of the tensor byte section: widest dtype first, then by name.
+    """The order of the tensor byte section: widest dtype first, then by name (in-memory
+    tensors are first encoded as the file stores them, :func:`file_tensors`).
 
     Every tensor then starts at a multiple of its item size (the header is padded to 8 bytes),
     so each one can be memory-mapped as an aligned array; plain name order would put the
     float32 tensors after an 8-bit ``brick_data`` of odd size.
     """
     arrays = []
-    for name, arr in tensors.items():
+    for name, arr in file_tensors(tensors).items():
         arr = np.asarray(arr)
         if arr.dtype.name not in SAFETENSORS_DTYPES:
             raise TileInputError(f"tensor {name!r}: dtype {arr.dtype} is not one the format writes")

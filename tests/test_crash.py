@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from meshes import box_mesh, icosphere
 
 pytestmark = pytest.mark.slow

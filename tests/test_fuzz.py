@@ -33,8 +33,9 @@ FUZZ = settings(
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
-TENSORS = ("tile_child", "tile_value", "node_coord", "node_child", "node_value", "brick_data",
-           "brick_offset", "brick_scale")  # fmt: skip
+# the tensors as the file stores them (node_child is encoded as node_child_rel + node_first_brick)
+TENSORS = ("tile_child", "tile_value", "node_coord", "node_child_rel", "node_first_brick",
+           "node_value", "brick_data", "brick_offset", "brick_scale")  # fmt: skip
 _counter = itertools.count()
 
 
@@ -193,11 +194,20 @@ def _write_tensors(path, tensors, meta):
     return path
 
 
+def _write_or_refuse(path, tensors, meta):
+    """Write in-memory tensors; an edit the file encoding cannot even hold is refused by the
+    writer (a node's bricks more than 512 apart) — that counts as refused too."""
+    try:
+        return _write_tensors(path, tensors, meta)
+    except tile.TileInputError:
+        return None
+
+
 @FUZZ
 @given(data=st.data())
 def test_tensor_value_tampering(small, scratch, data):
     _, header, _, base = small
-    tensors = {k: v.copy() for k, v in base.items()}
+    tensors = {k: v.copy() for k, v in tile.file_tensors(base).items()}
     for _ in range(data.draw(st.integers(1, 4))):
         name = data.draw(st.sampled_from(TENSORS))
         flat = tensors[name].reshape(-1)
@@ -273,9 +283,12 @@ def test_tampered_values_refused_by_loader_and_core(small, scratch, case):
     edit, match = REFUSED[case]
     tensors = {k: v.copy() for k, v in base.items()}
     edit(tensors)
-    path = _write_tensors(scratch(), tensors, header["__metadata__"])
-    with pytest.raises(GridFormatError):
-        load_grid(path)
+    path = _write_or_refuse(scratch(), tensors, header["__metadata__"])
+    # a far slot of −2 has no encoding in the file (0xFFFF is the only far code): nothing to refuse
+    same_file = path is not None and tile.data_sha256(tensors) == tile.data_sha256(base)
+    if path is not None and not same_file:
+        with pytest.raises(GridFormatError):
+            load_grid(path)
     meta = load_grid(small[0]).metadata
     args = (tensors, meta["resolution"], meta["voxel_size"], tuple(meta["origin"]))
     with pytest.raises(ValueError, match=match):

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_tile import sphere_distance, sphere_sparse, world_matrix
+
 from sdfbake.pipeline import tile
 from sdfbake.pipeline.grid import Grid, GridFormatError, info_text, load_grid
-from test_tile import sphere_distance, sphere_sparse, world_matrix
 
 CENTRE, RADIUS = (0.51, 0.49, 0.503), 0.37
 # powers of two: lattice points are exact in floating point (to_dense == sample at them)
@@ -122,11 +123,15 @@ def test_safetensors_library_reads_the_same(sphere64, tmp_path):
     tensors, _ = write(path, sphere64)
     grid = load_grid(path)
     theirs = load_file(path)
-    assert sorted(theirs) == sorted(grid.tensors) == sorted(tensors)
+    on_disk = tile.file_tensors(tensors)
+    assert sorted(theirs) == sorted(on_disk) and sorted(grid.tensors) == sorted(tensors)
+    for name in on_disk:
+        assert theirs[name].dtype == on_disk[name].dtype
+        assert np.array_equal(theirs[name], on_disk[name]), name
     for name in tensors:
-        assert theirs[name].dtype == grid.tensors[name].dtype
-        assert np.array_equal(theirs[name], grid.tensors[name]), name
-        assert not grid.tensors[name].flags.writeable and not grid.tensors[name].flags.owndata
+        assert np.array_equal(grid.tensors[name], tensors[name]), name
+        if name != "node_child":  # decoded from node_child_rel + node_first_brick (small)
+            assert not grid.tensors[name].flags.writeable and not grid.tensors[name].flags.owndata
         assert grid.tensors[name].flags.aligned
     with safe_open(path, framework="numpy") as f:
         raw = f.metadata()
@@ -257,11 +262,11 @@ def mutate(small_file, change):
         (
             lambda h: h["tile_value"].update(
                 data_offsets=[
-                    h["node_child"]["data_offsets"][0],
-                    h["node_child"]["data_offsets"][0] + 4,
+                    h["node_child_rel"]["data_offsets"][0],
+                    h["node_child_rel"]["data_offsets"][0] + 4,
                 ]
             ),
-            "overlaps|bytes for shape",
+            "overlaps|bytes for shape|unused bytes",
         ),
         (
             lambda h: h["tile_value"].update(data_offsets=h["tile_child"]["data_offsets"]),
@@ -274,8 +279,9 @@ def mutate(small_file, change):
             lambda h: h["brick_offset"].update(shape=[h["brick_offset"]["shape"][0] // 2, 2]),
             "shape",
         ),
-        (lambda h: h["node_child"].update(shape=[-1, 8, 8, 8]), "non-negative integers"),
-        (lambda h: h["node_child"].update(shape=[True, 8, 8, 8]), "non-negative integers"),
+        (lambda h: h["node_child_rel"].update(shape=[-1, 8, 8, 8]), "non-negative integers"),
+        (lambda h: h["node_child_rel"].update(shape=[True, 8, 8, 8]), "non-negative integers"),
+        (lambda h: h["node_first_brick"].update(dtype="I16"), "bytes for shape|node_first_brick"),
         (lambda h: h.pop("brick_scale"), "unused bytes|bytes after the last tensor|missing"),
         (lambda h: h["tile_child"].update(extra=1), "exactly dtype, shape, data_offsets"),
         (lambda h: h["__metadata__"].update(resolution="17"), "not a multiple"),
@@ -298,6 +304,13 @@ def test_bad_header_fields(small_file, tmp_path, change, match):
     expect_error(tmp_path / "f.safetensors", mutate(small_file, change), match)
 
 
+def _as_file(tensors):
+    """Replace the decoded ``node_child`` by the file's encoding, in place, for editing."""
+    tensors.update(tile.file_tensors(tensors))
+    del tensors["node_child"]
+    return tensors
+
+
 def rewrite(small_file, path, edit):
     """A file whose tensors were edited and re-checksummed: only the structure checks can tell."""
     grid = load_grid(small_file)
@@ -315,10 +328,11 @@ def rewrite(small_file, path, edit):
             lambda t: t["node_child"].reshape(-1).__setitem__(0, t["brick_data"].shape[0]),
             r"node_child has an index outside",
         ),
-        (
-            lambda t: t["node_child"].reshape(-1).__setitem__(0, -2),
-            r"node_child has an index outside",
+        (  # the file's encoding: a relative index past the node's 512 slots
+            lambda t: _as_file(t)["node_child_rel"].reshape(-1).__setitem__(0, 600),
+            r"impossible index",
         ),
+        (lambda t: _as_file(t)["node_first_brick"].__setitem__(0, -5), r"impossible index"),
         (
             lambda t: t["tile_child"].reshape(-1).__setitem__(0, 99),
             r"tile_child has an index outside",

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+
 from sdfbake.pipeline import tile
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.sdf import build_sparse
@@ -256,12 +257,13 @@ def test_file_layout_checksum_and_determinism(sphere64, tmp_path):
     header = json.loads(raw[8 : 8 + n])
     assert hashlib.sha256(raw[8 + n :]).hexdigest() == header["__metadata__"]["data_sha256"]
     assert header["__metadata__"]["data_sha256"] == meta["data_sha256"]
+    on_disk = tile.file_tensors(tensors)
     for name, info in header.items():
         if name != "__metadata__":
-            assert (8 + n + info["data_offsets"][0]) % tensors[name].dtype.itemsize == 0, name
+            assert (8 + n + info["data_offsets"][0]) % on_disk[name].dtype.itemsize == 0, name
     loaded = load_file(a)
-    assert sorted(loaded) == sorted(tensors)
-    for name, arr in tensors.items():
+    assert sorted(loaded) == sorted(on_disk)
+    for name, arr in on_disk.items():
         assert loaded[name].dtype == arr.dtype and np.array_equal(loaded[name], arr), name
     assert not list(tmp_path.glob(".*"))  # no temporary left behind
 

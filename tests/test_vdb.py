@@ -432,8 +432,9 @@ def test_write_vdb_from_a_loaded_grid_agrees_with_its_sampler(tmp_path, sphere_t
 
 def test_load_grid_opens_a_vdb_level_set_as_a_grid(tmp_path):
     """A .vdb from OpenVDB's own mesher (what Houdini/Blender write) loads and samples as a Grid."""
-    import sdfbake
     from meshes import icosphere
+
+    import sdfbake
 
     V, F = icosphere(4)
     V = V * 0.4 + 0.5
