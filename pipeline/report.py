@@ -148,7 +148,14 @@ def _cell(key: str, kind: str, row: dict[str, Any], href: str) -> str:
         x = _num(v)
         if x is None:
             return '<td class="num none" data-sort="">–</td>'
-        shown = _bytes(x) if key == "grid_bytes" else (f"{x:.0f}" if key in ("resolution", "bricks") else f"{x:.4g}")
+        if key == "grid_bytes":
+            shown = _bytes(x)
+        elif key in ("resolution", "bricks"):
+            shown = f"{x:.0f}"
+        elif key.endswith("_s"):
+            shown = f"{x:.2f}"  # seconds
+        else:
+            shown = f"{x:.4g}"
         return f'<td class="num" data-sort="{x!r}">{e(shown)}</td>'
     return f"<td>{e(str(v))}</td>"
 
