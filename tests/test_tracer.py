@@ -476,3 +476,18 @@ def test_brick_gradient_bound_is_a_lipschitz_bound(which, sphere_grid, box_grid,
     # and in practice close to 1, which is what makes it worth computing.
     assert float(np.max(lp)) <= SQRT3 * 1.1
     assert float(np.median(lp)) < 1.5
+
+
+@pytest.mark.parametrize("orthographic", [False, True])
+def test_frustum_matches_pixel_odd_sizes_and_tiles(sphere_grid, orthographic):
+    """Frustum cones are built from the float pixel rays (odd, non-square images, tiles that do
+    not divide them): frustum and per-pixel tracing must still see the same pixels."""
+    cam = Camera((0.9, 0.7, 2.6), (0.0, 0.0, 0.0), width=97, height=61, orthographic=orthographic,
+                 ortho_height=1.6)
+    for tile in (5, 16, 64):
+        a = render(sphere_grid, cam, mode="frustum", tile_size=tile)
+        b = render(sphere_grid, cam, mode="pixel")
+        assert (a["mask"] == b["mask"]).mean() >= 0.999
+        both = (a["mask"] == 1) & (b["mask"] == 1)
+        assert np.abs(a["depth"][both] - b["depth"][both]).max() / sphere_grid.voxel_size < 0.1
+        assert np.isinf(a["depth"][a["mask"] == 0]).all()

@@ -313,6 +313,7 @@ public:
         Vec3 f, r, u;
         camera_basis(cam, f, r, u);
         fwd_[0] = float(f.x), fwd_[1] = float(f.y), fwd_[2] = float(f.z);
+        init_ray_tables();
         if (cam.orthographic) {
             footprint0_ = float(cam.ortho_height / cam.height / h_);
             footprint_slope_ = 0;
@@ -351,12 +352,84 @@ public:
 
 private:
     // ---- rays -------------------------------------------------------------------------
-    void voxel_ray(double xs, double ys, float o[3], float d[3]) const {
+    /// Pixel (px, py)'s centre ray in voxel units, float: RayGen::ray split into a per-column
+    /// and a per-row term precomputed in double (init_ray_tables), summed and normalised in
+    /// float. Differs from the double ray by a few ulps (≪ 0.01 voxel along the ray).
+    void pixel_voxel_ray(int px, int py, float o[3], float d[3]) const {
+        const float* cx = &ray_col_[3 * size_t(px)];
+        const float* ry = &ray_row_[3 * size_t(py)];
+        if (cam_.orthographic) {
+            for (int a = 0; a < 3; ++a) o[a] = cx[a] + ry[a], d[a] = fwd_[a];
+        } else {
+            const float v0 = cx[0] + ry[0], v1 = cx[1] + ry[1], v2 = cx[2] + ry[2];
+            const float inv = 1.0f / std::sqrt(v0 * v0 + v1 * v1 + v2 * v2);
+            o[0] = eye_v_[0], o[1] = eye_v_[1], o[2] = eye_v_[2];
+            d[0] = v0 * inv, d[1] = v1 * inv, d[2] = v2 * inv;
+        }
+    }
+
+    /// Perspective: column x → k sx right, row y → fwd + k sy up (the unnormalised direction is
+    /// their sum). Orthographic: column x → (half / h) sx right, row y → eye_v + (half / h) sy up
+    /// (the origin is their sum), voxel units.
+    void init_ray_tables() {
+        const Camera& c = cam_;
+        ray_col_.resize(3 * size_t(c.width));
+        ray_row_.resize(3 * size_t(c.height));
+        double ev[3];
+        for (int a = 0; a < 3; ++a) ev[a] = (c.eye[a] - g_.origin[a]) / h_, eye_v_[a] = float(ev[a]);
+        const double s = c.orthographic ? rg_.half / h_ : rg_.k;
+        for (int x = 0; x < c.width; ++x) {
+            const double sx = (2.0 * (x + 0.5) / c.width - 1.0) * rg_.aspect;
+            for (int a = 0; a < 3; ++a) ray_col_[3 * size_t(x) + a] = float(s * sx * rg_.right[a]);
+        }
+        for (int y = 0; y < c.height; ++y) {
+            const double sy = 1.0 - 2.0 * (y + 0.5) / c.height;
+            for (int a = 0; a < 3; ++a)
+                ray_row_[3 * size_t(y) + a] = float((c.orthographic ? ev[a] : rg_.fwd[a]) + s * sy * rg_.up[a]);
+        }
+    }
+
+    /// The bounding cone (cone_of) of pixels [x0, x1) × [y0, y1) in voxel units, built from the
+    /// float pixel rays the pixels themselves trace (pixel_voxel_ray of the four corner pixels)
+    /// and one double centre ray: 1 double ray instead of 5. The image-plane footprint of a
+    /// cone around the centre ray is an ellipse (convex), so the corner rays bound every pixel
+    /// ray in between; the bounds are rounded up by more than the float rays' error.
+    void voxel_cone(int x0, int y0, int x1, int y1, float oc[3], float dc[3], float& a0, float& k) const {
         double wo[3], wd[3];
-        rg_.ray(xs, ys, wo, wd);
+        rg_.ray(0.5 * (x0 + x1), 0.5 * (y0 + y1), wo, wd);
+        double cd[3], co[3];
         for (int a = 0; a < 3; ++a) {
-            o[a] = float((wo[a] - g_.origin[a]) / h_);
-            d[a] = float(wd[a]);
+            co[a] = (wo[a] - g_.origin[a]) / h_;
+            oc[a] = float(co[a]);
+            dc[a] = float(wd[a]);
+            cd[a] = wd[a];
+        }
+        const int xs[2] = {x0, x1 - 1}, ys[2] = {y0, y1 - 1};
+        double amax = 0, tmax = 0;
+        for (int x : xs)
+            for (int y : ys) {
+                float o[3], d[3];
+                pixel_voxel_ray(x, y, o, d);
+                if (cam_.orthographic) {
+                    const double e0 = o[0] - co[0], e1 = o[1] - co[1], e2 = o[2] - co[2];
+                    amax = std::max(amax, e0 * e0 + e1 * e1 + e2 * e2);
+                } else {
+                    // tan of the angle as |d × c| / (d · c): well conditioned for tiny angles
+                    // (1 − cos² is not, in float-rounded directions).
+                    const double x0c = double(d[1]) * cd[2] - double(d[2]) * cd[1];
+                    const double x1c = double(d[2]) * cd[0] - double(d[0]) * cd[2];
+                    const double x2c = double(d[0]) * cd[1] - double(d[1]) * cd[0];
+                    const double dot = double(d[0]) * cd[0] + double(d[1]) * cd[1] + double(d[2]) * cd[2];
+                    tmax = std::max(tmax, std::sqrt(x0c * x0c + x1c * x1c + x2c * x2c) / std::max(dot, 1e-6));
+                }
+            }
+        if (cam_.orthographic) {
+            const double tol = 4e-7 * (std::fabs(co[0]) + std::fabs(co[1]) + std::fabs(co[2]) + n_);
+            a0 = float(std::sqrt(amax) * (1 + 1e-6) + tol);
+            k = 0;
+        } else {
+            a0 = 0;
+            k = float(tmax * (1 + 1e-5) + 3e-7);  // + float ray error (a few 1e-8 per component)
         }
     }
 
@@ -484,12 +557,14 @@ private:
         const float v = interp(c, f) - offset_;
         const float e = s_.brick_quant_error(b);
         // (1) 1-Lipschitz d, the interpolant within spread + e of it, the surface within E.
-        const float via_d = v - corner_spread(f[0], f[1], f[2]) - e - e_max_;
         // (2) Inside one brick the interpolant itself is Lipschitz with constant lip (its partial
         // derivatives are blends of edge differences); valid for a surface point in this brick
         // (the segment stays in the convex box), and one outside is further than the box face.
         const float via_lipschitz = std::min(v / lip, inner_distance(p, base, 8.0f));
-        return std::max(via_d, via_lipschitz);
+        // (1) is at most v − e − E (spread ≥ 0): skip its square root when it cannot win.
+        const float via_d_max = v - e - e_max_;
+        if (!(via_d_max > via_lipschitz)) return via_lipschitz;
+        return std::max(via_d_max - corner_spread(f[0], f[1], f[2]), via_lipschitz);
     }
 
     float interp(const float c[8], const float f[3]) const {
@@ -713,16 +788,17 @@ private:
         float bp[5];
         int nb = 0;
         bp[nb++] = 0;
+        float k0 = 0, k1 = 0, k2 = 0, k3 = 0;  // trilinear: the interpolant along the ray
         if (opt_.interpolation == Interpolation::Trilinear) {
             const float A = c[0], B = c[4] - c[0], C = c[2] - c[0], D = c[1] - c[0];
             const float E = c[6] - c[4] - c[2] + c[0], F = c[5] - c[4] - c[1] + c[0];
             const float G = c[3] - c[2] - c[1] + c[0];
             const float H = c[7] - c[6] - c[5] - c[3] + c[4] + c[2] + c[1] - c[0];
-            (void)A;
             const float dx = d[0], dy = d[1], dz = d[2], x = x0[0], y = x0[1], z = x0[2];
-            const float k3 = H * dx * dy * dz;
-            const float k2 = E * dx * dy + F * dx * dz + G * dy * dz + H * (x * dy * dz + y * dx * dz + z * dx * dy);
-            const float k1 = B * dx + C * dy + D * dz + E * (x * dy + y * dx) + F * (x * dz + z * dx) +
+            k0 = A + B * x + C * y + D * z + E * x * y + F * x * z + G * y * z + H * x * y * z;
+            k3 = H * dx * dy * dz;
+            k2 = E * dx * dy + F * dx * dz + G * dy * dz + H * (x * dy * dz + y * dx * dz + z * dx * dy);
+            k1 = B * dx + C * dy + D * dz + E * (x * dy + y * dx) + F * (x * dz + z * dx) +
                              G * (y * dz + z * dy) + H * (x * y * dz + x * z * dy + y * z * dx);
             // f'(s) = 3 k3 s² + 2 k2 s + k1
             const float qa = 3 * k3, qb = 2 * k2, qc = k1;
@@ -771,25 +847,26 @@ private:
                 if (opt_.interpolation == Interpolation::Tetrahedral) {
                     s = sa + (sb - sa) * (fa / (fa - fb));  // linear on this piece: exact
                 } else {
-                    // Illinois regula falsi on the monotonic piece, bisection fallback.
-                    float lo = sa, hi = sb, flo = fa, fhi = fb;
-                    int side = 0;
-                    s = hi;
-                    for (int it = 0; it < 40 && hi - lo > 1e-5f; ++it) {
-                        float m = (flo - fhi) != 0 ? lo + (hi - lo) * (flo / (flo - fhi)) : 0.5f * (lo + hi);
-                        if (!(m > lo && m < hi)) m = 0.5f * (lo + hi);
-                        const float fm = eval(m);
-                        if (fm > 0) {
-                            lo = m, flo = fm;
-                            if (side == 1) fhi *= 0.5f;
-                            side = 1;
-                        } else {
-                            hi = m, fhi = fm;
-                            if (side == -1) flo *= 0.5f;
-                            side = -1;
-                        }
+                    // The piece is monotonic and brackets the root (fa > 0 ≥ fb): safeguarded
+                    // Newton on the cubic k0 + k1 s + k2 s² + k3 s³ (Horner; the trilinear
+                    // coefficients are the ones computed for the breakpoints), regula falsi to
+                    // start and bisection when a step leaves the bracket. Quadratic convergence:
+                    // typically 2–3 steps to 1e-5 voxels where Illinois took ~6–10 full
+                    // trilinear evaluations.
+                    float lo = sa, hi = sb;
+                    s = sa + (sb - sa) * (fa / (fa - fb));
+                    if (!(s > lo && s < hi)) s = 0.5f * (lo + hi);
+                    for (int it = 0; it < 24; ++it) {
+                        const float p = ((k3 * s + k2) * s + k1) * s + k0;
+                        if (p > 0) lo = s;
+                        else hi = s;
+                        const float dp = (3 * k3 * s + 2 * k2) * s + k1;
+                        float sn = dp != 0 ? s - p / dp : 0.5f * (lo + hi);
+                        if (!(sn > lo && sn < hi)) sn = 0.5f * (lo + hi);
+                        const float step = std::fabs(sn - s);
+                        s = sn;
+                        if (step < 1e-5f || hi - lo < 1e-5f) break;
                     }
-                    s = (flo - fhi) != 0 ? lo + (hi - lo) * (flo / (flo - fhi)) : hi;
                     s = std::min(std::max(s, lo), hi);
                 }
                 return finish(o, d, cell, c, x0, s, t_in, hit);
@@ -817,7 +894,7 @@ private:
     // ---- shading ----------------------------------------------------------------------
     void trace_and_shade(int px, int py, float t_start, TileCounters& tc) const {
         float o[3], d[3];
-        voxel_ray(px + 0.5, py + 0.5, o, d);
+        pixel_voxel_ray(px, py, o, d);
         uint32_t q = 0;
         const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, t_start, q);
         const size_t i = size_t(py) * img_.width + px;
@@ -831,7 +908,8 @@ private:
         float n[3] = {hit.n[0], hit.n[1], hit.n[2]};
         float len = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
         if (!(len > 0)) n[0] = -d[0], n[1] = -d[1], n[2] = -d[2], len = 1;
-        for (float& v : n) v /= len;
+        const float inv_len = 1.0f / len;
+        for (float& v : n) v *= inv_len;
         img_.depth[i] = float(hit.t * h_);
         img_.mask[i] = 1;
         for (int a = 0; a < 3; ++a) img_.normal[3 * i + a] = n[a];
@@ -864,13 +942,8 @@ private:
             return;
         }
         ++tc.frustums;
-        const Cone cw = cone_of(rg_, x0, y0, x1, y1);
-        float oc[3], dc[3];
-        for (int a = 0; a < 3; ++a) {
-            oc[a] = float((cw.origin[a] - g_.origin[a]) / h_);
-            dc[a] = float(cw.dir[a]);
-        }
-        const float a0 = float(cw.a / h_), k = float(cw.k);
+        float oc[3], dc[3], a0, k;
+        voxel_cone(x0, y0, x1, y1, oc, dc, a0, k);
         // No domain point (so no surface) projects on the centre ray before the nearest box
         // corner's projection: a linear function over the box is smallest at a vertex.
         float t_box = kInf;
@@ -928,6 +1001,8 @@ private:
     double h_;
     float offset_, e_max_;
     float fwd_[3];
+    float eye_v_[3];                 // eye, voxel units
+    std::vector<float> ray_col_, ray_row_;  // init_ray_tables
     float footprint0_, footprint_slope_;
     float boundary_clearance_;
     float t_far_;
