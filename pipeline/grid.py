@@ -48,7 +48,7 @@ _DTYPES = {
     "I64": np.dtype("<i8"),
     "F64": np.dtype("<f8"),
 }
-_REQUIRED_META = (
+REQUIRED_METADATA = (
     "format",
     "format_version",
     "resolution",
@@ -209,7 +209,7 @@ def _parse_metadata(path: Path, raw: Any) -> dict[str, Any]:
     for k, v in raw.items():
         if not isinstance(v, str):
             raise GridFormatError(path, f"metadata {k!r} must be a string, got {type(v).__name__}")
-    missing = [k for k in _REQUIRED_META if k not in raw]
+    missing = [k for k in REQUIRED_METADATA if k not in raw]
     if missing:
         raise GridFormatError(path, f"metadata is missing {', '.join(missing)}")
     if raw["format"] != FORMAT_NAME:

@@ -90,3 +90,11 @@ def flat_square() -> tuple[np.ndarray, np.ndarray]:
     """A unit square in the z = 0 plane, two triangles: loadable, but encloses no volume."""
     V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float64)
     return V, np.array([[0, 1, 2], [0, 2, 3]], np.int64)
+
+
+def write_obj(path, V: np.ndarray, F: np.ndarray):
+    """Write V (n, 3), F (m, 3) as a plain OBJ (1-based faces); returns ``path``."""
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in V]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -12,25 +12,17 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
-from meshes import box_mesh, icosphere
+from meshes import box_mesh, icosphere, write_obj
 
 pytestmark = pytest.mark.slow
-
-
-def _write_obj(path: Path, V: np.ndarray, F: np.ndarray) -> Path:
-    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in V]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def _meshes(folder: Path, n: int) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     for i in range(n):
         V, F = icosphere(2 + i % 2)
-        _write_obj(folder / f"ball{i}.obj", V * (1.0 + 0.1 * i) + i, F)
+        write_obj(folder / f"ball{i}.obj", V * (1.0 + 0.1 * i) + i, F)
     return folder
 
 
@@ -84,7 +76,7 @@ def test_same_input_and_config_give_a_bit_identical_grid_whatever_the_processes(
     from sdfbake.pipeline.stages import run_chain
 
     V, F = box_mesh()
-    src = _write_obj(tmp_path / "box.obj", V, F)
+    src = write_obj(tmp_path / "box.obj", V, F)
     cfg = load_config(None, {"sdf": {"resolution": 128}}).to_dict()
     hashes = []
     for threads in (1, 2):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -185,23 +186,12 @@ def test_far_field_in_world_units_and_conservative(sphere64):
 def test_metadata_complete_and_typed(sphere64):
     m = world_matrix(2.0, (0.25, -0.5, 1.0))
     _, meta, _ = tile.quantize(sphere64, 8, m, source_sha256="ab" * 32, source_name="ball.obj")
-    for key in (
-        "format",
-        "format_version",
-        "resolution",
-        "voxel_size",
-        "origin",
-        "world_from_canonical",
-        "band_voxels",
-        "bits",
-        "quant_max_error_voxels",
-        "quant_rms_error_voxels",
-        "source_sha256",
-        "source_name",
-        "data_sha256",
-        "created_by",
-    ):
+    from sdfbake.pipeline.grid import REQUIRED_METADATA
+
+    doc = (Path(__file__).parents[1] / "docs" / "FORMAT.md").read_text()
+    for key in REQUIRED_METADATA:  # every key the loader requires, written by the tile stage
         assert isinstance(meta[key], str), key
+        assert f"`{key}`" in doc, f"{key} is not documented in docs/FORMAT.md"
     assert meta["format"] == "sdfbake-grid" and meta["format_version"] == "1"
     assert json.loads(meta["resolution"]) == 64 and json.loads(meta["bits"]) == 8
     assert json.loads(meta["voxel_size"]) == 2.0 / 64

@@ -11,16 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from meshes import icosphere
+from meshes import icosphere, write_obj
 
 pytestmark = pytest.mark.slow
-
-
-def _write_obj(path: Path, V: np.ndarray, F: np.ndarray) -> Path:
-    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in V]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def _sdfbake(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -34,7 +27,7 @@ def batch(tmp_path_factory):
     meshes = root / "meshes"
     meshes.mkdir()
     V, F = icosphere(3)
-    _write_obj(meshes / "ball.obj", V, F)
+    write_obj(meshes / "ball.obj", V, F)
     (meshes / "noise.ply").write_bytes(np.random.default_rng(0).bytes(3000))
     (meshes / "empty.stl").write_bytes(b"")
     manifest = root / "list.txt"
@@ -98,7 +91,7 @@ def test_bad_config_is_a_clear_error(tmp_path):
 def test_snakefile_runs_directly_with_snakemake(tmp_path):
     """`snakemake -c2` with a config file works without the CLI (dry run)."""
     V, F = icosphere(2)
-    mesh = _write_obj(tmp_path / "s.obj", V, F)
+    mesh = write_obj(tmp_path / "s.obj", V, F)
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"inputs: [{mesh}]\noutput: res\nsdf: {{resolution: 64}}\n")
     snakefile = Path(__file__).parents[1] / "Snakefile"
@@ -115,7 +108,7 @@ def test_sharded_batch_bakes_every_mesh_and_skips_finished_ones_on_rerun(tmp_pat
     meshes.mkdir()
     for i in range(3):
         V, F = icosphere(2)
-        _write_obj(meshes / f"s{i}.obj", V * (1 + 0.2 * i), F)
+        write_obj(meshes / f"s{i}.obj", V * (1 + 0.2 * i), F)
     (meshes / "bad.obj").write_text("v 0 0 0\nf 1 2 3\n")
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"inputs: [{meshes}]\nstop_after: tile\nsdf: {{resolution: 64}}\n"
