@@ -491,3 +491,41 @@ def test_frustum_matches_pixel_odd_sizes_and_tiles(sphere_grid, orthographic):
         both = (a["mask"] == 1) & (b["mask"] == 1)
         assert np.abs(a["depth"][both] - b["depth"][both]).max() / sphere_grid.voxel_size < 0.1
         assert np.isinf(a["depth"][a["mask"] == 0]).all()
+
+
+@pytest.mark.parametrize("orthographic", [False, True])
+@pytest.mark.parametrize("interpolation", ["trilinear", "tetrahedral"])
+def test_near_miss_rays_match_plain_cell_traversal(sphere_grid, orthographic, interpolation):
+    """Silhouette rays that pass within a voxel or two of the surface: the fast modes' in-brick
+    jumps (exit-point value / brick Lipschitz bound, proven-free cells not read, the Bernstein
+    no-root test) must decide hit / miss exactly as plain sphere tracing, whose cell traversal
+    takes no jumps."""
+    cam = Camera((0.3, 0.2, 2.6), (0.0, 0.0, 0.0), width=384, height=384, fov_deg=30.0,
+                 orthographic=orthographic, ortho_height=1.4)
+    ref = render(sphere_grid, cam, mode="sphere", interpolation=interpolation)
+    o, d = cam.rays()
+    # distance of each ray's closest approach to the sphere's centre, in voxels from the surface
+    b = np.einsum("...i,...i", o, d)
+    gap = (np.linalg.norm(o - b[..., None] * d, axis=-1) - SPHERE_R) / sphere_grid.voxel_size
+    band = np.abs(gap) < 2.0
+    assert band.sum() > 2000
+    for mode in ("frustum", "pixel"):
+        out = render(sphere_grid, cam, mode=mode, interpolation=interpolation)
+        assert (out["mask"] == ref["mask"]).all(), mode
+        both = (out["mask"] == 1) & (ref["mask"] == 1)
+        assert np.abs(out["depth"][both] - ref["depth"][both]).max() / sphere_grid.voxel_size < 0.05, mode
+        assert out["queries"][band].mean() < ref["queries"][band].mean(), mode
+
+
+def test_bunny_near_miss_rays_match_plain_cell_traversal(bunny_grid):
+    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.turntable import stored_bounds
+
+    lo, hi = stored_bounds(bunny_grid)
+    center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
+    for cam in turntable(center, radius, 3, 20.0, 35.0, 384):
+        for interpolation in ("trilinear", "tetrahedral"):
+            ref = render(bunny_grid, cam, mode="sphere", interpolation=interpolation)
+            for mode in ("frustum", "pixel"):
+                out = render(bunny_grid, cam, mode=mode, interpolation=interpolation)
+                assert (out["mask"] != ref["mask"]).mean() <= 1e-4, (mode, interpolation)

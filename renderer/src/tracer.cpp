@@ -27,6 +27,8 @@ constexpr float kSqrt3 = 1.7320508f;
 constexpr float kSwitch = 0.5f;           // voxels: below this clearance, go cell by cell
 constexpr float kJumpMin = 0.25f;         // voxels: in-brick DDA jumps shorter than this are not taken
 constexpr float kJumpBack = 1e-2f;        // voxels: in-brick DDA jumps stop this far before the brick
+constexpr float kExitMargin = 1e-3f;     // voxels: float error allowance of an exit-point value
+constexpr float kBernsteinTol = 1e-5f;   // relative: float error allowance of the Bernstein no-root test
 constexpr float kNudge = 1e-3f;           // voxels: push past a region face
 constexpr int kMaxSteps = 4096;
 constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this split instead
@@ -701,6 +703,8 @@ private:
         float off = 0, sc = 0, lip = kInf;
         const bool fast = opt_.mode != TraceMode::Sphere;
         float t_in = t;
+        size_t free_key = ~size_t(0);
+        float t_free = -kInf;  // the ray is proven free in brick free_key up to here
         for (int iter = 0; iter < 3 * N + 3; ++iter) {
             const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
             const size_t key = cell_index(cell[0] >> 3, cell[1] >> 3, cell[2] >> 3);
@@ -712,6 +716,22 @@ private:
                     if (fast) lip = lipschitz(b);
                 }
             }
+            if (key == free_key && t_out <= t_free) {
+                // Proven free by an earlier cell's exit value (same brick): not read, not counted.
+                if (t_out >= t_end) {
+                    t = t_end;
+                    return kMiss;
+                }
+                const int axis = (tmax[0] < tmax[1]) ? (tmax[0] < tmax[2] ? 0 : 2) : (tmax[1] < tmax[2] ? 1 : 2);
+                cell[axis] += stepc[axis];
+                if (cell[axis] < 0 || cell[axis] >= N) {
+                    t = t_end;
+                    return kMiss;
+                }
+                tmax[axis] += tdelta[axis];
+                t_in = t_out;
+                continue;
+            }
             // The first cell is the one the caller's query just read (same corners): not recounted.
             if (iter > 0) ++queries;
             if (b < 0) {
@@ -722,7 +742,8 @@ private:
             s_.corners_affine(b, cell[0] & 7, cell[1] & 7, cell[2] & 7, off, sc, c);
             float cmin = std::min(std::min(std::min(c[0], c[1]), std::min(c[2], c[3])),
                                   std::min(std::min(c[4], c[5]), std::min(c[6], c[7])));
-            if (cmin <= 0 && solve_cell(o, d, cell, c, t_in, t_out, hit)) return kHit;
+            float v_exit = cmin;  // a lower bound on the interpolant at the exit point
+            if (cmin <= 0 && solve_cell(o, d, cell, c, t_in, t_out, hit, v_exit)) return kHit;
             if (t_out >= t_end) {
                 t = t_end;
                 return kMiss;
@@ -736,7 +757,23 @@ private:
             // ray inside this brick it falls by at most lip per voxel, so the ray is free up to
             // t_out + cmin / lip while it stays in the brick. Stop kJumpBack before the brick's
             // exit: the DDA then crosses the face itself (no sliver of the next brick skipped).
-            if (fast && cmin > lip * kJumpMin) {
+            // The exit point's own value is a better start than cmin: its ray segment onwards (in
+            // this brick) stays above zero for (value / lip) voxels.
+            if (fast && cmin > 0) {
+                float f[3];
+                for (int a = 0; a < 3; ++a)
+                    f[a] = std::min(std::max(o[a] + t_out * d[a] - float(cell[a]), 0.0f), 1.0f);
+                v_exit = std::max(cmin, interp(c, f) - kExitMargin);
+            } else if (cmin <= 0) {
+                v_exit -= kExitMargin;
+            }
+            if (fast && v_exit > 0) {
+                const float reach = t_out + v_exit / lip;
+                if (free_key != key) free_key = key, t_free = reach;
+                else t_free = std::max(t_free, reach);
+            }
+            if (fast && v_exit > lip * kJumpMin) {
+                const float cmin = v_exit;
                 float t_brick = kInf;
                 for (int a = 0; a < 3; ++a)
                     if (stepc[a] != 0)
@@ -775,7 +812,7 @@ private:
     /// First root of the interpolant (corners c, offset applied) along the ray in
     /// [t_in, t_out] inside `cell`. Fills hit and returns true when there is one.
     bool solve_cell(const float o[3], const float d[3], const int cell[3], const float c[8], float t_in,
-                    float t_out, Hit& hit) const {
+                    float t_out, Hit& hit, float& f_exit) const {
         float x0[3];
         for (int a = 0; a < 3; ++a) x0[a] = o[a] + t_in * d[a] - float(cell[a]);
         const float len = std::max(t_out - t_in, 0.0f);
@@ -800,6 +837,17 @@ private:
             k2 = E * dx * dy + F * dx * dz + G * dy * dz + H * (x * dy * dz + y * dx * dz + z * dx * dy);
             k1 = B * dx + C * dy + D * dz + E * (x * dy + y * dx) + F * (x * dz + z * dx) +
                              G * (y * dz + z * dy) + H * (x * y * dz + x * z * dy + y * z * dx);
+            // Bernstein form on [0, len]: the cubic lies in the hull of its control values, so
+            // all of them clearly positive means no root in this cell (no breakpoints needed).
+            {
+                const float a1 = k1 * len, a2 = k2 * len * len, a3 = k3 * len * len * len;
+                const float b1 = k0 + a1 * (1.0f / 3), b2 = k0 + (2 * a1 + a2) * (1.0f / 3), b3 = k0 + a1 + a2 + a3;
+                const float tol = kBernsteinTol * (1 + std::fabs(k0) + std::fabs(a1) + std::fabs(a2) + std::fabs(a3));
+                if (std::min(std::min(k0, b1), std::min(b2, b3)) > tol) {
+                    f_exit = b3 - tol;
+                    return false;
+                }
+            }
             // f'(s) = 3 k3 s² + 2 k2 s + k1
             const float qa = 3 * k3, qb = 2 * k2, qc = k1;
             float r[2];
@@ -873,6 +921,7 @@ private:
             }
             sa = sb, fa = fb;
         }
+        f_exit = fa;  // the value at len (> 0)
         return false;
     }
 
