@@ -30,6 +30,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.numerics import round_toward_zero
 
 log = logging.getLogger("sdfbake.sdf")
 
@@ -161,16 +162,6 @@ class SparseSdf:
 
 
 # ---- the generic sparse builder --------------------------------------------------------------
-
-def _toward_zero_f32(v: np.ndarray) -> np.ndarray:
-    """float64 → float32 with |result| ≤ |v| (a far bound must not grow when rounded)."""
-    v = np.asarray(v, dtype=np.float64)
-    out = v.astype(np.float32)
-    with np.errstate(invalid="ignore"):
-        grew = np.isfinite(v) & (np.abs(out.astype(np.float64)) > np.abs(v))
-    out[grew] = np.nextafter(out[grew], np.float32(0))
-    return out
-
 
 def _sample_keys(brick_coord: np.ndarray, n_cells: int) -> np.ndarray:
     """Linear sample index ``(i*(N+1) + j)*(N+1) + k`` of every sample of every brick, (nb, 729)."""
@@ -372,10 +363,10 @@ def build_sparse(oracle: Callable[[np.ndarray], np.ndarray], resolution: int,
         voxel_size=h,
         band_voxels=float(band_voxels),
         tile_child=tile_child.reshape(t_per_axis, t_per_axis, t_per_axis),
-        tile_value=_toward_zero_f32(tile_value).reshape(t_per_axis, t_per_axis, t_per_axis),
+        tile_value=round_toward_zero(tile_value, np.float32).reshape(t_per_axis, t_per_axis, t_per_axis),
         node_coord=node_coord.reshape(-1, 3),
         node_child=node_child.reshape(-1, TILE, TILE, TILE),
-        node_value=_toward_zero_f32(node_val).reshape(-1, TILE, TILE, TILE),
+        node_value=round_toward_zero(node_val, np.float32).reshape(-1, TILE, TILE, TILE),
         brick_coord=brick_coord.reshape(-1, 3),
         brick_values=brick_values,
         report=report,

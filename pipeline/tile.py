@@ -24,6 +24,7 @@ import numpy as np
 
 from sdfbake.pipeline.atomic import atomic_path
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.numerics import round_toward_zero
 
 FORMAT_NAME = "sdfbake-grid"
 FORMAT_VERSION = 1
@@ -190,26 +191,19 @@ def quantize(
 
 def float16_toward_zero(values: np.ndarray) -> np.ndarray:
     """float64 → float16, rounding toward zero (``|out| ≤ |in|``); ±inf kept, overflow → ±65504."""
-    values = np.asarray(values, dtype=np.float64)
-    if np.isnan(values).any():
-        raise TileInputError("far-field values contain NaN")
-    with np.errstate(over="ignore"):
-        out = values.astype(np.float16)
-    too_big = np.abs(out.astype(np.float64)) > np.abs(values)
-    out[too_big] = np.nextafter(out[too_big], np.float16(0))
-    return out
+    return round_toward_zero(_no_nan(values), np.float16)
 
 
 def float32_toward_zero(values: np.ndarray) -> np.ndarray:
     """float64 → float32, rounding toward zero (``|out| ≤ |in|``); ±inf kept."""
+    return round_toward_zero(_no_nan(values), np.float32)
+
+
+def _no_nan(values: np.ndarray) -> np.ndarray:
     values = np.asarray(values, dtype=np.float64)
     if np.isnan(values).any():
         raise TileInputError("far-field values contain NaN")
-    with np.errstate(over="ignore"):
-        out = values.astype(np.float32)
-    too_big = np.abs(out.astype(np.float64)) > np.abs(values)
-    out[too_big] = np.nextafter(out[too_big], np.float32(0))
-    return out
+    return values
 
 
 def _quantize_bricks(
