@@ -100,8 +100,8 @@ def _load_vdb(path: Path, bits: int = 16) -> Grid:
     ``±(background − √3/2·h)``, a lower bound on |d| beyond the narrow band. The samples are
     quantized to ``bits`` like a bake (16 by default: a VDB is half floats already).
     """
-    import hashlib
-
+    from sdfbake.pipeline.atomic import sha256_file
+    from sdfbake.pipeline.numerics import round_toward_zero
     from sdfbake.pipeline.sdf import SparseSdf
     from sdfbake.pipeline.tile import quantize
     from sdfbake.renderer.vdb import read_level_set
@@ -115,22 +115,21 @@ def _load_vdb(path: Path, bits: int = 16) -> Grid:
     world_from_canonical = np.eye(4)
     world_from_canonical[:3, :3] *= scale
     world_from_canonical[:3, 3] = np.asarray(ls["origin"], dtype=np.float64)
-    # Dividing by `scale` can round a far bound up by an ulp: shrink it a hair to stay conservative.
-    shrink = 1.0 - 1e-6
     n_bricks = int(ls["brick_values"].shape[0])
     sparse = SparseSdf(
         resolution=n,
         voxel_size=1.0 / n,
+        # FORMAT.md: every far value exceeds the band; the VDB's far bound sets the band here
         band_voxels=float(ls["far_bound"]) / h * 0.999,
         tile_child=ls["tile_child"],
-        tile_value=(ls["tile_value"] / scale * shrink).astype(np.float32),
+        tile_value=round_toward_zero(ls["tile_value"].astype(np.float64) / scale, np.float32),
         node_coord=ls["node_coord"],
         node_child=ls["node_child"],
-        node_value=(ls["node_value"] / scale * shrink).astype(np.float32),
+        node_value=round_toward_zero(ls["node_value"].astype(np.float64) / scale, np.float32),
         brick_coord=_brick_coords(ls["node_coord"], ls["node_child"], n_bricks).astype(np.int32),
         brick_values=(ls["brick_values"] / scale).astype(np.float32),
     )
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    digest = sha256_file(path)
     tensors, metadata, _ = quantize(
         sparse, bits, world_from_canonical, source_sha256=digest, source_name=path.name
     )

@@ -11,7 +11,6 @@ can kill, and the boundary of its tet mesh is cleaned again.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import subprocess
 import sys
@@ -23,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from sdfbake.pipeline.atomic import write_json
+from sdfbake.pipeline.atomic import sha256_file, write_json
 from sdfbake.pipeline.config import RepairConfig
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.meshio import load_mesh, save_ply
@@ -418,7 +417,7 @@ def repair_file(
     src = Path(src)
     log.info("repair %s", src)
     V, F = load_mesh(src)
-    source_sha256 = hashlib.sha256(src.read_bytes()).hexdigest()
+    source_sha256 = sha256_file(src)
     V2, F2, report = repair(V, F, cfg, path=str(src))
     save_ply(out_ply, V2, F2)
     write_json(

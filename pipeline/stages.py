@@ -22,20 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from sdfbake.pipeline.atomic import atomic_path, write_bytes, write_json
+from sdfbake.pipeline.atomic import atomic_path, sha256_file, write_bytes, write_json
 from sdfbake.pipeline.errors import BakeError
 
 log = logging.getLogger("sdfbake.stages")
 
 ERROR_FILE = "error.json"
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def run_guarded(stage: str, mesh_dir: Path, source: str, body: Callable[[], None]) -> int:
@@ -194,7 +186,8 @@ def stage_tile(src: str, d: Path, section: dict, threads: int) -> None:
     world_from_canonical = np.asarray(repair["world_from_canonical"], dtype=np.float64)
     sparse = load_sparse(d / "sdf_exact.npz")
     t0 = time.perf_counter()
-    tile_report = tile_file(sparse, d / "sdf.safetensors", world_from_canonical, cfg.bits, src)
+    tile_report = tile_file(sparse, d / "sdf.safetensors", world_from_canonical, cfg.bits, src,
+                            repair.get("source_sha256"))
     t_tile = time.perf_counter() - t0
     grid = load_grid(d / "sdf.safetensors")
     t_vdb = None

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from sdfbake.pipeline.atomic import atomic_path
+from sdfbake.pipeline.atomic import atomic_path, sha256_file
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.numerics import round_toward_zero
 
@@ -518,11 +518,16 @@ def tile_file(
     world_from_canonical: np.ndarray,
     bits: int,
     source_path: str | Path,
+    source_sha256: str | None = None,
 ) -> dict[str, Any]:
-    """Quantize ``sparse`` and write ``out_path``; returns the report plus file size figures."""
+    """Quantize ``sparse`` and write ``out_path``; returns the report plus file size figures.
+
+    ``source_sha256``: the source mesh's hash when the caller has it (repair.json records
+    it); otherwise the source file is hashed here.
+    """
     source_path = Path(source_path)
     try:
-        source_sha = _sha256_file(source_path)
+        source_sha = source_sha256 or sha256_file(source_path)
     except OSError as exc:
         raise BakeError(
             source_path, "tile", f"cannot read the source mesh: {exc.strerror}"
@@ -548,10 +553,3 @@ def tile_file(
         "bytes_per_brick_voxel": size / max(1, report.n_bricks * BRICK**3),
     }
 
-
-def _sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()

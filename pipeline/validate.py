@@ -40,6 +40,7 @@ import numpy as np
 from sdfbake.pipeline.atomic import atomic_path, write_json
 from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.workflow import read_json
 
 log = logging.getLogger("sdfbake.validate")
 
@@ -522,7 +523,7 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
         ref_imgs = [shade(refs[i], cameras[i].rays()[1]) for i in pick]
         write_png(vdir / "panel.png", panel_image(ours_imgs, ref_imgs, [diffs[i] for i in pick]))
     seconds = time.perf_counter() - t0
-    bake = _read_json(d / "bake.json")
+    bake = read_json(d / "bake.json") or {}
     # what produced the grid and its turntable, to put the validation cost in proportion
     render_s = render.get("seconds", render.get("total_seconds"))
     produce_s = _sum(bake.get("seconds", {}).get(k) for k in ("sdf", "tile", "vdb")) + _sum([render_s])
@@ -543,12 +544,6 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
              "".join(f"\n  {r}" for r in result["reasons"]))
     return result
 
-
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
 
 
 def _sum(values: Any) -> float:

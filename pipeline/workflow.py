@@ -59,7 +59,8 @@ def sdf_mem_mb(resolution: int) -> int:
     return int(1000 + 2.0e-3 * resolution**2)
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
+def read_json(path: Path) -> dict[str, Any] | None:
+    """A stage's JSON output, or None when it is missing or unreadable."""
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError):
@@ -75,11 +76,11 @@ def summary_row(name: str, source: str | Path, mesh_dir: Path,
                 stop_after: str = "validate") -> dict[str, Any]:
     row: dict[str, Any] = {c: "" for c in SUMMARY_COLUMNS}
     row.update(name=name, source=str(source))
-    err = _read_json(mesh_dir / "error.json")
-    repair = _read_json(mesh_dir / "repair.json") or {}
-    bake = _read_json(mesh_dir / "bake.json") or {}
-    render = _read_json(mesh_dir / "turntable" / "render.json") or {}
-    validation = _read_json(mesh_dir / "validation.json") or {}
+    err = read_json(mesh_dir / "error.json")
+    repair = read_json(mesh_dir / "repair.json") or {}
+    bake = read_json(mesh_dir / "bake.json") or {}
+    render = read_json(mesh_dir / "turntable" / "render.json") or {}
+    validation = read_json(mesh_dir / "validation.json") or {}
     rep = repair.get("report", {})
     before, after = rep.get("before", {}), rep.get("after", {})
     row.update(
