@@ -100,6 +100,10 @@ class Config:
     render: RenderConfig = field(default_factory=RenderConfig)
     validate: ValidateConfig = field(default_factory=ValidateConfig)
 
+    def stage_limits(self, stage: str) -> tuple[float, int]:
+        """(wall-clock seconds, resident MB) a stage may use before it is stopped."""
+        return float(getattr(self.limits, f"{stage}_s")), self.limits.mem_mb or self.sdf.mem_budget_mb
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["inputs"] = list(self.inputs)

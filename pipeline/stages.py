@@ -250,6 +250,9 @@ ORDER = list(STAGES)
 def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threads: int) -> dict:
     """Every stage of one mesh up to ``stop_after``, skipping those already complete for this
     config (a shard job after a crash redoes only what was unfinished). Returns a status dict."""
+    from sdfbake.pipeline.config import from_dict
+
+    cfg = from_dict(config, "config")  # once per mesh: the limits of every stage
     key = config_key(config)
     stamps = d / ".stages"
     log_dir = d / "logs"
@@ -265,7 +268,7 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
         if done:
             continue
         rc = run_supervised(stage, src, d, config.get(section, {}), threads,
-                            *stage_limits(config, stage), log_file=log_dir / f"{stage}.log")
+                            *cfg.stage_limits(stage), log_file=log_dir / f"{stage}.log")
         if rc != 0:
             return {"name": name, "status": "failed", "stage": stage}
         stamps.mkdir(exist_ok=True)
@@ -276,15 +279,6 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
     if ORDER.index(stop_after) >= ORDER.index("tile"):
         (d / "sdf_exact.npz").unlink(missing_ok=True)
     return {"name": name, "status": "ok"}
-
-
-def stage_limits(config: dict, stage: str) -> tuple[float, float]:
-    """(wall-clock seconds, resident MB) allowed to ``stage`` by the config."""
-    from sdfbake.pipeline.config import from_dict
-
-    cfg = from_dict(config, "config")
-    mem = cfg.limits.mem_mb or cfg.sdf.mem_budget_mb
-    return float(getattr(cfg.limits, f"{stage}_s")), float(mem)
 
 
 def config_key(config: dict) -> str:

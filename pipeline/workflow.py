@@ -52,11 +52,17 @@ def snakemake_command(configfile: Path, workdir: Path, cores: int, extra: list[s
     ]
 
 
-def sdf_mem_mb(resolution: int) -> int:
+# What a scheduler reserves before the mesh is known: the sdf stage's own estimate for a mesh
+# of this size and area in the unit cube (pymeshlab's bunny: 56k faces, area 1.9).
+TYPICAL_FACES = 200_000
+TYPICAL_AREA = 2.0
+
+
+def sdf_mem_mb(resolution: int, band_voxels: float = 3.0, workers: int = 2) -> int:
     """Declared memory of an sdf/tile job (what a cluster scheduler reserves), MB."""
-    # Stored bricks grow with the surface (N²); exact float32 samples of a dense-ish surface
-    # band, the mesh trees and the worker processes dominate.
-    return int(1000 + 2.0e-3 * resolution**2)
+    from sdfbake.pipeline.sdf import estimate_memory_mb
+
+    return int(estimate_memory_mb(TYPICAL_FACES, resolution, TYPICAL_AREA, band_voxels, workers))
 
 
 def read_json(path: Path) -> dict[str, Any] | None:

@@ -46,21 +46,18 @@ def stage_cfg(section):
     return json.dumps(config.get(section, {}), sort_keys=True)
 
 
-MEM_LIMIT_MB = CFG.limits.mem_mb or CFG.sdf.mem_budget_mb
-
-
 def runtime_min(stage):
     """The scheduler's runtime (minutes) for a stage: its wall-clock limit, rounded up."""
-    return int(getattr(CFG.limits, f"{stage}_s") // 60) + 1
+    return int(CFG.stage_limits(stage)[0] // 60) + 1
 
 
 def stage_cmd(stage):
     # The stage supervises itself: killed and recorded past its wall-clock or memory limit.
-    limit_s = getattr(CFG.limits, f"{stage}_s")
+    limit_s, mem_mb = CFG.stage_limits(stage)
     return (
         f"{PY} -m sdfbake.pipeline.stages {stage} --src {{params.src:q}} "
         "--out-dir {params.out_dir:q} --cfg {params.cfg:q} --threads {threads} "
-        f"--timeout-s {limit_s:g} --mem-mb {MEM_LIMIT_MB} > {{log:q}} 2>&1"
+        f"--timeout-s {limit_s:g} --mem-mb {mem_mb} > {{log:q}} 2>&1"
     )
 
 

@@ -14,9 +14,9 @@ rule sdf:
         cfg=stage_cfg("sdf"),
     group:
         "mesh"
-    threads: max(1, CFG.sdf.workers) if CFG.sdf.workers else 2
+    threads: CFG.sdf.workers or 2
     resources:
-        mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution),
+        mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution, CFG.sdf.band_voxels, CFG.sdf.workers or 2),
         runtime=runtime_min("sdf"),
     shell:
         stage_cmd("sdf")

@@ -36,7 +36,7 @@ rule bake_shard:
         f"{SHARD_DIR}/logs/{{shard}}.log",
     threads: 2
     resources:
-        mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution),
+        mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution, CFG.sdf.band_voxels),
         runtime=lambda wc, input: 5 * len(SHARDS[wc.shard]) + 10,
     shell:
         f"{PY} -m sdfbake.pipeline.stages shard --shard-file {{input.meshes:q}} "

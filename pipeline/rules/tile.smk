@@ -21,7 +21,7 @@ rule tile:
         "mesh"
     threads: 1
     resources:
-        mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution),
+        mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution, CFG.sdf.band_voxels),
         runtime=runtime_min("tile"),
     shell:
         stage_cmd("tile")
