@@ -20,6 +20,7 @@ import yaml
 
 from sdfbake.pipeline.config import ConfigError, load_config
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.workflow import STAGE_MARKERS
 
 log = logging.getLogger("sdfbake")
 
@@ -142,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("-o", "--output", default="results", help="output folder (default: results)")
     b.add_argument("--config", help="YAML config (validated against the schema)")
     b.add_argument("-j", "--jobs", type=int, default=0, help="cores for Snakemake (default: all)")
-    b.add_argument("--until", choices=["repair", "sdf", "tile", "turntable", "validate"],
+    b.add_argument("--until", choices=list(STAGE_MARKERS),
                    help="stop after this stage")
     b.add_argument("--resolution", type=int, help="override sdf.resolution")
     b.add_argument("--snakemake-args", nargs=argparse.REMAINDER, default=[],

@@ -24,10 +24,21 @@ import numpy as np
 
 from sdfbake.pipeline.atomic import atomic_path, sha256_file, write_bytes, write_json
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.workflow import STAGE_MARKERS
 
 log = logging.getLogger("sdfbake.stages")
 
 ERROR_FILE = "error.json"
+
+
+def record_failure(mesh_dir: Path, stage: str, source: str, problem: str, hint: str = "",
+                   message: str | None = None) -> int:
+    """Log the failure and write ``<mesh_dir>/error.json`` (what the summary reads); returns 1."""
+    message = message or f"{source}: {stage}: {problem}"
+    log.error("%s", message)
+    write_json(mesh_dir / ERROR_FILE, {"stage": stage, "source": source, "problem": problem,
+                                       "message": message, "hint": hint})
+    return 1
 
 
 def run_guarded(stage: str, mesh_dir: Path, source: str, body: Callable[[], None]) -> int:
@@ -41,22 +52,13 @@ def run_guarded(stage: str, mesh_dir: Path, source: str, body: Callable[[], None
     try:
         body()
     except BakeError as exc:
-        log.error("%s", exc)
-        write_json(stale, {"stage": stage, "source": source, "problem": exc.problem,
-                           "message": str(exc), "hint": exc.hint})
-        return 1
+        return record_failure(mesh_dir, stage, source, exc.problem, exc.hint, str(exc))
     except MemoryError:
-        msg = f"{source}: {stage}: out of memory"
-        log.error("%s", msg)
-        write_json(stale, {"stage": stage, "source": source, "problem": "out of memory",
-                           "message": msg, "hint": "lower sdf.resolution"})
-        return 1
+        return record_failure(mesh_dir, stage, source, "out of memory", "lower sdf.resolution")
     except Exception as exc:  # an internal error: keep the traceback in the log, not the summary
         log.error("internal error in stage %s:\n%s", stage, traceback.format_exc())
-        msg = f"{source}: {stage}: internal error: {type(exc).__name__}: {exc}"
-        write_json(stale, {"stage": stage, "source": source, "problem": "internal error",
-                           "message": msg, "hint": "see the stage log"})
-        return 1
+        return record_failure(mesh_dir, stage, source, "internal error", "see the stage log",
+                              f"{source}: {stage}: internal error: {type(exc).__name__}: {exc}")
     log.info("%s done in %.2f s", stage, time.perf_counter() - t0)
     return 0
 
@@ -90,7 +92,7 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
     t0 = time.monotonic()
     try:
         child = subprocess.Popen(cmd, start_new_session=True, stdout=out, stderr=out)
-        peak, problem = 0.0, None
+        problem = None
         while child.poll() is None:
             time.sleep(0.2)
             try:
@@ -98,7 +100,6 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
                 rss = sum(p.memory_info().rss for p in tree) / 2**20
             except psutil.Error:
                 continue
-            peak = max(peak, rss)
             if time.monotonic() - t0 > timeout_s:
                 problem = f"exceeded the wall-clock limit of {timeout_s:g} s"
             elif mem_mb and rss > mem_mb:
@@ -107,19 +108,11 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
                 os.killpg(child.pid, signal.SIGKILL)
                 child.wait()
                 sweep_temporaries(d)
-                msg = f"{src}: {stage}: {problem}"
-                log.error("%s", msg)
-                write_json(d / ERROR_FILE, {"stage": stage, "source": src, "problem": problem,
-                                            "message": msg, "hint": "raise limits.* or lower sdf.resolution"})
-                return 1
+                return record_failure(d, stage, src, problem, "raise limits.* or lower sdf.resolution")
         if child.returncode < 0 and not (d / ERROR_FILE).exists():  # died by a signal
             sweep_temporaries(d)
             name = signal.Signals(-child.returncode).name
-            msg = f"{src}: {stage}: crashed ({name})"
-            log.error("%s", msg)
-            write_json(d / ERROR_FILE, {"stage": stage, "source": src, "problem": f"crashed ({name})",
-                                        "message": msg, "hint": "see the stage log"})
-            return 1
+            return record_failure(d, stage, src, f"crashed ({name})", "see the stage log")
         return child.returncode
     finally:
         if out:
@@ -189,7 +182,7 @@ def stage_tile(src: str, d: Path, section: dict, threads: int) -> None:
     tile_report = tile_file(sparse, d / "sdf.safetensors", world_from_canonical, cfg.bits, src,
                             repair.get("source_sha256"))
     t_tile = time.perf_counter() - t0
-    grid = load_grid(d / "sdf.safetensors")
+    grid = load_grid(d / "sdf.safetensors", verify=False)  # just written; hashed below
     t_vdb = None
     if cfg.vdb:
         from sdfbake.renderer.vdb import write_vdb
@@ -197,24 +190,22 @@ def stage_tile(src: str, d: Path, section: dict, threads: int) -> None:
         t0 = time.perf_counter()
         write_vdb(d / "sdf.vdb", grid)
         t_vdb = time.perf_counter() - t0
-    n = grid.resolution
-    grid_bytes = (d / "sdf.safetensors").stat().st_size
     bake = {
         "name": d.name,
         "source": src,
         "source_sha256": repair.get("source_sha256"),
         "repair_path": repair.get("report", {}).get("path"),
-        "resolution": n,
+        "resolution": grid.resolution,
         "voxel_size": grid.voxel_size,
         "bits": cfg.bits,
         "seconds": {"repair": repair.get("report", {}).get("timings", {}).get("total_s"),
                     "sdf": sdf_report.get("seconds"), "tile": t_tile, "vdb": t_vdb},
         "counts": {"bricks": grid.n_bricks, "nodes": grid.n_nodes,
                    "queries": sdf_report.get("queries")},
-        "sizes": {"grid_bytes": grid_bytes,
+        "sizes": {"grid_bytes": tile_report["bytes"],
                   "vdb_bytes": (d / "sdf.vdb").stat().st_size if cfg.vdb else None,
-                  "bytes_per_dense_voxel": grid_bytes / float(n) ** 3,
-                  "bytes_per_brick_voxel": grid_bytes / max(1, grid.n_bricks * 512)},
+                  "bytes_per_dense_voxel": tile_report["bytes_per_dense_voxel"],
+                  "bytes_per_brick_voxel": tile_report["bytes_per_brick_voxel"]},
         "errors": _jsonable(tile_report),
         "grid_sha256": sha256_file(d / "sdf.safetensors"),
     }
@@ -238,11 +229,11 @@ def stage_validate(src: str, d: Path, section: dict, threads: int) -> None:
 
 # stage → (function, config section, the file that marks it complete)
 STAGES: dict[str, tuple[Callable[[str, Path, dict, int], None], str, str]] = {
-    "repair": (stage_repair, "repair", "repair.json"),
-    "sdf": (stage_sdf, "sdf", "sdf.json"),
-    "tile": (stage_tile, "tile", "bake.json"),
-    "turntable": (stage_turntable, "render", "turntable/render.json"),
-    "validate": (stage_validate, "validate", "validation.json"),
+    "repair": (stage_repair, "repair", STAGE_MARKERS["repair"]),
+    "sdf": (stage_sdf, "sdf", STAGE_MARKERS["sdf"]),
+    "tile": (stage_tile, "tile", STAGE_MARKERS["tile"]),
+    "turntable": (stage_turntable, "render", STAGE_MARKERS["turntable"]),
+    "validate": (stage_validate, "validate", STAGE_MARKERS["validate"]),
 }
 ORDER = list(STAGES)
 

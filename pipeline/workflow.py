@@ -15,6 +15,10 @@ from sdfbake.pipeline.atomic import write_bytes
 
 log = logging.getLogger("sdfbake.workflow")
 
+# the stages in order, each with the file whose presence says a mesh went through it
+STAGE_MARKERS = {"repair": "repair.json", "sdf": "sdf.json", "tile": "bake.json",
+                 "turntable": "turntable/render.json", "validate": "validation.json"}
+
 SUMMARY_COLUMNS = [
     "name", "status", "failed_stage", "reason", "source",
     "repair_path", "watertight_before", "faces_before", "faces_after",
@@ -71,11 +75,6 @@ def read_json(path: Path) -> dict[str, Any] | None:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-
-
-# the file whose presence says a mesh went through each stage
-STAGE_MARKERS = {"repair": "repair.json", "sdf": "sdf.json", "tile": "bake.json",
-                 "turntable": "turntable/render.json", "validate": "validation.json"}
 
 
 def summary_row(name: str, source: str | Path, mesh_dir: Path,

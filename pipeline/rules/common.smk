@@ -14,13 +14,7 @@ PY = sys.executable
 SOURCES = {s.name: s.path for s in resolve_inputs(CFG.inputs)}
 SHARD_SIZE = CFG.batch.shard_size_for(len(SOURCES))
 SHARDED = SHARD_SIZE > 1
-STAGE_OUTPUT = {
-    "repair": "repair.json",
-    "sdf": "sdf.json",
-    "tile": "bake.json",
-    "turntable": "turntable/render.json",
-    "validate": "validation.json",
-}
+STAGE_OUTPUT = wf.STAGE_MARKERS
 
 wildcard_constraints:
     name="[A-Za-z0-9._-]+",
