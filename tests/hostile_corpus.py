@@ -19,7 +19,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from meshes import box_mesh, flat_square, icosphere
+from meshes import (
+    box_mesh,
+    flat_square,
+    icosphere,
+    obj_bytes,
+    off_bytes,
+    ply_ascii_bytes,
+    ply_binary_bytes,
+    stl_ascii_bytes,
+    stl_binary_bytes,
+)
 
 SEED = 20240611
 MAX_CASE_SECONDS = 60.0  # every case must end (baked or refused) within this
@@ -50,63 +60,6 @@ class Case:
     overrides: dict[str, Any] = field(default_factory=dict)
     inside: tuple[float, float, float] | None = None  # ok: a world point inside the solid
     outside: tuple[float, float, float] | None = None  # ok: a world point outside it
-
-
-# ---- writers: V (n, 3) float, F (m, 3) int → file bytes ------------------------------------
-
-
-def obj_bytes(V, F, one_based: bool = True) -> bytes:
-    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(V, float).tolist()]
-    base = 1 if one_based else 0
-    lines += ["f " + " ".join(str(i + base) for i in f) for f in np.asarray(F).tolist()]
-    return ("\n".join(lines) + "\n").encode()
-
-
-def off_bytes(V, F) -> bytes:
-    lines = ["OFF", f"{len(V)} {len(F)} 0"] + [" ".join(map(repr, v)) for v in np.asarray(V, float).tolist()]
-    lines += ["3 " + " ".join(map(str, f)) for f in np.asarray(F).tolist()]
-    return ("\n".join(lines) + "\n").encode()
-
-
-def ply_binary_bytes(V, F) -> bytes:
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
-    ).encode()
-    faces = np.empty(len(F), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
-    faces["n"] = 3
-    faces["idx"] = np.asarray(F).reshape(-1, 3)
-    return header + np.asarray(V, "<f4").tobytes() + faces.tobytes()
-
-
-def ply_ascii_bytes(V, F) -> bytes:
-    header = (
-        "ply\nformat ascii 1.0\n"
-        f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    body = [" ".join(repr(c) for c in v) for v in np.asarray(V, float).tolist()]
-    body += ["3 " + " ".join(map(str, f)) for f in np.asarray(F).tolist()]
-    return (header + "\n".join(body) + "\n").encode()
-
-
-def stl_binary_bytes(V, F) -> bytes:
-    tris = np.asarray(V, "<f4")[np.asarray(F)]  # (m, 3, 3)
-    rec = np.zeros(len(tris), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
-    rec["v"] = tris
-    return b"\0" * 80 + struct.pack("<I", len(tris)) + rec.tobytes()
-
-
-def stl_ascii_bytes(V, F) -> bytes:
-    out = ["solid hostile"]
-    for tri in np.asarray(V, float)[np.asarray(F)].tolist():
-        out += ["facet normal 0 0 0", "outer loop"] + [f"vertex {x!r} {y!r} {z!r}" for x, y, z in tri]
-        out += ["endloop", "endfacet"]
-    return ("\n".join(out + ["endsolid hostile"]) + "\n").encode()
-
-
-# ---- meshes -----------------------------------------------------------------------------------
 
 
 def disjoint_tetrahedra(k: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -5,6 +5,8 @@ Import them in any test: ``from meshes import icosphere, box_mesh`` (tests/ is o
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 
@@ -94,7 +96,63 @@ def flat_square() -> tuple[np.ndarray, np.ndarray]:
 
 def write_obj(path, V: np.ndarray, F: np.ndarray):
     """Write V (n, 3), F (m, 3) as a plain OBJ (1-based faces); returns ``path``."""
-    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in V]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]
-    path.write_text("\n".join(lines) + "\n")
+    path.write_bytes(obj_bytes(V, F))
     return path
+
+
+# ---- writers: V (n, 3) float, F (m, 3) int → file bytes ------------------------------------
+
+
+def obj_bytes(V, F, one_based: bool = True) -> bytes:
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(V, float).tolist()]
+    base = 1 if one_based else 0
+    lines += ["f " + " ".join(str(i + base) for i in f) for f in np.asarray(F).tolist()]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def off_bytes(V, F) -> bytes:
+    lines = ["OFF", f"{len(V)} {len(F)} 0"] + [" ".join(map(repr, v)) for v in np.asarray(V, float).tolist()]
+    lines += ["3 " + " ".join(map(str, f)) for f in np.asarray(F).tolist()]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def ply_binary_bytes(V, F) -> bytes:
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode()
+    faces = np.empty(len(F), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    faces["n"] = 3
+    faces["idx"] = np.asarray(F).reshape(-1, 3)
+    return header + np.asarray(V, "<f4").tobytes() + faces.tobytes()
+
+
+def ply_ascii_bytes(V, F) -> bytes:
+    header = (
+        "ply\nformat ascii 1.0\n"
+        f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    body = [" ".join(repr(c) for c in v) for v in np.asarray(V, float).tolist()]
+    body += ["3 " + " ".join(map(str, f)) for f in np.asarray(F).tolist()]
+    return (header + "\n".join(body) + "\n").encode()
+
+
+def stl_binary_bytes(V, F) -> bytes:
+    tris = np.asarray(V, "<f4")[np.asarray(F)]  # (m, 3, 3)
+    rec = np.zeros(len(tris), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    rec["v"] = tris
+    return b"\0" * 80 + struct.pack("<I", len(tris)) + rec.tobytes()
+
+
+def stl_ascii_bytes(V, F) -> bytes:
+    out = ["solid hostile"]
+    for tri in np.asarray(V, float)[np.asarray(F)].tolist():
+        out += ["facet normal 0 0 0", "outer loop"] + [f"vertex {x!r} {y!r} {z!r}" for x, y, z in tri]
+        out += ["endloop", "endfacet"]
+    return ("\n".join(out + ["endsolid hostile"]) + "\n").encode()
+
+
+# ---- meshes -----------------------------------------------------------------------------------
+

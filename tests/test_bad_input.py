@@ -8,7 +8,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from meshes import box_mesh, flat_square, icosphere
+from meshes import (
+    box_mesh,
+    flat_square,
+    icosphere,
+    obj_bytes,
+    off_bytes,
+    ply_ascii_bytes,
+    ply_binary_bytes,
+    stl_ascii_bytes,
+    stl_binary_bytes,
+)
 
 from sdfbake.pipeline.config import RepairConfig
 from sdfbake.pipeline.errors import BakeError
@@ -16,54 +26,9 @@ from sdfbake.pipeline.meshio import load_mesh
 from sdfbake.pipeline.repair import repair_file
 
 
-def _obj(V, F) -> bytes:
-    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(V, float).tolist()]
-    lines += ["f " + " ".join(str(i) for i in f) for f in np.asarray(F).tolist()]
-    return ("\n".join(lines) + "\n").encode()
-
-
-def _binary_ply(V, F) -> bytes:
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
-    ).encode()
-    faces = b"".join(struct.pack("<B3i", 3, *f) for f in np.asarray(F).tolist())
-    return header + np.asarray(V, "<f4").tobytes() + faces
-
-
-def _ascii_ply(V, F) -> bytes:
-    header = (
-        "ply\nformat ascii 1.0\n"
-        f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    body = [" ".join(map(str, v)) for v in np.asarray(V).tolist()]
-    body += ["3 " + " ".join(map(str, f)) for f in np.asarray(F).tolist()]
-    return (header + "\n".join(body) + "\n").encode()
-
-
-def _binary_stl(V, F) -> bytes:
-    tris = np.asarray(V, "<f4")[np.asarray(F)]  # (m, 3, 3)
-    rec = np.zeros(len(tris), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
-    rec["v"] = tris
-    return b"\0" * 80 + struct.pack("<I", len(tris)) + rec.tobytes()
-
-
-def _ascii_stl(V, F) -> bytes:
-    out = ["solid test"]
-    for tri in np.asarray(V)[np.asarray(F)].tolist():
-        out += ["facet normal 0 0 0", "outer loop"] + [f"vertex {x} {y} {z}" for x, y, z in tri]
-        out += ["endloop", "endfacet"]
-    return ("\n".join(out + ["endsolid test"]) + "\n").encode()
-
-
-def _off(V, F) -> bytes:
-    lines = ["OFF", f"{len(V)} {len(F)} 0"] + [
-        " ".join(map(str, v)) for v in np.asarray(V).tolist()
-    ]
-    lines += ["3 " + " ".join(map(str, f)) for f in np.asarray(F).tolist()]
-    return ("\n".join(lines) + "\n").encode()
+def _obj1(V, F) -> bytes:
+    """OBJ bytes of faces given as written (already 1-based, or deliberately wrong)."""
+    return obj_bytes(V, F, one_based=False)
 
 
 V_BOX, F_BOX = box_mesh()
@@ -82,45 +47,45 @@ CASES = {
     "random.ply": (RANDOM, "not a PLY", "load"),
     "random.stl": (RANDOM, "corrupt binary STL", "load"),
     "random.off": (RANDOM, "not a text OFF", "load"),
-    "truncated.ply": (_binary_ply(V_BOX, F_BOX)[:-30], "truncated binary PLY", "load"),
-    "truncated_header.ply": (_binary_ply(V_BOX, F_BOX)[:60], "no end_header", "load"),
-    "truncated.stl": (_binary_stl(V_BOX, F_BOX)[:-70], "truncated or corrupt binary STL", "load"),
-    "truncated.off": (_off(V_BOX, F_BOX)[:-40], "truncated OFF", "load"),
-    "nan.obj": (_obj(V_NAN, F_BOX + 1), "NaN/Inf", "load"),
-    "inf.ply": (_binary_ply(V_INF, F_BOX), "NaN/Inf", "load"),
-    "nan.stl": (_binary_stl(V_NAN, F_BOX), "NaN/Inf", "load"),
-    "absurd.obj": (_obj(V_BOX * 1e16, F_BOX + 1), "absurd coordinates", "load"),
+    "truncated.ply": (ply_binary_bytes(V_BOX, F_BOX)[:-30], "truncated binary PLY", "load"),
+    "truncated_header.ply": (ply_binary_bytes(V_BOX, F_BOX)[:60], "no end_header", "load"),
+    "truncated.stl": (stl_binary_bytes(V_BOX, F_BOX)[:-70], "truncated or corrupt binary STL", "load"),
+    "truncated.off": (off_bytes(V_BOX, F_BOX)[:-40], "truncated OFF", "load"),
+    "nan.obj": (_obj1(V_NAN, F_BOX + 1), "NaN/Inf", "load"),
+    "inf.ply": (ply_binary_bytes(V_INF, F_BOX), "NaN/Inf", "load"),
+    "nan.stl": (stl_binary_bytes(V_NAN, F_BOX), "NaN/Inf", "load"),
+    "absurd.obj": (_obj1(V_BOX * 1e16, F_BOX + 1), "absurd coordinates", "load"),
     "missing_vertex.obj": (
-        _obj(V_BOX, np.vstack([F_BOX + 1, [[1, 2, 99]]])),
+        _obj1(V_BOX, np.vstack([F_BOX + 1, [[1, 2, 99]]])),
         "missing vertex 98",
         "load",
     ),
     "missing_vertex.ply": (
-        _binary_ply(V_BOX, np.vstack([F_BOX, [[1, 2, 99]]])),
+        ply_binary_bytes(V_BOX, np.vstack([F_BOX, [[1, 2, 99]]])),
         "vertex index",
         "load",
     ),
     "missing_vertex.off": (
-        _off(V_BOX, np.vstack([F_BOX, [[1, 2, 99]]])),
+        off_bytes(V_BOX, np.vstack([F_BOX, [[1, 2, 99]]])),
         "missing vertex 99",
         "load",
     ),
     "negative.obj": (
-        _obj(V_BOX, np.vstack([F_BOX + 1, [[-1, -2, -9]]])),
+        _obj1(V_BOX, np.vstack([F_BOX + 1, [[-1, -2, -9]]])),
         "negative index -9",
         "load",
     ),
-    "negative.ply": (_ascii_ply(V_BOX, np.vstack([F_BOX, [[0, 1, -4]]])), "vertex index", "load"),
+    "negative.ply": (ply_ascii_bytes(V_BOX, np.vstack([F_BOX, [[0, 1, -4]]])), "vertex index", "load"),
     "negative.off": (
-        _off(V_BOX, np.vstack([F_BOX, [[0, 1, -4]]])),
+        off_bytes(V_BOX, np.vstack([F_BOX, [[0, 1, -4]]])),
         "negative vertex index",
         "load",
     ),
-    "zero_index.obj": (_obj(V_BOX, np.vstack([F_BOX + 1, [[0, 1, 2]]])), "face index 0", "load"),
-    "point_cloud.obj": (_obj(V_BOX, np.empty((0, 3), int)), "no faces", "load"),
-    "point_cloud.ply": (_binary_ply(V_BOX, np.empty((0, 3), int)), "no faces", "load"),
+    "zero_index.obj": (_obj1(V_BOX, np.vstack([F_BOX + 1, [[0, 1, 2]]])), "face index 0", "load"),
+    "point_cloud.obj": (_obj1(V_BOX, np.empty((0, 3), int)), "no faces", "load"),
+    "point_cloud.ply": (ply_binary_bytes(V_BOX, np.empty((0, 3), int)), "no faces", "load"),
     "zero_triangles.stl": (b"\0" * 80 + struct.pack("<I", 0), "no faces", "load"),
-    "degenerate.obj": (_obj(V_BOX, [[1, 1, 2], [3, 3, 3]]), "degenerate", "load"),
+    "degenerate.obj": (_obj1(V_BOX, [[1, 1, 2], [3, 3, 3]]), "degenerate", "load"),
     "garbage_line.obj": (
         b"v 0 0 0\nv 1 0 0\nv 0 1 0\n12 zz\nf 1 2 3\n",
         "not an OBJ statement",
@@ -128,9 +93,9 @@ CASES = {
     ),
     "bad_number.obj": (b"v 0 0 0\nv 1 x 0\nv 0 1 0\nf 1 2 3\n", "malformed number", "load"),
     "unsupported.3ds": (b"MM\x00\x00", "unsupported file type", "load"),
-    "flat.obj": (_obj(flat_square()[0], flat_square()[1] + 1), "flat: zero volume", "repair"),
+    "flat.obj": (_obj1(flat_square()[0], flat_square()[1] + 1), "flat: zero volume", "repair"),
     "flat_tilted.stl": (
-        _binary_stl(
+        stl_binary_bytes(
             flat_square()[0] @ np.array([[1, 0, 0], [0, 0.6, 0.8], [0, -0.8, 0.6]]),
             flat_square()[1],
         ),
@@ -158,8 +123,8 @@ def test_bad_input_is_a_bake_error_and_writes_nothing(name, tmp_path):
 
 @pytest.mark.parametrize(
     "name, writer",
-    [("m.obj", _obj), ("m.ply", _binary_ply), ("a.ply", _ascii_ply), ("m.stl", _binary_stl),
-     ("a.stl", _ascii_stl), ("m.off", _off)],
+    [("m.obj", _obj1), ("m.ply", ply_binary_bytes), ("a.ply", ply_ascii_bytes), ("m.stl", stl_binary_bytes),
+     ("a.stl", stl_ascii_bytes), ("m.off", off_bytes)],
 )  # fmt: skip
 def test_good_files_of_every_format_load(name, writer, tmp_path):
     """The checks above must not reject valid files: every writer's box loads as the box."""
