@@ -80,7 +80,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
             print(f"  {r['name']}: {r['status']}: {r['reason']}")
     print(f"summary: {summary}" + (f"\nreport:  {out / 'report.html'}" if (out / "report.html").exists() else ""))
     # 0: every mesh baked and passed; 1: some baked but failed validation; 2: some failed
-    if by_status.keys() - {"ok", "invalid"} or (rc != 0 and not by_status.get("invalid")):
+    if rc != 0 or by_status.keys() - {"ok", "invalid"}:
         return 2
     return 1 if "invalid" in by_status else 0
 
