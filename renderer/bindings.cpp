@@ -179,12 +179,12 @@ sdfbake::Camera make_camera(std::array<double, 3> eye, std::array<double, 3> tar
     return c;
 }
 
-/// A tracer output image as a numpy array that owns the block (freed with std::free).
+/// A tracer output image as a numpy array that owns the block (back to the image pool with it).
 template <class T>
 nb::ndarray<nb::numpy, T> image_to_numpy(sdfbake::ImageBuffer<T>&& buf, std::initializer_list<size_t> shape) {
     if (buf.data() == nullptr) buf.allocate(1);  // a valid data pointer for a zero-size array
     T* p = buf.release();
-    nb::capsule capsule(p, [](void* q) noexcept { std::free(q); });
+    nb::capsule capsule(p, [](void* q) noexcept { sdfbake::image_free(q); });
     return nb::ndarray<nb::numpy, T>(p, shape, capsule);
 }
 
@@ -235,6 +235,7 @@ void add_tracer_bindings(nb::module_& m) {
             d["pixel_queries"] = st.pixel_queries;
             d["ao_queries"] = st.ao_queries;
             d["frustums"] = st.frustums;
+            d["cell_steps"] = st.cell_steps;
             d["hits"] = st.hits;
             d["wall_s"] = st.wall_s;
             return d;

@@ -6,8 +6,12 @@
 #include "sdfbake/tracer.h"
 
 #include <tbb/blocked_range.h>
+#include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
 #include <tbb/task_arena.h>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 #include <algorithm>
 #include <atomic>
@@ -17,17 +21,79 @@
 #include <limits>
 #include <memory>
 #include <mutex>
+#include <unordered_map>
 
 namespace sdfbake {
+
+namespace {
+struct ImagePool {
+    std::mutex mutex;
+    std::unordered_map<void*, size_t> live;      // block → its (rounded) size
+    std::vector<std::pair<void*, size_t>> idle;  // freed blocks kept for reuse
+    size_t idle_bytes = 0;
+};
+ImagePool& image_pool() {
+    static ImagePool* pool = new ImagePool;  // never destroyed: numpy may free blocks at exit
+    return *pool;
+}
+}  // namespace
+
+void* image_alloc(size_t bytes) {
+    constexpr size_t kHuge = size_t(2) << 20;
+    bytes = std::max<size_t>(bytes, 1);
+    const size_t size = bytes >= kHuge ? (bytes + kHuge - 1) / kHuge * kHuge : (bytes + 63) / 64 * 64;
+    ImagePool& pool = image_pool();
+    {
+        std::lock_guard<std::mutex> lock(pool.mutex);
+        for (size_t i = pool.idle.size(); i-- > 0;)
+            if (pool.idle[i].second == size) {
+                void* p = pool.idle[i].first;
+                pool.idle.erase(pool.idle.begin() + std::ptrdiff_t(i));
+                pool.idle_bytes -= size;
+                pool.live.emplace(p, size);
+                return p;
+            }
+    }
+    void* p = std::aligned_alloc(size >= kHuge ? kHuge : 64, size);
+    if (!p) throw std::bad_alloc();
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    if (size >= kHuge) madvise(p, size, MADV_HUGEPAGE);  // advice only
+#endif
+    std::lock_guard<std::mutex> lock(image_pool().mutex);
+    pool.live.emplace(p, size);
+    return p;
+}
+
+void image_free(void* p) {
+    if (!p) return;
+    ImagePool& pool = image_pool();
+    std::unique_lock<std::mutex> lock(pool.mutex);
+    const auto it = pool.live.find(p);
+    const size_t size = it == pool.live.end() ? 0 : it->second;
+    if (it != pool.live.end()) pool.live.erase(it);
+    if (size == 0 || size > kImagePoolBytes) {
+        lock.unlock();
+        std::free(p);
+        return;
+    }
+    pool.idle.emplace_back(p, size);
+    pool.idle_bytes += size;
+    std::vector<void*> drop;  // oldest first, until the pool is within its limits
+    while (pool.idle.size() > kImagePoolBlocks || pool.idle_bytes > kImagePoolBytes) {
+        drop.push_back(pool.idle.front().first);
+        pool.idle_bytes -= pool.idle.front().second;
+        pool.idle.erase(pool.idle.begin());
+    }
+    lock.unlock();
+    for (void* q : drop) std::free(q);
+}
+
 namespace {
 
 constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr float kSqrtHalf3 = 0.8660254f;  // √3 / 2: max of corner_spread
 constexpr float kSqrt3 = 1.7320508f;
-constexpr float kSwitch = 0.5f;           // voxels: below this clearance, go cell by cell
-constexpr float kJumpMin = 0.25f;         // voxels: in-brick DDA jumps shorter than this are not taken
-constexpr float kJumpBack = 1e-2f;        // voxels: in-brick DDA jumps stop this far before the brick
-constexpr float kExitMargin = 1e-3f;     // voxels: float error allowance of an exit-point value
+constexpr float kSwitch = 0.5f;           // voxels: sphere mode goes cell by cell below this clearance
 constexpr float kBernsteinTol = 1e-5f;   // relative: float error allowance of the Bernstein no-root test
 constexpr float kNudge = 1e-3f;           // voxels: push past a region face
 constexpr int kMaxSteps = 4096;
@@ -299,9 +365,28 @@ struct Hit {
     float n[3] = {0, 0, 0};  // voxel-space gradient direction (unnormalised)
 };
 
-/// Per-tile context: writes only its own pixels and counters (no shared mutable state).
+/// Counters of one thread (integer sums: the totals do not depend on the thread count).
 struct TileCounters {
-    uint64_t frustum_queries = 0, frustums = 0, ao_queries = 0;
+    uint64_t frustum_queries = 0, frustums = 0, ao_queries = 0, pixel_queries = 0, hits = 0, cell_steps = 0;
+    uint64_t histogram[kQueryHistogramBins] = {};
+    void pixel(uint32_t queries, bool hit) {
+        pixel_queries += queries;
+        hits += hit;
+        histogram[std::min<uint32_t>(queries, kQueryHistogramBins - 1)] += 1;
+    }
+};
+
+/// Per stored brick, computed on first use in a render by whichever thread needs it (the values
+/// are pure functions of the brick's codes, its scale and the render offset, so the images do
+/// not depend on the thread): the Lipschitz bound of its interpolant and its surface-cell mask
+/// (Sampler::surface_cells). Zero bytes are "not ready" (the array comes from calloc).
+struct BrickInfo {
+    std::atomic<uint64_t> mask[8];
+    std::atomic<uint32_t> lip_bits;
+    std::atomic<uint32_t> ready;
+};
+struct FreeDeleter {
+    void operator()(void* p) const { std::free(p); }
 };
 
 class Tracer {
@@ -327,8 +412,8 @@ public:
         nb_ = map_->nb;
         brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
         boundary_clearance_ = compute_boundary_clearance();
-        lip_.reset(new std::atomic<float>[size_t(std::max(g.n_bricks, 1))]);
-        for (int b = 0; b < g.n_bricks; ++b) lip_[b].store(-1.0f, std::memory_order_relaxed);
+        info_.reset(static_cast<BrickInfo*>(std::calloc(size_t(std::max(g.n_bricks, 1)), sizeof(BrickInfo))));
+        if (!info_) throw std::bad_alloc();
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
         for (int a = 0; a < 3; ++a) eye_v[a] = (cam.eye[a] - g.origin[a]) / h_;
@@ -524,16 +609,27 @@ private:
 
     /// Lower bound on the distance from p (in stored brick b, sample (0,0,0) at base) to the
     /// rendered surface.
-    /// Lipschitz bound of brick b's interpolant (Sampler::brick_gradient_bound), computed on
-    /// first use in this render. Any thread may compute it: the value is a pure function of the
-    /// brick, so images stay bitwise independent of the thread count.
-    float lipschitz(int b) const {
-        float l = lip_[b].load(std::memory_order_relaxed);
-        if (l < 0) {
-            l = s_.brick_gradient_bound(b);
-            lip_[b].store(l, std::memory_order_relaxed);
+    /// Brick b's BrickInfo (its Lipschitz bound, Sampler::brick_gradient_bound, and its
+    /// surface-cell mask), computed on first use in this render.
+    const BrickInfo& info(int b) const {
+        BrickInfo& e = info_[b];
+        if (!e.ready.load(std::memory_order_acquire)) {
+            uint64_t mask[8];
+            s_.surface_cells(b, s_.brick_offset_voxels(b) - offset_, mask);
+            const float lip = s_.brick_gradient_bound(b);
+            uint32_t bits;
+            std::memcpy(&bits, &lip, 4);
+            for (int i = 0; i < 8; ++i) e.mask[i].store(mask[i], std::memory_order_relaxed);
+            e.lip_bits.store(bits, std::memory_order_relaxed);
+            e.ready.store(1, std::memory_order_release);
         }
-        return l;
+        return e;
+    }
+    float lipschitz(int b) const {
+        const uint32_t bits = info(b).lip_bits.load(std::memory_order_relaxed);
+        float lip;
+        std::memcpy(&lip, &bits, 4);
+        return lip;
     }
 
     /// The clearance of docs/TRACING.md with the brick's own Lipschitz bound (fast modes).
@@ -594,8 +690,8 @@ private:
 
     // ---- per-pixel tracing ----------------------------------------------------------------
     /// Per-pixel tracing: far cells are left at their exit plus their clearance (one query),
-    /// stored bricks are sphere-stepped, then traversed cell by cell near the surface.
-    Hit trace(const float o[3], const float d[3], float t_start, uint32_t& queries) const {
+    /// stored bricks are walked cell by cell over their surface-cell masks (walk).
+    Hit trace(const float o[3], const float d[3], float t_start, uint32_t& queries, TileCounters& tc) const {
         Hit hit;
         float t0, t1;
         if (!clip(o, d, t0, t1)) return hit;
@@ -607,36 +703,30 @@ private:
             cell_of(p, cell);
             const int bx = cell[0] >> 3, by = cell[1] >> 3, bz = cell[2] >> 3;
             const size_t ci = cell_index(bx, by, bz);
-            const int b = brick_[ci];
+            if (brick_[ci] >= 0) {
+                const int status = walk(o, d, t, t1, queries, tc, hit);
+                if (status != kResume) return hit;
+                continue;
+            }
             ++queries;
+            const float c = clear_[ci];
+            if (c < 0) {  // the ray is inside the solid
+                hit.hit = true, hit.t = t;
+                for (int a = 0; a < 3; ++a) hit.n[a] = -d[a];
+                return hit;
+            }
+            // No stored brick here, so no rendered surface: leave the cell box, then the exit
+            // point's own ball (every point of the closed box has clearance ≥ c).
             const float base[3] = {float(bx * 8), float(by * 8), float(bz * 8)};
-            if (b < 0) {
-                const float c = clear_[ci];
-                if (c < 0) {  // the ray is inside the solid
-                    hit.hit = true, hit.t = t;
-                    for (int a = 0; a < 3; ++a) hit.n[a] = -d[a];
-                    return hit;
-                }
-                // No stored brick here, so no rendered surface: leave the cell box, then the exit
-                // point's own ball (every point of the closed box has clearance ≥ c).
-                const float hi[3] = {base[0] + 8, base[1] + 8, base[2] + 8};
-                float t_next = exit_t(o, d, base, hi) + c;
-                const float tcl = tile_clear_[tile_index(bx, by, bz)];
-                if (tcl >= 0) {  // a far tile: its box may be left further on
-                    const float tlo[3] = {float((bx >> 3) * 64), float((by >> 3) * 64), float((bz >> 3) * 64)};
-                    const float thi[3] = {tlo[0] + 64, tlo[1] + 64, tlo[2] + 64};
-                    t_next = std::max(t_next, exit_t(o, d, tlo, thi) + tcl);
-                }
-                t = std::max(t_next, t) + kNudge;
-                continue;
+            const float hi[3] = {base[0] + 8, base[1] + 8, base[2] + 8};
+            float t_next = exit_t(o, d, base, hi) + c;
+            const float tcl = tile_clear_[tile_index(bx, by, bz)];
+            if (tcl >= 0) {  // a far tile: its box may be left further on
+                const float tlo[3] = {float((bx >> 3) * 64), float((by >> 3) * 64), float((bz >> 3) * 64)};
+                const float thi[3] = {tlo[0] + 64, tlo[1] + 64, tlo[2] + 64};
+                t_next = std::max(t_next, exit_t(o, d, tlo, thi) + tcl);
             }
-            const float clearance = brick_clearance(b, base, p);
-            if (clearance > std::max(kSwitch, footprint(t))) {
-                t += clearance;
-                continue;
-            }
-            const int status = cells(o, d, t, t1, queries, hit);
-            if (status != kResume) return hit;
+            t = std::max(t_next, t) + kNudge;
         }
         return hit;
     }
@@ -680,12 +770,10 @@ private:
 
     static constexpr int kHit = 0, kMiss = 1, kResume = 2;
 
-    /// Cell-by-cell traversal (3D DDA) from t with an exact root solve per cell. Returns kHit
-    /// (hit filled), kMiss (left the domain) or kResume (t moved on; back to sphere steps).
-    int cells(const float o[3], const float d[3], float& t, float t_end, uint32_t& queries, Hit& hit) const {
+    /// 3D DDA state of the ray at t: its cell, the steps and the crossing parameters.
+    void dda_init(const float o[3], const float d[3], float t, int cell[3], int stepc[3], float tmax[3],
+                  float tdelta[3]) const {
         const int N = g_.resolution;
-        int cell[3], stepc[3];
-        float tmax[3], tdelta[3];
         for (int a = 0; a < 3; ++a) {
             const float p = o[a] + t * d[a];
             cell[a] = std::min(std::max(int(std::floor(p)), 0), N - 1);
@@ -697,42 +785,88 @@ private:
                 stepc[a] = 0, tdelta[a] = kInf, tmax[a] = kInf;
             }
         }
+    }
+
+    /// The fast modes' walk (docs/TRACING.md "Surface-cell walk"): 3D DDA from t through stored
+    /// bricks. A cell is read (one query) and solved exactly only where the brick's surface-cell
+    /// mask has its bit; every other cell has all corners > 0, so no root, and is crossed with a
+    /// bit test. Returns kHit (hit filled), kMiss (left the domain) or kResume (entered a brick
+    /// cell without stored samples; t is just inside it).
+    int walk(const float o[3], const float d[3], float& t, float t_end, uint32_t& queries, TileCounters& tc,
+             Hit& hit) const {
+        const int N = g_.resolution;
+        int cell[3], stepc[3];
+        float tmax[3], tdelta[3];
+        dda_init(o, d, t, cell, stepc, tmax, tdelta);
+        size_t brick_key = ~size_t(0);
+        int b = -1;
+        float off = 0, sc = 0;
+        uint64_t mask[8] = {};
+        const float t_call = t;
+        float t_in = t;
+        uint64_t steps = 0;
+        int status = kResume;
+        for (int iter = 0; iter < 3 * N + 3; ++iter) {
+            const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
+            const size_t key = cell_index(cell[0] >> 3, cell[1] >> 3, cell[2] >> 3);
+            if (key != brick_key) {  // the brick is looked up once per brick, not per cell
+                brick_key = key;
+                b = brick_[key];
+                if (b < 0) {
+                    t = std::max(t_in, t_call) + kNudge;
+                    break;
+                }
+                const BrickInfo& e = info(b);
+                for (int i = 0; i < 8; ++i) mask[i] = e.mask[i].load(std::memory_order_relaxed);
+                off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
+            }
+            ++steps;
+            if ((mask[cell[0] & 7] >> (((cell[1] & 7) << 3) | (cell[2] & 7))) & 1) {
+                ++queries;
+                float c[8], f_exit;
+                s_.corners_affine(b, cell[0] & 7, cell[1] & 7, cell[2] & 7, off, sc, c);
+                if (solve_cell(o, d, cell, c, t_in, t_out, hit, f_exit)) {
+                    status = kHit;
+                    break;
+                }
+            }
+            const int axis = (tmax[0] < tmax[1]) ? (tmax[0] < tmax[2] ? 0 : 2) : (tmax[1] < tmax[2] ? 1 : 2);
+            cell[axis] += stepc[axis];
+            if (t_out >= t_end || cell[axis] < 0 || cell[axis] >= N) {
+                t = t_end;
+                status = kMiss;
+                break;
+            }
+            tmax[axis] += tdelta[axis];
+            t_in = t_out;
+        }
+        if (status == kResume && b >= 0) t = std::max(t_in, t_call) + kNudge;  // out of iterations
+        tc.cell_steps += steps;
+        return status;
+    }
+
+    /// Plain sphere tracing's cell-by-cell traversal (3D DDA) from t: every cell is read (one
+    /// query each; not the first, which the caller's query just read) and solved exactly when a
+    /// corner is ≤ 0. Returns kHit (hit filled), kMiss (left the domain) or kResume (a cell well
+    /// above the surface, or a brick without samples: back to sphere steps from t).
+    int cells(const float o[3], const float d[3], float& t, float t_end, uint32_t& queries, Hit& hit) const {
+        const int N = g_.resolution;
+        int cell[3], stepc[3];
+        float tmax[3], tdelta[3];
+        dda_init(o, d, t, cell, stepc, tmax, tdelta);
         const float resume_above = kSwitch + 2 * e_max_ + 1;
         size_t brick_key = ~size_t(0);
         int b = -1;
-        float off = 0, sc = 0, lip = kInf;
-        const bool fast = opt_.mode != TraceMode::Sphere;
+        float off = 0, sc = 0;
         float t_in = t;
-        size_t free_key = ~size_t(0);
-        float t_free = -kInf;  // the ray is proven free in brick free_key up to here
         for (int iter = 0; iter < 3 * N + 3; ++iter) {
             const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
             const size_t key = cell_index(cell[0] >> 3, cell[1] >> 3, cell[2] >> 3);
             if (key != brick_key) {  // the brick is looked up once per brick, not per cell
                 b = brick_[key];
                 brick_key = key;
-                if (b >= 0) {
-                    off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
-                    if (fast) lip = lipschitz(b);
-                }
+                if (b >= 0) off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
             }
-            if (key == free_key && t_out <= t_free) {
-                // Proven free by an earlier cell's exit value (same brick): not read, not counted.
-                if (t_out >= t_end) {
-                    t = t_end;
-                    return kMiss;
-                }
-                const int axis = (tmax[0] < tmax[1]) ? (tmax[0] < tmax[2] ? 0 : 2) : (tmax[1] < tmax[2] ? 1 : 2);
-                cell[axis] += stepc[axis];
-                if (cell[axis] < 0 || cell[axis] >= N) {
-                    t = t_end;
-                    return kMiss;
-                }
-                tmax[axis] += tdelta[axis];
-                t_in = t_out;
-                continue;
-            }
-            // The first cell is the one the caller's query just read (same corners): not recounted.
             if (iter > 0) ++queries;
             if (b < 0) {
                 t = t_in;
@@ -740,10 +874,10 @@ private:
             }
             float c[8];
             s_.corners_affine(b, cell[0] & 7, cell[1] & 7, cell[2] & 7, off, sc, c);
-            float cmin = std::min(std::min(std::min(c[0], c[1]), std::min(c[2], c[3])),
-                                  std::min(std::min(c[4], c[5]), std::min(c[6], c[7])));
-            float v_exit = cmin;  // a lower bound on the interpolant at the exit point
-            if (cmin <= 0 && solve_cell(o, d, cell, c, t_in, t_out, hit, v_exit)) return kHit;
+            const float cmin = std::min(std::min(std::min(c[0], c[1]), std::min(c[2], c[3])),
+                                        std::min(std::min(c[4], c[5]), std::min(c[6], c[7])));
+            float f_exit;
+            if (cmin <= 0 && solve_cell(o, d, cell, c, t_in, t_out, hit, f_exit)) return kHit;
             if (t_out >= t_end) {
                 t = t_end;
                 return kMiss;
@@ -751,50 +885,6 @@ private:
             if (cmin > resume_above) {
                 t = t_out;
                 return kResume;
-            }
-            // Multi-cell jump (docs/TRACING.md "In-brick jumps"): on the cell's exit face the
-            // interpolant is ≥ cmin (a face point blends that face's four corners), and along the
-            // ray inside this brick it falls by at most lip per voxel, so the ray is free up to
-            // t_out + cmin / lip while it stays in the brick. Stop kJumpBack before the brick's
-            // exit: the DDA then crosses the face itself (no sliver of the next brick skipped).
-            // The exit point's own value is a better start than cmin: its ray segment onwards (in
-            // this brick) stays above zero for (value / lip) voxels.
-            if (fast && cmin > 0) {
-                float f[3];
-                for (int a = 0; a < 3; ++a)
-                    f[a] = std::min(std::max(o[a] + t_out * d[a] - float(cell[a]), 0.0f), 1.0f);
-                v_exit = std::max(cmin, interp(c, f) - kExitMargin);
-            } else if (cmin <= 0) {
-                v_exit -= kExitMargin;
-            }
-            if (fast && v_exit > 0) {
-                const float reach = t_out + v_exit / lip;
-                if (free_key != key) free_key = key, t_free = reach;
-                else t_free = std::max(t_free, reach);
-            }
-            if (fast && v_exit > lip * kJumpMin) {
-                const float cmin = v_exit;
-                float t_brick = kInf;
-                for (int a = 0; a < 3; ++a)
-                    if (stepc[a] != 0)
-                        t_brick = std::min(t_brick, tmax[a] + tdelta[a] * float(stepc[a] > 0 ? 7 - (cell[a] & 7)
-                                                                                              : (cell[a] & 7)));
-                const float t_new = std::min(t_out + cmin / lip, t_brick - kJumpBack);
-                if (t_new >= t_end) {
-                    t = t_end;
-                    return kMiss;
-                }
-                if (t_new > t_out + kJumpMin) {
-                    for (int a = 0; a < 3; ++a) {
-                        const int lo = cell[a] & ~7;
-                        const float pa = o[a] + t_new * d[a];
-                        cell[a] = std::min(std::max(int(std::floor(pa)), lo), lo + 7);
-                        if (stepc[a] > 0) tmax[a] = (float(cell[a] + 1) - o[a]) / d[a];
-                        else if (stepc[a] < 0) tmax[a] = (float(cell[a]) - o[a]) / d[a];
-                    }
-                    t_in = t_new;
-                    continue;
-                }
             }
             const int axis = (tmax[0] < tmax[1]) ? (tmax[0] < tmax[2] ? 0 : 2) : (tmax[1] < tmax[2] ? 1 : 2);
             cell[axis] += stepc[axis];
@@ -877,7 +967,8 @@ private:
                     if (s > 0 && s < len) r[nr++] = s;
                 }
             }
-            std::sort(r, r + nr);
+            for (int i = 1; i < nr; ++i)  // at most 3: insertion sort
+                for (int j = i; j > 0 && r[j - 1] > r[j]; --j) std::swap(r[j - 1], r[j]);
             for (int i = 0; i < nr; ++i) bp[nb++] = r[i];
         }
         bp[nb++] = len;
@@ -945,9 +1036,10 @@ private:
         float o[3], d[3];
         pixel_voxel_ray(px, py, o, d);
         uint32_t q = 0;
-        const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, t_start, q);
+        const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, t_start, q, tc);
         const size_t i = size_t(py) * img_.width + px;
         img_.queries[i] = q;
+        tc.pixel(q, hit.hit);
         if (!hit.hit) {
             img_.depth[i] = kInf;
             img_.mask[i] = 0;
@@ -1005,8 +1097,7 @@ private:
         bool split = false;
         for (int step = 0; step < kMaxSteps; ++step) {
             if (t > t_far_) {  // the whole frustum is past the domain: every pixel misses
-                for (int y = y0; y < y1; ++y)
-                    for (int x = x0; x < x1; ++x) miss(x, y);
+                miss(x0, y0, x1, y1, tc);
                 return;
             }
             float p[3];
@@ -1029,12 +1120,19 @@ private:
         if (xm < x1 && ym < y1) frustum(xm, ym, x1, y1, t, tc);
     }
 
-    void miss(int px, int py) const {
-        const size_t i = size_t(py) * img_.width + px;
-        img_.queries[i] = 0;
-        img_.depth[i] = kInf;
-        img_.mask[i] = 0;
-        for (int a = 0; a < 3; ++a) img_.normal[3 * i + a] = 0, img_.rgb[3 * i + a] = kBackground[a];
+    /// Pixels [x0, x1) × [y0, y1) miss (no queries): row by row.
+    void miss(int x0, int y0, int x1, int y1, TileCounters& tc) const {
+        const size_t w = size_t(x1 - x0);
+        for (int y = y0; y < y1; ++y) {
+            const size_t i = size_t(y) * img_.width + x0;
+            std::memset(img_.queries.data() + i, 0, w * sizeof(uint32_t));
+            std::memset(img_.mask.data() + i, 0, w);
+            std::fill_n(img_.depth.data() + i, w, kInf);
+            std::memset(img_.normal.data() + 3 * i, 0, 3 * w * sizeof(float));
+            float* rgb = img_.rgb.data() + 3 * i;
+            for (size_t x = 0; x < w; ++x) rgb[3 * x] = kBackground[0], rgb[3 * x + 1] = kBackground[1], rgb[3 * x + 2] = kBackground[2];
+        }
+        tc.histogram[0] += w * size_t(y1 - y0);
     }
 
     static constexpr float kBackground[3] = {0.12f, 0.12f, 0.14f};
@@ -1060,7 +1158,7 @@ private:
     const int32_t* brick_ = nullptr;      // map_'s arrays
     const float* clear_ = nullptr;
     const float* tile_clear_ = nullptr;
-    std::unique_ptr<std::atomic<float>[]> lip_;  // per stored brick: Lipschitz bound, −1: not yet
+    std::unique_ptr<BrickInfo[], FreeDeleter> info_;  // per stored brick, filled on first use
 };
 
 constexpr float Tracer::kBackground[3];
@@ -1089,12 +1187,13 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     const Tracer tracer(grid, cam, opt, img);
     const int ts = opt.tile_size;
     const int ntx = (cam.width + ts - 1) / ts, nty = (cam.height + ts - 1) / ts;
-    std::vector<TileCounters> counters(size_t(ntx) * nty);
+    tbb::enumerable_thread_specific<TileCounters> counters;
     auto body = [&](const tbb::blocked_range<int>& range) {
+        TileCounters& tc = counters.local();
         for (int i = range.begin(); i != range.end(); ++i) {
             const int tx = i % ntx, ty = i / ntx;
             tracer.render_tile(tx * ts, ty * ts, std::min((tx + 1) * ts, cam.width),
-                               std::min((ty + 1) * ts, cam.height), counters[i]);
+                               std::min((ty + 1) * ts, cam.height), tc);
         }
     };
     if (opt.threads > 0) {
@@ -1105,15 +1204,14 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     }
 
     stats = RenderStats();
-    for (const TileCounters& c : counters) {
+    for (const TileCounters& c : counters) {  // integer sums: independent of the thread count
         stats.frustum_queries += c.frustum_queries;
         stats.frustums += c.frustums;
         stats.ao_queries += c.ao_queries;
-    }
-    for (size_t i = 0; i < np; ++i) {
-        stats.pixel_queries += img.queries[i];
-        stats.hits += img.mask[i];
-        stats.histogram[std::min<uint32_t>(img.queries[i], kQueryHistogramBins - 1)] += 1;
+        stats.pixel_queries += c.pixel_queries;
+        stats.hits += c.hits;
+        stats.cell_steps += c.cell_steps;
+        for (int b = 0; b < kQueryHistogramBins; ++b) stats.histogram[b] += c.histogram[b];
     }
     stats.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
     return {};

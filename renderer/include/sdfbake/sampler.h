@@ -8,10 +8,12 @@
 #pragma once
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <limits>
 #include <cstdint>
 #include <cstdlib>
+#include <cstring>
 
 #include "sdfbake/grid.h"
 
@@ -219,15 +221,71 @@ public:
 
 private:
     /// Largest |q[i] − q[j]| over sample pairs of a 9³ brick that are neighbours along x, y, z.
+    /// Straight loops over the 729 codes (x pairs: i, i + 81; y pairs: i, i + 9 inside a plane;
+    /// z pairs: i, i + 1 inside a row, the pairs across rows masked out), so they vectorize.
     template <class Q>
     static void code_edge_max(const Q* q, int m[3]) {
-        int mx = 0, my = 0, mz = 0;
-        for (int i = 0; i < 8 * 81; ++i) mx = std::max(mx, std::abs(int(q[i + 81]) - int(q[i])));
-        for (int x = 0; x < 9; ++x)
-            for (int i = 0; i < 72; ++i) my = std::max(my, std::abs(int(q[x * 81 + i + 9]) - int(q[x * 81 + i])));
-        for (int r = 0; r < 81; ++r)
-            for (int z = 0; z < 8; ++z) mz = std::max(mz, std::abs(int(q[r * 9 + z + 1]) - int(q[r * 9 + z])));
+        static const auto z_keep = [] {  // all-ones where (i, i + 1) is a z pair
+            std::array<Q, 728> k{};
+            for (int i = 0; i < 728; ++i) k[i] = i % 9 != 8 ? Q(~Q(0)) : Q(0);
+            return k;
+        }();
+        auto absdiff = [](Q a, Q b) { return Q(a > b ? a - b : b - a); };
+        Q mx = 0, my = 0, mz = 0;
+        for (int i = 0; i < 648; ++i) mx = std::max(mx, absdiff(q[i], q[i + 81]));
+        for (int x = 0; x < 9; ++x) {
+            const Q* p = q + x * 81;
+            for (int i = 0; i < 72; ++i) my = std::max(my, absdiff(p[i], p[i + 9]));
+        }
+        for (int i = 0; i < 728; ++i) mz = std::max(mz, Q(absdiff(q[i], q[i + 1]) & z_keep[i]));
         m[0] = mx, m[1] = my, m[2] = mz;
+    }
+
+public:
+    /// Cells of brick b (word lx, bit (ly << 3) | lz) with a corner sample whose value
+    /// off + scale · code (voxel units, off: the brick offset minus the render offset) may be
+    /// ≤ 0: a superset (codes within float rounding of the threshold count as ≤ 0) of the
+    /// cells whose interpolant can reach zero, since either interpolant stays within its
+    /// corners' range on a cell.
+    void surface_cells(int b, float off, uint64_t mask[8]) const {
+        const double sc = double(brick_scale_voxels(b));
+        const double qmax = g_.bits == 8 ? 255.0 : 65535.0;
+        int lo = 0, hi = -1;  // codes in [lo, hi] are ≤ 0
+        if (sc == 0) {
+            if (off <= 0) hi = int(qmax);
+        } else {
+            // float evaluation error of off + sc · code, in codes, plus one for the floor
+            const double slack = (std::fabs(double(off)) + std::fabs(sc) * qmax) * 3e-7 / std::fabs(sc) + 1;
+            const double x = -double(off) / sc;  // the real threshold, in codes
+            if (sc > 0) hi = int(std::min(std::max(std::floor(x + slack), -1.0), qmax));
+            else lo = int(std::min(std::max(std::ceil(x - slack), 0.0), qmax + 1)), hi = int(qmax);
+        }
+        if (g_.bits == 8)
+            cell_mask(static_cast<const uint8_t*>(g_.brick_data) + int64_t(b) * 729, lo, hi, mask);
+        else
+            cell_mask(static_cast<const uint16_t*>(g_.brick_data) + int64_t(b) * 729, lo, hi, mask);
+    }
+
+private:
+    /// Cell bits of the samples with codes in [lo, hi]: per-sample bytes, OR-ed over each cell's
+    /// corners along z, y, x in place (entry i then covers the cell whose corner 000 is sample
+    /// i), 8 bytes of a row packed into 8 bits with one multiply.
+    template <class Q>
+    static void cell_mask(const Q* q, int lo, int hi, uint64_t mask[8]) {
+        uint8_t n[729];
+        for (int i = 0; i < 729; ++i) n[i] = uint8_t(int(q[i]) >= lo) & uint8_t(int(q[i]) <= hi);
+        for (int i = 0; i < 728; ++i) n[i] |= n[i + 1];
+        for (int i = 0; i < 720; ++i) n[i] |= n[i + 9];
+        for (int i = 0; i < 648; ++i) n[i] |= n[i + 81];
+        for (int lx = 0; lx < 8; ++lx) {
+            uint64_t w = 0;
+            for (int ly = 0; ly < 8; ++ly) {
+                uint64_t v;
+                std::memcpy(&v, n + lx * 81 + ly * 9, 8);  // bytes lz = 0 … 7, each 0 or 1
+                w |= ((v * 0x0102040810204080ULL) >> 56) << (8 * ly);  // byte k → bit k
+            }
+            mask[lx] = w;
+        }
     }
 
     GridView g_;

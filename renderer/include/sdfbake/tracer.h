@@ -14,9 +14,6 @@
 #include <string>
 #include <utility>
 #include <vector>
-#if defined(__linux__)
-#include <sys/mman.h>
-#endif
 
 #include "sdfbake/grid.h"
 #include "sdfbake/sampler.h"
@@ -36,8 +33,10 @@ struct Camera {
 };
 
 /// Frustum: recursive frustum tracing, per-pixel tracing below; Pixel: per-pixel tracing with
-/// region-exit jumps and the brick map; Sphere: plain per-pixel sphere tracing (steps of the
-/// sampled clearance only), the baseline. All three use the same exact cell solve.
+/// region-exit jumps through the brick map and, inside stored bricks, a cell walk over the
+/// bricks' surface-cell masks; Sphere: plain per-pixel sphere tracing (steps of the sampled
+/// clearance only, every cell near the surface read), the baseline. All three use the same
+/// exact cell solve.
 enum class TraceMode { Frustum = 0, Pixel = 1, Sphere = 2 };
 
 struct RenderOptions {
@@ -58,15 +57,25 @@ struct RenderStats {
     uint64_t ao_queries = 0;
     uint64_t hits = 0;
     uint64_t frustums = 0;         ///< frustums marched (all levels)
+    uint64_t cell_steps = 0;       ///< fast modes: cells the per-pixel DDA crossed (a bit test
+                                   ///< each; those that may hold the surface are also queries)
     double wall_s = 0;             ///< tracing + shading, seconds
     std::vector<uint64_t> histogram = std::vector<uint64_t>(kQueryHistogramBins, 0);  ///< pixel-level queries per pixel
 };
 
+/// Blocks for output images. Freed blocks go back to a small pool (at most kImagePoolBlocks
+/// blocks, kImagePoolBytes in all) and are handed out again for the same size: a turntable
+/// renders the same image sizes frame after frame, and a fresh block costs a page fault and a
+/// zeroed page per 4 KiB (or 2 MiB huge page) on first touch, as much as a few percent of a
+/// frame. Blocks of 2 MiB or more are 2 MiB-aligned and advised for transparent huge pages.
+/// Thread-safe. image_free(nullptr) does nothing.
+void* image_alloc(size_t bytes);
+void image_free(void* p);
+constexpr size_t kImagePoolBlocks = 16;
+constexpr size_t kImagePoolBytes = size_t(512) << 20;
+
 /// An output image: allocated once, **uninitialised** (the tracer writes every element exactly
-/// once), freed with std::free (release() hands the block to e.g. a numpy capsule). Blocks of
-/// 2 MiB or more are 2 MiB-aligned and advised for transparent huge pages: a 1024² render
-/// writes ~33 MB of fresh memory, and 4 KiB page faults (each zeroing a page) cost as much as
-/// a few percent of the trace.
+/// once), freed with image_free (release() hands the block to e.g. a numpy capsule).
 template <class T>
 class ImageBuffer {
 public:
@@ -78,31 +87,20 @@ public:
         std::swap(p_, o.p_), std::swap(n_, o.n_);
         return *this;
     }
-    ~ImageBuffer() { std::free(p_); }
+    ~ImageBuffer() { image_free(p_); }
 
     void allocate(size_t n) {
-        std::free(p_);
+        image_free(p_);
         p_ = nullptr, n_ = 0;
-        constexpr size_t kHuge = size_t(2) << 20;
-        const size_t bytes = std::max<size_t>(n, 1) * sizeof(T);
-        void* p = nullptr;
-        if (bytes >= kHuge) {
-            p = std::aligned_alloc(kHuge, (bytes + kHuge - 1) / kHuge * kHuge);
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-            if (p) madvise(p, (bytes + kHuge - 1) / kHuge * kHuge, MADV_HUGEPAGE);  // advice only
-#endif
-        } else {
-            p = std::malloc(bytes);
-        }
-        if (!p) throw std::bad_alloc();
-        p_ = static_cast<T*>(p), n_ = n;
+        p_ = static_cast<T*>(image_alloc(std::max<size_t>(n, 1) * sizeof(T)));
+        n_ = n;
     }
     T* data() { return p_; }
     const T* data() const { return p_; }
     size_t size() const { return n_; }
     T& operator[](size_t i) { return p_[i]; }
     const T& operator[](size_t i) const { return p_[i]; }
-    /// Gives up ownership (free the result with std::free).
+    /// Gives up ownership (free the result with image_free).
     T* release() {
         n_ = 0;
         return std::exchange(p_, nullptr);
