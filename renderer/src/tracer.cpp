@@ -383,7 +383,7 @@ struct TileCounters {
 struct BrickInfo {
     std::atomic<uint64_t> mask[8];
     std::atomic<uint32_t> lip_bits;
-    std::atomic<uint32_t> ready;
+    std::atomic<uint32_t> mask_ready, lip_ready;  // each filled on its own first use
 };
 struct FreeDeleter {
     void operator()(void* p) const { std::free(p); }
@@ -607,27 +607,30 @@ private:
         return r;
     }
 
-    /// Lower bound on the distance from p (in stored brick b, sample (0,0,0) at base) to the
-    /// rendered surface.
-    /// Brick b's BrickInfo (its Lipschitz bound, Sampler::brick_gradient_bound, and its
-    /// surface-cell mask), computed on first use in this render.
-    const BrickInfo& info(int b) const {
+    /// Brick b's surface-cell mask (Sampler::surface_cells) and its Lipschitz bound
+    /// (Sampler::brick_gradient_bound), each computed on first use in this render.
+    const BrickInfo& surface_cells(int b) const {
         BrickInfo& e = info_[b];
-        if (!e.ready.load(std::memory_order_acquire)) {
+        if (!e.mask_ready.load(std::memory_order_acquire)) {
             uint64_t mask[8];
             s_.surface_cells(b, s_.brick_offset_voxels(b) - offset_, mask);
-            const float lip = s_.brick_gradient_bound(b);
-            uint32_t bits;
-            std::memcpy(&bits, &lip, 4);
             for (int i = 0; i < 8; ++i) e.mask[i].store(mask[i], std::memory_order_relaxed);
-            e.lip_bits.store(bits, std::memory_order_relaxed);
-            e.ready.store(1, std::memory_order_release);
+            e.mask_ready.store(1, std::memory_order_release);
         }
         return e;
     }
     float lipschitz(int b) const {
-        const uint32_t bits = info(b).lip_bits.load(std::memory_order_relaxed);
+        BrickInfo& e = info_[b];
         float lip;
+        if (!e.lip_ready.load(std::memory_order_acquire)) {
+            lip = s_.brick_gradient_bound(b);
+            uint32_t bits;
+            std::memcpy(&bits, &lip, 4);
+            e.lip_bits.store(bits, std::memory_order_relaxed);
+            e.lip_ready.store(1, std::memory_order_release);
+            return lip;
+        }
+        const uint32_t bits = e.lip_bits.load(std::memory_order_relaxed);
         std::memcpy(&lip, &bits, 4);
         return lip;
     }
@@ -643,6 +646,8 @@ private:
         return brick_clearance(b, base, p, kSqrt3 * (1 + 2 * s_.brick_quant_error(b)));
     }
 
+    /// Lower bound on the distance from p (in stored brick b, sample (0,0,0) at base) to the
+    /// rendered surface, with gradient bound lip of the brick's interpolant.
     float brick_clearance(int b, const float base[3], const float p[3], float lip) const {
         int l[3];
         float f[3], c[8];
@@ -816,7 +821,7 @@ private:
                     t = std::max(t_in, t_call) + kNudge;
                     break;
                 }
-                const BrickInfo& e = info(b);
+                const BrickInfo& e = surface_cells(b);
                 for (int i = 0; i < 8; ++i) mask[i] = e.mask[i].load(std::memory_order_relaxed);
                 off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
             }
@@ -937,6 +942,18 @@ private:
                     f_exit = b3 - tol;
                     return false;
                 }
+                // The derivative's Bernstein coefficients (u = s / len) of one sign: the cubic is
+                // monotonic on the whole segment, so no breakpoints are needed.
+                const float d0 = a1, d1 = a1 + a2, d2 = a1 + 2 * a2 + 3 * a3;
+                if ((d0 >= 0 && d1 >= 0 && d2 >= 0) || (d0 <= 0 && d1 <= 0 && d2 <= 0)) {
+                    if (k0 <= 0) return finish(o, d, cell, c, x0, 0.0f, t_in, hit);
+                    const float f_len = ((k3 * len + k2) * len + k1) * len + k0;
+                    if (f_len > 0) {
+                        f_exit = f_len;
+                        return false;
+                    }
+                    return finish(o, d, cell, c, x0, newton(k0, k1, k2, k3, 0.0f, len, k0, f_len), t_in, hit);
+                }
             }
             // f'(s) = 3 k3 s² + 2 k2 s + k1
             const float qa = 3 * k3, qb = 2 * k2, qc = k1;
@@ -973,6 +990,7 @@ private:
         }
         bp[nb++] = len;
         auto eval = [&](float s) {
+            if (opt_.interpolation == Interpolation::Trilinear) return ((k3 * s + k2) * s + k1) * s + k0;
             float f[3];
             at(s, f);
             return interp(c, f);
@@ -986,27 +1004,7 @@ private:
                 if (opt_.interpolation == Interpolation::Tetrahedral) {
                     s = sa + (sb - sa) * (fa / (fa - fb));  // linear on this piece: exact
                 } else {
-                    // The piece is monotonic and brackets the root (fa > 0 ≥ fb): safeguarded
-                    // Newton on the cubic k0 + k1 s + k2 s² + k3 s³ (Horner; the trilinear
-                    // coefficients are the ones computed for the breakpoints), regula falsi to
-                    // start and bisection when a step leaves the bracket. Quadratic convergence:
-                    // typically 2–3 steps to 1e-5 voxels where Illinois took ~6–10 full
-                    // trilinear evaluations.
-                    float lo = sa, hi = sb;
-                    s = sa + (sb - sa) * (fa / (fa - fb));
-                    if (!(s > lo && s < hi)) s = 0.5f * (lo + hi);
-                    for (int it = 0; it < 24; ++it) {
-                        const float p = ((k3 * s + k2) * s + k1) * s + k0;
-                        if (p > 0) lo = s;
-                        else hi = s;
-                        const float dp = (3 * k3 * s + 2 * k2) * s + k1;
-                        float sn = dp != 0 ? s - p / dp : 0.5f * (lo + hi);
-                        if (!(sn > lo && sn < hi)) sn = 0.5f * (lo + hi);
-                        const float step = std::fabs(sn - s);
-                        s = sn;
-                        if (step < 1e-5f || hi - lo < 1e-5f) break;
-                    }
-                    s = std::min(std::max(s, lo), hi);
+                    s = newton(k0, k1, k2, k3, sa, sb, fa, fb);
                 }
                 return finish(o, d, cell, c, x0, s, t_in, hit);
             }
@@ -1014,6 +1012,28 @@ private:
         }
         f_exit = fa;  // the value at len (> 0)
         return false;
+    }
+
+    /// The root of the cubic k0 + k1 s + k2 s² + k3 s³ (the trilinear interpolant along the ray)
+    /// in [sa, sb], where it is monotonic and brackets one (fa > 0 ≥ fb): safeguarded Newton
+    /// (Horner), regula falsi to start and bisection when a step leaves the bracket. Quadratic
+    /// convergence: typically 2–3 steps to 1e-5 voxels.
+    static float newton(float k0, float k1, float k2, float k3, float sa, float sb, float fa, float fb) {
+        float lo = sa, hi = sb;
+        float s = sa + (sb - sa) * (fa / (fa - fb));
+        if (!(s > lo && s < hi)) s = 0.5f * (lo + hi);
+        for (int it = 0; it < 24; ++it) {
+            const float p = ((k3 * s + k2) * s + k1) * s + k0;
+            if (p > 0) lo = s;
+            else hi = s;
+            const float dp = (3 * k3 * s + 2 * k2) * s + k1;
+            float sn = dp != 0 ? s - p / dp : 0.5f * (lo + hi);
+            if (!(sn > lo && sn < hi)) sn = 0.5f * (lo + hi);
+            const float step = std::fabs(sn - s);
+            s = sn;
+            if (step < 1e-5f || hi - lo < 1e-5f) break;
+        }
+        return std::min(std::max(s, lo), hi);
     }
 
     bool finish(const float[3], const float d[3], const int[3], const float c[8], const float x0[3], float s,

@@ -259,11 +259,16 @@ public:
             const double x = -double(off) / sc;  // the real threshold, in codes
             if (sc > 0) hi = int(std::min(std::max(std::floor(x + slack), -1.0), qmax));
             else lo = int(std::min(std::max(std::ceil(x - slack), 0.0), qmax + 1)), hi = int(qmax);
+            if (lo > int(qmax)) hi = -1;
+        }
+        if (hi < lo) {  // no sample can be ≤ 0: no cell may hold the surface
+            for (int i = 0; i < 8; ++i) mask[i] = 0;
+            return;
         }
         if (g_.bits == 8)
-            cell_mask(static_cast<const uint8_t*>(g_.brick_data) + int64_t(b) * 729, lo, hi, mask);
+            cell_mask(static_cast<const uint8_t*>(g_.brick_data) + int64_t(b) * 729, uint8_t(lo), uint8_t(hi), mask);
         else
-            cell_mask(static_cast<const uint16_t*>(g_.brick_data) + int64_t(b) * 729, lo, hi, mask);
+            cell_mask(static_cast<const uint16_t*>(g_.brick_data) + int64_t(b) * 729, uint16_t(lo), uint16_t(hi), mask);
     }
 
 private:
@@ -271,9 +276,9 @@ private:
     /// corners along z, y, x in place (entry i then covers the cell whose corner 000 is sample
     /// i), 8 bytes of a row packed into 8 bits with one multiply.
     template <class Q>
-    static void cell_mask(const Q* q, int lo, int hi, uint64_t mask[8]) {
+    static void cell_mask(const Q* q, Q lo, Q hi, uint64_t mask[8]) {
         uint8_t n[729];
-        for (int i = 0; i < 729; ++i) n[i] = uint8_t(int(q[i]) >= lo) & uint8_t(int(q[i]) <= hi);
+        for (int i = 0; i < 729; ++i) n[i] = uint8_t(q[i] >= lo) & uint8_t(q[i] <= hi);
         for (int i = 0; i < 728; ++i) n[i] |= n[i + 1];
         for (int i = 0; i < 720; ++i) n[i] |= n[i + 9];
         for (int i = 0; i < 648; ++i) n[i] |= n[i + 81];
