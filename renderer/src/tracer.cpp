@@ -38,7 +38,7 @@ ImagePool& image_pool() {
 }
 }  // namespace
 
-void* image_alloc(size_t bytes) {
+void* image_alloc(size_t bytes, bool zero_fresh) {
     constexpr size_t kHuge = size_t(2) << 20;
     bytes = std::max<size_t>(bytes, 1);
     const size_t size = bytes >= kHuge ? (bytes + kHuge - 1) / kHuge * kHuge : (bytes + 63) / 64 * 64;
@@ -56,6 +56,7 @@ void* image_alloc(size_t bytes) {
     }
     void* p = std::aligned_alloc(size >= kHuge ? kHuge : 64, size);
     if (!p) throw std::bad_alloc();
+    if (zero_fresh) std::memset(p, 0, size);
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
     if (size >= kHuge) madvise(p, size, MADV_HUGEPAGE);  // advice only
 #endif
@@ -379,15 +380,18 @@ struct TileCounters {
 /// Per stored brick, computed on first use in a render by whichever thread needs it (the values
 /// are pure functions of the brick's codes, its scale and the render offset, so the images do
 /// not depend on the thread): the Lipschitz bound of its interpolant and its surface-cell mask
-/// (Sampler::surface_cells). Zero bytes are "not ready" (the array comes from calloc).
+/// (Sampler::surface_cells), each valid when its stamp is the render's.
 struct BrickInfo {
     std::atomic<uint64_t> mask[8];
     std::atomic<uint32_t> lip_bits;
-    std::atomic<uint32_t> mask_ready, lip_ready;  // each filled on its own first use
+    std::atomic<uint64_t> mask_ready, lip_ready;  // the render's stamp once filled (on first use)
 };
-struct FreeDeleter {
-    void operator()(void* p) const { std::free(p); }
+struct PoolDeleter {
+    void operator()(void* p) const { image_free(p); }
 };
+/// Renders get distinct stamps (never 0): a pooled BrickInfo block (zeroed when fresh, then
+/// reused as it is) only ever holds other renders' stamps, so it needs no clearing.
+std::atomic<uint64_t> g_render_stamp{0};
 
 class Tracer {
 public:
@@ -412,8 +416,8 @@ public:
         nb_ = map_->nb;
         brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
         boundary_clearance_ = compute_boundary_clearance();
-        info_.reset(static_cast<BrickInfo*>(std::calloc(size_t(std::max(g.n_bricks, 1)), sizeof(BrickInfo))));
-        if (!info_) throw std::bad_alloc();
+        info_.reset(static_cast<BrickInfo*>(image_alloc(size_t(std::max(g.n_bricks, 1)) * sizeof(BrickInfo), true)));
+        stamp_ = g_render_stamp.fetch_add(1) + 1;
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
         for (int a = 0; a < 3; ++a) eye_v[a] = (cam.eye[a] - g.origin[a]) / h_;
@@ -611,23 +615,23 @@ private:
     /// (Sampler::brick_gradient_bound), each computed on first use in this render.
     const BrickInfo& surface_cells(int b) const {
         BrickInfo& e = info_[b];
-        if (!e.mask_ready.load(std::memory_order_acquire)) {
+        if (e.mask_ready.load(std::memory_order_acquire) != stamp_) {
             uint64_t mask[8];
             s_.surface_cells(b, s_.brick_offset_voxels(b) - offset_, mask);
             for (int i = 0; i < 8; ++i) e.mask[i].store(mask[i], std::memory_order_relaxed);
-            e.mask_ready.store(1, std::memory_order_release);
+            e.mask_ready.store(stamp_, std::memory_order_release);
         }
         return e;
     }
     float lipschitz(int b) const {
         BrickInfo& e = info_[b];
         float lip;
-        if (!e.lip_ready.load(std::memory_order_acquire)) {
+        if (e.lip_ready.load(std::memory_order_acquire) != stamp_) {
             lip = s_.brick_gradient_bound(b);
             uint32_t bits;
             std::memcpy(&bits, &lip, 4);
             e.lip_bits.store(bits, std::memory_order_relaxed);
-            e.lip_ready.store(1, std::memory_order_release);
+            e.lip_ready.store(stamp_, std::memory_order_release);
             return lip;
         }
         const uint32_t bits = e.lip_bits.load(std::memory_order_relaxed);
@@ -803,7 +807,6 @@ private:
         int cell[3], stepc[3];
         float tmax[3], tdelta[3];
         dda_init(o, d, t, cell, stepc, tmax, tdelta);
-        size_t brick_key = ~size_t(0);
         int b = -1;
         float off = 0, sc = 0;
         uint64_t mask[8] = {};
@@ -811,12 +814,12 @@ private:
         float t_in = t;
         uint64_t steps = 0;
         int status = kResume;
+        bool new_brick = true;
         for (int iter = 0; iter < 3 * N + 3; ++iter) {
             const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
-            const size_t key = cell_index(cell[0] >> 3, cell[1] >> 3, cell[2] >> 3);
-            if (key != brick_key) {  // the brick is looked up once per brick, not per cell
-                brick_key = key;
-                b = brick_[key];
+            if (new_brick) {  // the brick is looked up once per brick, not per cell
+                new_brick = false;
+                b = brick_[cell_index(cell[0] >> 3, cell[1] >> 3, cell[2] >> 3)];
                 if (b < 0) {
                     t = std::max(t_in, t_call) + kNudge;
                     break;
@@ -842,6 +845,7 @@ private:
                 status = kMiss;
                 break;
             }
+            new_brick = (cell[axis] & 7) == (stepc[axis] > 0 ? 0 : 7);
             tmax[axis] += tdelta[axis];
             t_in = t_out;
         }
@@ -1017,7 +1021,7 @@ private:
     /// The root of the cubic k0 + k1 s + k2 s² + k3 s³ (the trilinear interpolant along the ray)
     /// in [sa, sb], where it is monotonic and brackets one (fa > 0 ≥ fb): safeguarded Newton
     /// (Horner), regula falsi to start and bisection when a step leaves the bracket. Quadratic
-    /// convergence: typically 2–3 steps to 1e-5 voxels.
+    /// convergence: typically 2 steps to 1e-4 voxels (the step that proves it lands far closer).
     static float newton(float k0, float k1, float k2, float k3, float sa, float sb, float fa, float fb) {
         float lo = sa, hi = sb;
         float s = sa + (sb - sa) * (fa / (fa - fb));
@@ -1031,7 +1035,7 @@ private:
             if (!(sn > lo && sn < hi)) sn = 0.5f * (lo + hi);
             const float step = std::fabs(sn - s);
             s = sn;
-            if (step < 1e-5f || hi - lo < 1e-5f) break;
+            if (step < 1e-4f || hi - lo < 1e-4f) break;
         }
         return std::min(std::max(s, lo), hi);
     }
@@ -1178,7 +1182,8 @@ private:
     const int32_t* brick_ = nullptr;      // map_'s arrays
     const float* clear_ = nullptr;
     const float* tile_clear_ = nullptr;
-    std::unique_ptr<BrickInfo[], FreeDeleter> info_;  // per stored brick, filled on first use
+    std::unique_ptr<BrickInfo[], PoolDeleter> info_;  // per stored brick, filled on first use
+    uint64_t stamp_ = 0;                                // this render's stamp in info_
 };
 
 constexpr float Tracer::kBackground[3];

@@ -68,8 +68,9 @@ struct RenderStats {
 /// renders the same image sizes frame after frame, and a fresh block costs a page fault and a
 /// zeroed page per 4 KiB (or 2 MiB huge page) on first touch, as much as a few percent of a
 /// frame. Blocks of 2 MiB or more are 2 MiB-aligned and advised for transparent huge pages.
-/// Thread-safe. image_free(nullptr) does nothing.
-void* image_alloc(size_t bytes);
+/// Thread-safe. image_free(nullptr) does nothing. zero_fresh: a block that is not reused is
+/// zero-filled (a reused one holds what its last owner left).
+void* image_alloc(size_t bytes, bool zero_fresh = false);
 void image_free(void* p);
 constexpr size_t kImagePoolBlocks = 16;
 constexpr size_t kImagePoolBytes = size_t(512) << 20;
