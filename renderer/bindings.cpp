@@ -314,6 +314,31 @@ void add_tracer_bindings(nb::module_& m) {
         "the domain; that brick's Lipschitz bound (n,) float32 of its interpolant, dimensionless)\n"
         "(docs/TRACING.md, in-brick jumps).");
 
+    m.def(
+        "surface_cells",
+        [](const nb::dict& tensors, int resolution, double voxel_size, std::array<double, 3> origin,
+           nb::handle bricks_obj, double offset) {
+            BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
+            AnyArray bricks = require_array<int32_t>(bricks_obj, "bricks", {-1});
+            const size_t n = bricks.shape(0);
+            const int32_t* b = static_cast<const int32_t*>(bricks.data());
+            for (size_t i = 0; i < n; ++i)
+                if (b[i] < 0 || b[i] >= g.view.n_bricks)
+                    throw nb::index_error(("surface_cells: brick " + std::to_string(b[i]) + " out of range").c_str());
+            std::vector<uint64_t> out(8 * n);
+            {
+                nb::gil_scoped_release release;
+                const sdfbake::Sampler s(g.view);
+                const float off = float(offset / voxel_size);
+                for (size_t i = 0; i < n; ++i) s.surface_cells(b[i], s.brick_offset_voxels(b[i]) - off, &out[8 * i]);
+            }
+            return to_numpy(std::move(out), {n, size_t(8)});
+        },
+        "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "bricks"_a, "offset"_a = 0.0,
+        "Surface-cell masks of stored bricks (n,) int32 -> (n, 8) uint64: word lx, bit (ly << 3) | lz\n"
+        "set where cell (lx, ly, lz) has a corner sample <= offset (a superset within float\n"
+        "rounding; docs/TRACING.md, surface-cell walk).");
+
     m.def("frustum_step", &sdfbake::frustum_step, "R"_a, "a"_a, "k"_a, "t"_a,
           "Frustum advance (R - (a + k t)) / (1 + k) for an empty ball of radius R at centre\n"
           "parameter t; cross-section radius a + k t (docs/TRACING.md).");

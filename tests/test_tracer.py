@@ -529,3 +529,66 @@ def test_bunny_near_miss_rays_match_plain_cell_traversal(bunny_grid):
             for mode in ("frustum", "pixel"):
                 out = render(bunny_grid, cam, mode=mode, interpolation=interpolation)
                 assert (out["mask"] != ref["mask"]).mean() <= 1e-4, (mode, interpolation)
+
+
+def _reference_edge_max(codes: np.ndarray) -> np.ndarray:
+    """(n, 3) largest |code difference| of x, y, z neighbours in each 9³ brick (numpy)."""
+    q = codes.astype(np.int64)
+    return np.stack([np.abs(np.diff(q, axis=a)).reshape(len(q), -1).max(axis=1) for a in (1, 2, 3)], axis=1)
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_brick_bounds_and_surface_cells_match_numpy(bits, bunny_grid, sphere_grid):
+    """The per-brick tables the fast modes build on first use (docs/TRACING.md): the Lipschitz
+    bound is exactly |scale|/h · |max neighbour code difference| (rounded up by < 1e-4), and
+    the surface-cell mask holds every cell with a corner sample ≤ the offset — and, so that it
+    cannot pass by being all ones, no cell whose corners are all clearly above it. Random
+    bricks (including all-equal codes and extreme codes) as well as the bunny's."""
+    rng = np.random.default_rng(3)
+    g = bunny_grid if bits == 8 else sphere_grid
+    t = {k: np.array(v) for k, v in g.tensors.items()}
+    h = float(g.voxel_size)
+    n = len(t["brick_offset"])
+    dtype = np.uint8 if bits == 8 else np.uint16
+    top = np.iinfo(dtype).max
+    codes = t["brick_data"].astype(dtype) if t["brick_data"].dtype == dtype else None
+    if codes is None:  # re-encode the grid's bricks at the other width, plus random ones
+        codes = (t["brick_data"].astype(np.float64) * (top / np.iinfo(t["brick_data"].dtype).max)).astype(dtype)
+        t["brick_scale"] = (t["brick_scale"] * np.iinfo(g.tensors["brick_data"].dtype).max / top).astype(np.float32)
+    k = min(n, 64)
+    codes[:k] = rng.integers(0, top + 1, (k, 9, 9, 9), dtype=np.int64).astype(dtype)
+    codes[k // 2] = top // 3  # flat brick
+    codes[k // 2 + 1, ::2] = 0
+    codes[k // 2 + 1, 1::2] = top  # extreme differences
+    t["brick_data"] = np.ascontiguousarray(codes)
+    args = (t, g.resolution, h, tuple(np.asarray(g.origin, np.float64)))
+    bricks = np.arange(n, dtype=np.int32)
+    # Lipschitz bounds, looked up at a point of every brick
+    T = t["tile_child"].shape[0]
+    coords = np.zeros((n, 3))  # voxel position of each brick's sample 000
+    for tile in zip(*np.nonzero(t["tile_child"] >= 0)):
+        slots = t["node_child"][t["tile_child"][tile]]
+        for slot in zip(*np.nonzero(slots >= 0)):
+            coords[slots[slot]] = 8 * (8 * np.asarray(tile) + np.asarray(slot))
+    assert T * 64 >= g.resolution
+    P = np.asarray(g.origin) + h * (coords + 4.0)
+    bp, lp = _core.brick_gradient_bound(*args, P)
+    assert np.array_equal(bp, bricks)
+    ref = np.abs(t["brick_scale"].astype(np.float64)) / h * np.linalg.norm(_reference_edge_max(codes), axis=1)
+    assert np.all(lp >= ref * (1 - 1e-6)) and np.all(lp <= ref * (1 + 1e-4) + 1e-5)
+    # surface-cell masks at a few offsets
+    values = (t["brick_offset"][:, None, None, None].astype(np.float64)
+              + t["brick_scale"][:, None, None, None].astype(np.float64) * codes) / h  # voxel units
+    corners = lambda v: np.stack([v[:, i:i + 8, j:j + 8, l:l + 8]  # noqa: E731
+                                  for i in (0, 1) for j in (0, 1) for l in (0, 1)], axis=-1)
+    cmin = corners(values).min(axis=-1)
+    steps = np.abs(t["brick_scale"].astype(np.float64))[:, None, None, None] / h
+    for offset_vox in (0.0, 0.7, -1.3):
+        masks = _core.surface_cells(*args, bricks, offset_vox * h)
+        words = masks.astype("<u8").view(np.uint8).reshape(n, 8, 8, 1)  # (brick, lx, ly) bytes
+        got = np.unpackbits(words, axis=-1, bitorder="little").astype(bool)  # (brick, lx, ly, lz)
+        must = cmin <= offset_vox
+        assert np.all(got[must]), "a cell with a corner below the offset is missing from the mask"
+        never = cmin > offset_vox + 2.5 * steps + 1e-5 * (1 + np.abs(values).max())
+        assert not np.any(got & never), "a cell whose corners are all clearly positive is in the mask"
+        assert must.any() and (~must).any()
