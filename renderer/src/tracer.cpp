@@ -803,10 +803,17 @@ private:
     /// cell without stored samples; t is just inside it).
     int walk(const float o[3], const float d[3], float& t, float t_end, uint32_t& queries, TileCounters& tc,
              Hit& hit) const {
-        const int N = g_.resolution;
+        const unsigned N = unsigned(g_.resolution);
         int cell[3], stepc[3];
         float tmax[3], tdelta[3];
         dda_init(o, d, t, cell, stepc, tmax, tdelta);
+        // The DDA state in scalars (registers) and a branch-free step: the axis a ray steps along
+        // next is close to random, a branch on it mispredicts about every other cell.
+        int cx = cell[0], cy = cell[1], cz = cell[2];
+        float tx = tmax[0], ty = tmax[1], tz = tmax[2];
+        const int sx = stepc[0], sy = stepc[1], sz = stepc[2];
+        const float dx = tdelta[0], dy = tdelta[1], dz = tdelta[2];
+        const int wx = sx > 0 ? 0 : 7, wy = sy > 0 ? 0 : 7, wz = sz > 0 ? 0 : 7;  // local cell on entering a brick
         int b = -1;
         float off = 0, sc = 0;
         uint64_t mask[8] = {};
@@ -815,11 +822,11 @@ private:
         uint64_t steps = 0;
         int status = kResume;
         bool new_brick = true;
-        for (int iter = 0; iter < 3 * N + 3; ++iter) {
-            const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
+        for (unsigned iter = 0; iter < 3 * N + 3; ++iter) {
+            const float t_out = std::min(std::min(tx, ty), std::min(tz, t_end));
             if (new_brick) {  // the brick is looked up once per brick, not per cell
                 new_brick = false;
-                b = brick_[cell_index(cell[0] >> 3, cell[1] >> 3, cell[2] >> 3)];
+                b = brick_[cell_index(cx >> 3, cy >> 3, cz >> 3)];
                 if (b < 0) {
                     t = std::max(t_in, t_call) + kNudge;
                     break;
@@ -829,24 +836,27 @@ private:
                 off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
             }
             ++steps;
-            if ((mask[cell[0] & 7] >> (((cell[1] & 7) << 3) | (cell[2] & 7))) & 1) {
+            if ((mask[cx & 7] >> (((cy & 7) << 3) | (cz & 7))) & 1) {
                 ++queries;
                 float c[8], f_exit;
-                s_.corners_affine(b, cell[0] & 7, cell[1] & 7, cell[2] & 7, off, sc, c);
-                if (solve_cell(o, d, cell, c, t_in, t_out, hit, f_exit)) {
+                const int here[3] = {cx, cy, cz};
+                s_.corners_affine(b, cx & 7, cy & 7, cz & 7, off, sc, c);
+                if (solve_cell(o, d, here, c, t_in, t_out, hit, f_exit)) {
                     status = kHit;
                     break;
                 }
             }
-            const int axis = (tmax[0] < tmax[1]) ? (tmax[0] < tmax[2] ? 0 : 2) : (tmax[1] < tmax[2] ? 1 : 2);
-            cell[axis] += stepc[axis];
-            if (t_out >= t_end || cell[axis] < 0 || cell[axis] >= N) {
+            // the axis of the smallest crossing, ties broken as in cells()
+            const bool lt = tx < ty;
+            const bool ax = lt & (tx < tz), ay = !lt & (ty < tz), az = !(ax | ay);
+            cx += ax ? sx : 0, cy += ay ? sy : 0, cz += az ? sz : 0;
+            tx += ax ? dx : 0.0f, ty += ay ? dy : 0.0f, tz += az ? dz : 0.0f;
+            if (t_out >= t_end || unsigned(cx) >= N || unsigned(cy) >= N || unsigned(cz) >= N) {
                 t = t_end;
                 status = kMiss;
                 break;
             }
-            new_brick = (cell[axis] & 7) == (stepc[axis] > 0 ? 0 : 7);
-            tmax[axis] += tdelta[axis];
+            new_brick = (ax & ((cx & 7) == wx)) | (ay & ((cy & 7) == wy)) | (az & ((cz & 7) == wz));
             t_in = t_out;
         }
         if (status == kResume && b >= 0) t = std::max(t_in, t_call) + kNudge;  // out of iterations
