@@ -195,12 +195,19 @@ sdfbake::Interpolation parse_interpolation(const std::string& s) {
 }
 
 void add_tracer_bindings(nb::module_& m) {
+    nb::class_<sdfbake::TraceCache>(m, "TraceCache",
+                                    "Per-brick tracer tables kept across renders of one grid whose brick arrays\n"
+                                    "(brick_data, brick_offset, brick_scale) never change while it lives, e.g. a\n"
+                                    "grid memory-mapped read-only. Pass it as render(..., cache=).")
+        .def(nb::init<>());
+
     m.def(
         "render",
         [](const nb::dict& tensors, int resolution, double voxel_size, std::array<double, 3> origin, int bits,
            std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
            int width, int height, bool orthographic, double ortho_height, const std::string& mode,
-           const std::string& interpolation, int threads, double offset, bool ao, int tile_size) {
+           const std::string& interpolation, int threads, double offset, bool ao, int tile_size,
+           sdfbake::TraceCache* cache) {
             BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
             if (bits != 0 && bits != g.view.bits)
                 throw nb::value_error(("bits=" + std::to_string(bits) + " but brick_data holds " +
@@ -219,7 +226,7 @@ void add_tracer_bindings(nb::module_& m) {
             std::string err;
             {
                 nb::gil_scoped_release release;
-                err = sdfbake::render(g.view, cam, opt, img, st);
+                err = sdfbake::render(g.view, cam, opt, img, st, cache);
             }
             if (!err.empty()) throw nb::value_error(("render: " + err).c_str());
             const size_t h = size_t(height), w = size_t(width);
@@ -243,15 +250,16 @@ void add_tracer_bindings(nb::module_& m) {
         "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "bits"_a = 0, "eye"_a, "target"_a,
         "up"_a = std::array<double, 3>{0, 1, 0}, "fov_deg"_a = 35.0, "width"_a = 512, "height"_a = 512,
         "orthographic"_a = false, "ortho_height"_a = 1.0, "mode"_a = "frustum", "interpolation"_a = "trilinear",
-        "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "tile_size"_a = 16,
+        "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "tile_size"_a = 16, "cache"_a.none() = nb::none(),
         "Sphere-trace a grid (dict of FORMAT.md tensors, borrowed zero-copy; resolution N,\n"
         "voxel_size, origin world units; bits 0 = from brick_data's dtype) with the camera of\n"
         "renderer/camera.py. mode 'frustum' | 'pixel' | 'sphere' (plain sphere tracing, the baseline),\n"
         "interpolation 'trilinear' | 'tetrahedral',\n"
-        "threads 0 = all cores, offset (world) renders d - offset = 0, ao = ambient occlusion.\n"
+        "threads 0 = all cores, offset (world) renders d - offset = 0, ao = ambient occlusion,\n"
+        "cache: a TraceCache for a grid whose brick arrays never change (tables kept across renders).\n"
         "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
-        "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries,\n"
+        "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries, cell_steps,\n"
         "ao_queries, frustums, hits, wall_s.");
 
     m.def(

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +26,24 @@ from sdfbake.renderer.camera import Camera, turntable
 log = logging.getLogger(__name__)
 
 Progress = Callable[[int, int], None]  # (frames done, frames total)
+
+_CACHES: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
+
+
+def _trace_cache(grid: Any) -> Any:
+    """The tracer's per-grid tables (``_core.TraceCache``) for a loader :class:`Grid`, whose brick
+    tensors are views of a read-only memory map and so cannot change while it lives; ``None``
+    (tables rebuilt per render) for any other grid-like object."""
+    from sdfbake.pipeline.grid import Grid
+
+    if not isinstance(grid, Grid):
+        return None
+    if any(grid.tensors[k].flags.writeable for k in ("brick_data", "brick_offset", "brick_scale")):
+        return None
+    cache = _CACHES.get(grid)
+    if cache is None:
+        cache = _CACHES[grid] = _core.TraceCache()
+    return cache
 
 
 @dataclass
@@ -70,6 +89,7 @@ def render(
         height=int(camera.height), orthographic=bool(camera.orthographic),
         ortho_height=float(camera.ortho_height), mode=mode, interpolation=interpolation,
         threads=int(threads), offset=float(offset), ao=bool(ao), tile_size=int(tile_size),
+        cache=_trace_cache(grid),
     )
     pixels = camera.width * camera.height
     wall = float(out["wall_s"])

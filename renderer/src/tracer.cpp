@@ -389,13 +389,58 @@ struct BrickInfo {
 struct PoolDeleter {
     void operator()(void* p) const { image_free(p); }
 };
-/// Renders get distinct stamps (never 0): a pooled BrickInfo block (zeroed when fresh, then
-/// reused as it is) only ever holds other renders' stamps, so it needs no clearing.
+/// Tables get distinct stamps (never 0): a pooled BrickInfo block (zeroed when fresh, then
+/// reused as it is) only ever holds other tables' stamps, so it needs no clearing.
 std::atomic<uint64_t> g_render_stamp{0};
+
+/// One BrickInfo table: for one grid's bricks and one render offset.
+struct BrickTable {
+    std::unique_ptr<BrickInfo[], PoolDeleter> info;
+    uint64_t stamp = 0;
+    float offset = 0;  // voxel units
+    explicit BrickTable(int n_bricks, float off)
+        : info(static_cast<BrickInfo*>(image_alloc(size_t(std::max(n_bricks, 1)) * sizeof(BrickInfo), true))),
+          stamp(g_render_stamp.fetch_add(1) + 1), offset(off) {}
+};
+}  // namespace
+
+struct TraceCacheState {
+    std::mutex mutex;
+    const void* brick_data = nullptr;
+    const float *brick_offset = nullptr, *brick_scale = nullptr;
+    int n_bricks = -1, bits = 0;
+    double voxel_size = 0;
+    std::vector<std::shared_ptr<BrickTable>> tables;  // most recent last, a few offsets
+
+    std::shared_ptr<BrickTable> table(const GridView& g, float offset) {
+        std::lock_guard<std::mutex> lock(mutex);
+        if (brick_data != g.brick_data || brick_offset != g.brick_offset || brick_scale != g.brick_scale ||
+            n_bricks != g.n_bricks || bits != g.bits || voxel_size != g.voxel_size) {
+            tables.clear();
+            brick_data = g.brick_data, brick_offset = g.brick_offset, brick_scale = g.brick_scale;
+            n_bricks = g.n_bricks, bits = g.bits, voxel_size = g.voxel_size;
+        }
+        for (size_t i = 0; i < tables.size(); ++i)
+            if (tables[i]->offset == offset) {
+                auto t = tables[i];
+                tables.erase(tables.begin() + std::ptrdiff_t(i));
+                tables.push_back(t);
+                return t;
+            }
+        tables.push_back(std::make_shared<BrickTable>(g.n_bricks, offset));
+        if (tables.size() > 4) tables.erase(tables.begin());
+        return tables.back();
+    }
+};
+
+TraceCache::TraceCache() : state_(new TraceCacheState) {}
+TraceCache::~TraceCache() { delete state_; }
+
+namespace {
 
 class Tracer {
 public:
-    Tracer(const GridView& g, const Camera& cam, const RenderOptions& opt, RenderImages& img)
+    Tracer(const GridView& g, const Camera& cam, const RenderOptions& opt, RenderImages& img, TraceCache* cache)
         : s_(g), g_(g), cam_(cam), rg_(cam), opt_(opt), img_(img), n_(float(g.resolution)) {
         h_ = g.voxel_size;
         offset_ = float(opt.offset / h_);
@@ -416,8 +461,8 @@ public:
         nb_ = map_->nb;
         brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
         boundary_clearance_ = compute_boundary_clearance();
-        info_.reset(static_cast<BrickInfo*>(image_alloc(size_t(std::max(g.n_bricks, 1)) * sizeof(BrickInfo), true)));
-        stamp_ = g_render_stamp.fetch_add(1) + 1;
+        table_ = cache ? cache->state().table(g, offset_) : std::make_shared<BrickTable>(g.n_bricks, offset_);
+        info_ = table_->info.get(), stamp_ = table_->stamp;
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
         for (int a = 0; a < 3; ++a) eye_v[a] = (cam.eye[a] - g.origin[a]) / h_;
@@ -1192,8 +1237,9 @@ private:
     const int32_t* brick_ = nullptr;      // map_'s arrays
     const float* clear_ = nullptr;
     const float* tile_clear_ = nullptr;
-    std::unique_ptr<BrickInfo[], PoolDeleter> info_;  // per stored brick, filled on first use
-    uint64_t stamp_ = 0;                                // this render's stamp in info_
+    std::shared_ptr<BrickTable> table_;  // per stored brick, filled on first use
+    BrickInfo* info_ = nullptr;          // table_'s entries
+    uint64_t stamp_ = 0;                 // table_'s stamp
 };
 
 constexpr float Tracer::kBackground[3];
@@ -1202,7 +1248,7 @@ constexpr float Tracer::kAlbedo[3];
 }  // namespace
 
 std::string render(const GridView& grid, const Camera& cam, const RenderOptions& opt, RenderImages& img,
-                   RenderStats& stats) {
+                   RenderStats& stats, TraceCache* cache) {
     if (std::string err = grid.validate(); !err.empty()) return "invalid grid: " + err;
     if (cam.width <= 0 || cam.height <= 0) return "image size must be positive";
     if (cam.orthographic ? !(cam.ortho_height > 0) : !(cam.fov_deg > 0 && cam.fov_deg < 180))
@@ -1219,7 +1265,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     img.mask.allocate(np);
     img.queries.allocate(np);
 
-    const Tracer tracer(grid, cam, opt, img);
+    const Tracer tracer(grid, cam, opt, img, cache);
     const int ts = opt.tile_size;
     const int ntx = (cam.width + ts - 1) / ts, nty = (cam.height + ts - 1) / ts;
     tbb::enumerable_thread_specific<TileCounters> counters;

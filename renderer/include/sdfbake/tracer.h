@@ -121,10 +121,31 @@ struct RenderImages {
     ImageBuffer<uint32_t> queries;   ///< (H, W) pixel-level distance queries of each pixel
 };
 
+struct TraceCacheState;
+
+/// Per-brick tables (surface-cell masks, Lipschitz bounds) kept across renders of one grid
+/// whose brick arrays cannot change — the Python loader's grids, memory-mapped read-only —
+/// the way a ray caster keeps its BVH: a turntable computes each brick's tables once, not once
+/// per frame. The cache remembers the brick arrays it was filled for (addresses, counts, bits,
+/// voxel size) and starts over when handed other ones. Thread-safe; renders may share it.
+class TraceCache {
+public:
+    TraceCache();
+    ~TraceCache();
+    TraceCache(const TraceCache&) = delete;
+    TraceCache& operator=(const TraceCache&) = delete;
+    TraceCacheState& state() const { return *state_; }
+
+private:
+    TraceCacheState* state_;
+};
+
 /// Renders the grid. Returns an empty string on success, else what is wrong (the view is
-/// validated first). Thread-count independent: the output is bitwise the same for any threads.
+/// validated first). Thread-count independent: the output is bitwise the same for any threads
+/// and with or without a cache. `cache` (optional): only for grids whose brick_data,
+/// brick_offset and brick_scale stay unchanged while the cache lives.
 std::string render(const GridView& grid, const Camera& camera, const RenderOptions& options,
-                   RenderImages& images, RenderStats& stats);
+                   RenderImages& images, RenderStats& stats, TraceCache* cache = nullptr);
 
 /// The frustum step: a frustum whose cross-section at centre-ray parameter t is a disk of radius
 /// ρ(t) = a + k t (k = tan of the bounding cone's half-angle, a = its radius at t = 0, both ≥ 0)
