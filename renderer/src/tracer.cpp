@@ -876,6 +876,10 @@ private:
                     t = std::max(t_in, t_call) + kNudge;
                     break;
                 }
+                {  // the cells this ray reads next are in this brick: fetch its lines in parallel
+                    const char* q = static_cast<const char*>(g_.brick_data) + size_t(b) * 729 * size_t(g_.bits / 8);
+                    for (int i = 0; i < 729 * (g_.bits / 8); i += 64) __builtin_prefetch(q + i);
+                }
                 const BrickInfo& e = surface_cells(b);
                 for (int i = 0; i < 8; ++i) mask[i] = e.mask[i].load(std::memory_order_relaxed);
                 off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
