@@ -207,7 +207,7 @@ void add_tracer_bindings(nb::module_& m) {
            std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
            int width, int height, bool orthographic, double ortho_height, const std::string& mode,
            const std::string& interpolation, int threads, double offset, bool ao, int tile_size,
-           sdfbake::TraceCache* cache) {
+           double over_relaxation, sdfbake::TraceCache* cache) {
             BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
             if (bits != 0 && bits != g.view.bits)
                 throw nb::value_error(("bits=" + std::to_string(bits) + " but brick_data holds " +
@@ -221,6 +221,7 @@ void add_tracer_bindings(nb::module_& m) {
             opt.interpolation = parse_interpolation(interpolation);
             if (threads < 0) throw nb::value_error("threads must be >= 0 (0: all cores)");
             opt.threads = threads, opt.offset = offset, opt.ambient_occlusion = ao, opt.tile_size = tile_size;
+            opt.over_relaxation = float(over_relaxation);
             sdfbake::RenderImages img;
             sdfbake::RenderStats st;
             std::string err;
@@ -250,12 +251,14 @@ void add_tracer_bindings(nb::module_& m) {
         "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "bits"_a = 0, "eye"_a, "target"_a,
         "up"_a = std::array<double, 3>{0, 1, 0}, "fov_deg"_a = 35.0, "width"_a = 512, "height"_a = 512,
         "orthographic"_a = false, "ortho_height"_a = 1.0, "mode"_a = "frustum", "interpolation"_a = "trilinear",
-        "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "tile_size"_a = 16, "cache"_a.none() = nb::none(),
+        "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "tile_size"_a = 16,
+        "over_relaxation"_a = 1.3, "cache"_a.none() = nb::none(),
         "Sphere-trace a grid (dict of FORMAT.md tensors, borrowed zero-copy; resolution N,\n"
         "voxel_size, origin world units; bits 0 = from brick_data's dtype) with the camera of\n"
         "renderer/camera.py. mode 'frustum' | 'pixel' | 'sphere' (plain sphere tracing, the baseline),\n"
         "interpolation 'trilinear' | 'tetrahedral',\n"
         "threads 0 = all cores, offset (world) renders d - offset = 0, ao = ambient occlusion,\n"
+        "over_relaxation: frustum steps query this many safe steps ahead (1: plain; docs/TRACING.md),\n"
         "cache: a TraceCache for a grid whose brick arrays never change (tables kept across renders).\n"
         "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
@@ -347,6 +350,9 @@ void add_tracer_bindings(nb::module_& m) {
         "set where cell (lx, ly, lz) has a corner sample <= offset (a superset within float\n"
         "rounding; docs/TRACING.md, surface-cell walk).");
 
+    m.def("frustum_back_cover", &sdfbake::frustum_back_cover, "R"_a, "a"_a, "k"_a, "t"_a,
+          "Backward reach R - (a + k t) of an empty ball of radius R at centre parameter t: the\n"
+          "frustum slab [t - s, t] lies inside it for s up to this (docs/TRACING.md).");
     m.def("frustum_step", &sdfbake::frustum_step, "R"_a, "a"_a, "k"_a, "t"_a,
           "Frustum advance (R - (a + k t)) / (1 + k) for an empty ball of radius R at centre\n"
           "parameter t; cross-section radius a + k t (docs/TRACING.md).");

@@ -67,13 +67,16 @@ def render(
     offset: float = 0.0,
     ao: bool = False,
     tile_size: int = 16,
+    over_relaxation: float = 1.3,
 ) -> RenderResult:
     """Sphere-trace ``grid`` (a :class:`sdfbake.pipeline.grid.Grid`, or anything with
     ``tensors``, ``resolution``, ``voxel_size``, ``origin``) from ``camera``.
 
-    ``mode`` "frustum" (recursive frustum tracing) or "pixel" (one sphere trace per pixel);
-    ``offset`` (world units) renders the surface ``d = offset``; ``threads`` 0 = all cores.
-    The image is bitwise independent of ``threads``.
+    ``mode`` "frustum" (recursive frustum tracing), "pixel" (one trace per pixel) or "sphere"
+    (plain per-pixel sphere tracing, the baseline); ``offset`` (world units) renders the surface
+    ``d = offset``; ``threads`` 0 = all cores; ``over_relaxation`` ω ∈ [1, 2]: frustums query ω
+    safe steps ahead (docs/TRACING.md). The image is bitwise independent of ``threads``. Loader
+    grids keep the tracer's per-brick tables across renders (``_core.TraceCache``).
 
     Example
     -------
@@ -89,7 +92,7 @@ def render(
         height=int(camera.height), orthographic=bool(camera.orthographic),
         ortho_height=float(camera.ortho_height), mode=mode, interpolation=interpolation,
         threads=int(threads), offset=float(offset), ao=bool(ao), tile_size=int(tile_size),
-        cache=_trace_cache(grid),
+        over_relaxation=float(over_relaxation), cache=_trace_cache(grid),
     )
     pixels = camera.width * camera.height
     wall = float(out["wall_s"])

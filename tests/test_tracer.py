@@ -315,6 +315,29 @@ def test_frustum_step_containment():
     assert math.hypot(naive, k * (t + naive)) > R
 
 
+def test_frustum_back_cover_containment():
+    """Brute force for over-relaxed steps: the slab [t - s, t] with s = frustum_back_cover lies in
+    the ball of radius R at the centre point at t; a slab reaching further back does not."""
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        k = rng.uniform(0, 1.5) * rng.integers(0, 2)
+        a = rng.uniform(0, 2) * rng.integers(0, 2)
+        t = rng.uniform(5, 15)
+        R = a + k * t + rng.uniform(0.01, 5)
+        back = _core.frustum_back_cover(R, a, k, t)
+        assert 0 < back <= t
+        s = t - back * np.sqrt(rng.uniform(0, 1, 4000))
+        s[:50] = t - back
+        rad = (a + k * s) * np.sqrt(rng.uniform(0, 1, s.size))
+        rad[:50] = a + k * s[:50]
+        assert np.sqrt((t - s) ** 2 + rad**2).max() <= R * (1 + 1e-5)
+    # conservative without a square root (s + ρ ≥ √(s² + ρ²)); a reach that ignores the
+    # cross-section (s = R) leaves the ball at the rim
+    a, R, t = 1.0, 2.0, 5.0
+    back = _core.frustum_back_cover(R, a, 0.0, t)
+    assert math.hypot(back, a) <= R < math.hypot(R, a)
+
+
 @pytest.mark.parametrize("orthographic", [False, True])
 def test_frustum_cone_bounds_the_pixel_rays(orthographic):
     rng = np.random.default_rng(2)

@@ -1177,24 +1177,33 @@ private:
                                         (corner[2] - oc[2]) * dc[2]);
         }
         t = std::max(t, t_box - kNudge);
-        bool split = false;
+        // Over-relaxed stepping (Keinert et al. 2014, "Enhanced sphere tracing"): query ω steps
+        // ahead; where that ball does not reach back to the proven-empty t, fall back to t.
+        const float omega = opt_.over_relaxation;
+        float tq = t;  // the next query point; the frustum is proven empty up to t
         for (int step = 0; step < kMaxSteps; ++step) {
             if (t > t_far_) {  // the whole frustum is past the domain: every pixel misses
                 miss(x0, y0, x1, y1, tc);
                 return;
             }
             float p[3];
-            for (int a = 0; a < 3; ++a) p[a] = oc[a] + t * dc[a];
+            for (int a = 0; a < 3; ++a) p[a] = oc[a] + tq * dc[a];
             const float R = ball(p);
             ++tc.frustum_queries;
-            const float rho = a0 + k * t;
-            if (R <= rho * (1 + opt_.split_margin) + kMinAdvance) {
-                split = true;
-                break;
+            const float rho = a0 + k * tq;
+            const bool near = R <= rho * (1 + opt_.split_margin) + kMinAdvance;
+            if (tq > t && !(frustum_back_cover(R, a0, k, tq) >= tq - t)) {
+                // The over-relaxed step went too far: the ball at tq does not reach back to t.
+                if (near) break;  // the surface is close ahead: split at t
+                tq = t;
+                continue;
             }
-            t += frustum_step(R, a0, k, t);
+            t = tq;  // empty up to tq (covered, or tq was t)
+            if (near) break;
+            const float dt = frustum_step(R, a0, k, tq);
+            tq = t + omega * dt;
+            t += dt;
         }
-        (void)split;
         // Children start where the parent stopped: the parent's frustum up to t is free.
         const int xm = (x1 - x0) > 1 ? (x0 + x1) / 2 : x1, ym = (y1 - y0) > 1 ? (y0 + y1) / 2 : y1;
         frustum(x0, y0, xm, ym, t, tc);
@@ -1258,6 +1267,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     if (cam.orthographic ? !(cam.ortho_height > 0) : !(cam.fov_deg > 0 && cam.fov_deg < 180))
         return cam.orthographic ? "ortho_height must be positive" : "fov must be in (0, 180) degrees";
     if (opt.tile_size < 1) return "tile_size must be ≥ 1";
+    if (!(opt.over_relaxation >= 1 && opt.over_relaxation <= 2)) return "over_relaxation must be in [1, 2]";
     const auto start = std::chrono::steady_clock::now();
     const size_t np = size_t(cam.width) * cam.height;
     img.width = cam.width, img.height = cam.height;

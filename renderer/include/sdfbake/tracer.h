@@ -47,6 +47,7 @@ struct RenderOptions {
     bool ambient_occlusion = false;
     int tile_size = 16;        ///< screen tile edge (pixels): the unit of threading and top frustum
     float split_margin = 0.25f;  ///< split when R ≤ ρ (1 + margin) + min_advance
+    float over_relaxation = 1.3f;  ///< frustum steps: query ω × the safe step ahead (1: plain)
 };
 
 constexpr int kQueryHistogramBins = 64;  ///< bins 0 … 62 exact, bin 63: ≥ 63
@@ -152,6 +153,12 @@ std::string render(const GridView& grid, const Camera& camera, const RenderOptio
 /// may advance by Δ = (R − ρ(t)) / (1 + k) when the ball of radius R around the centre point is
 /// empty: the slab [t, t + Δ] of the frustum then lies inside that ball. Negative: do not step.
 inline float frustum_step(float R, float a, float k, float t) { return (R - (a + k * t)) / (1 + k); }
+
+/// The backward reach of the same ball: the slab [t − s, t] of the frustum lies inside the empty
+/// ball of radius R around the centre point at t when s ≤ R − ρ(t) (a point of the slab is at
+/// most s along the centre ray and ρ(t − s) ≤ ρ(t) across it). Over-relaxed steps use it to
+/// check that a long step left no gap behind.
+inline float frustum_back_cover(float R, float a, float k, float t) { return R - (a + k * t); }
 
 /// The bounding cone of the pixel-centre rays of pixels [x0, x1) × [y0, y1), world units:
 /// centre ray origin + t dir (unit), cross-section radius a + k t at centre parameter t.
