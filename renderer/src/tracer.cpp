@@ -377,30 +377,45 @@ struct TileCounters {
     }
 };
 
-/// Per stored brick, computed on first use in a render by whichever thread needs it (the values
-/// are pure functions of the brick's codes, its scale and the render offset, so the images do
-/// not depend on the thread): the Lipschitz bound of its interpolant and its surface-cell mask
-/// (Sampler::surface_cells), each valid when its stamp is the render's.
-struct BrickInfo {
-    std::atomic<uint64_t> mask[8];
+/// Per stored brick, computed on first use by whichever thread needs it (the values are pure
+/// functions of the brick's codes, its scale and the render offset, so the images do not depend
+/// on the thread): the Lipschitz bound of its interpolant and its surface-cell mask
+/// (Sampler::surface_cells), valid when the stamp is the table's. Two arrays, so that frustum
+/// queries (bound only) and the walk (mask) each read densely packed entries.
+struct BrickInfo {  // 8 bytes (8 bricks to a cache line): what frustum queries read
     std::atomic<uint32_t> lip_bits;
-    std::atomic<uint64_t> mask_ready, lip_ready;  // the render's stamp once filled (on first use)
+    std::atomic<uint32_t> stamp;  // the table's stamp once lip and mask are filled
+};
+struct BrickMask {  // what the walk reads
+    std::atomic<uint64_t> word[8];
 };
 struct PoolDeleter {
     void operator()(void* p) const { image_free(p); }
 };
-/// Tables get distinct stamps (never 0): a pooled BrickInfo block (zeroed when fresh, then
-/// reused as it is) only ever holds other tables' stamps, so it needs no clearing.
-std::atomic<uint64_t> g_render_stamp{0};
+/// Tables get distinct stamps (never 0): a pooled block (zeroed when fresh, then reused as it
+/// is) only ever holds other tables' stamps, so it needs no clearing. (32 bits: a block would
+/// have to outlive 4 billion tables for a stamp to come round again.)
+std::atomic<uint32_t> g_table_stamp{0};
+uint32_t next_stamp() {
+    uint32_t s;
+    do s = g_table_stamp.fetch_add(1) + 1;
+    while (s == 0);
+    return s;
+}
 
 /// One BrickInfo table: for one grid's bricks and one render offset.
 struct BrickTable {
-    std::unique_ptr<BrickInfo[], PoolDeleter> info;
-    uint64_t stamp = 0;
+    std::unique_ptr<void, PoolDeleter> block;  // the masks, then the infos
+    BrickMask* mask = nullptr;
+    BrickInfo* info = nullptr;
+    uint32_t stamp = 0;
     float offset = 0;  // voxel units
-    explicit BrickTable(int n_bricks, float off)
-        : info(static_cast<BrickInfo*>(image_alloc(size_t(std::max(n_bricks, 1)) * sizeof(BrickInfo), true))),
-          stamp(g_render_stamp.fetch_add(1) + 1), offset(off) {}
+    explicit BrickTable(int n_bricks, float off) : stamp(next_stamp()), offset(off) {
+        const size_t n = size_t(std::max(n_bricks, 1));
+        block.reset(image_alloc(n * (sizeof(BrickMask) + sizeof(BrickInfo)), true));
+        mask = static_cast<BrickMask*>(block.get());
+        info = reinterpret_cast<BrickInfo*>(mask + n);
+    }
 };
 }  // namespace
 
@@ -462,7 +477,7 @@ public:
         brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
         boundary_clearance_ = compute_boundary_clearance();
         table_ = cache ? cache->state().table(g, offset_) : std::make_shared<BrickTable>(g.n_bricks, offset_);
-        info_ = table_->info.get(), stamp_ = table_->stamp;
+        mask_ = table_->mask, info_ = table_->info, stamp_ = table_->stamp;
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
         for (int a = 0; a < 3; ++a) eye_v[a] = (cam.eye[a] - g.origin[a]) / h_;
@@ -656,33 +671,32 @@ private:
         return r;
     }
 
-    /// Brick b's surface-cell mask (Sampler::surface_cells) and its Lipschitz bound
-    /// (Sampler::brick_gradient_bound), each computed on first use in this render.
-    const BrickInfo& surface_cells(int b) const {
+    /// Brick b's surface-cell mask (Sampler::surface_cells) and Lipschitz bound
+    /// (Sampler::brick_gradient_bound), both filled on first use (tens of ns with SSE2);
+    /// returns the bound.
+    float fill(int b) const {
         BrickInfo& e = info_[b];
-        if (e.mask_ready.load(std::memory_order_acquire) != stamp_) {
-            uint64_t mask[8];
-            s_.surface_cells(b, s_.brick_offset_voxels(b) - offset_, mask);
-            for (int i = 0; i < 8; ++i) e.mask[i].store(mask[i], std::memory_order_relaxed);
-            e.mask_ready.store(stamp_, std::memory_order_release);
-        }
-        return e;
-    }
-    float lipschitz(int b) const {
-        BrickInfo& e = info_[b];
-        float lip;
-        if (e.lip_ready.load(std::memory_order_acquire) != stamp_) {
-            lip = s_.brick_gradient_bound(b);
-            uint32_t bits;
-            std::memcpy(&bits, &lip, 4);
-            e.lip_bits.store(bits, std::memory_order_relaxed);
-            e.lip_ready.store(stamp_, std::memory_order_release);
+        if (e.stamp.load(std::memory_order_acquire) == stamp_) {
+            const uint32_t bits = e.lip_bits.load(std::memory_order_relaxed);
+            float lip;
+            std::memcpy(&lip, &bits, 4);
             return lip;
         }
-        const uint32_t bits = e.lip_bits.load(std::memory_order_relaxed);
-        std::memcpy(&lip, &bits, 4);
+        uint64_t mask[8];
+        s_.surface_cells(b, s_.brick_offset_voxels(b) - offset_, mask);
+        for (int i = 0; i < 8; ++i) mask_[b].word[i].store(mask[i], std::memory_order_relaxed);
+        const float lip = s_.brick_gradient_bound(b);
+        uint32_t bits;
+        std::memcpy(&bits, &lip, 4);
+        e.lip_bits.store(bits, std::memory_order_relaxed);
+        e.stamp.store(stamp_, std::memory_order_release);
         return lip;
     }
+    const BrickMask& surface_cells(int b) const {
+        fill(b);
+        return mask_[b];
+    }
+    float lipschitz(int b) const { return fill(b); }
 
     /// The clearance of docs/TRACING.md with the brick's own Lipschitz bound (fast modes).
     float brick_clearance(int b, const float base[3], const float p[3]) const {
@@ -880,8 +894,8 @@ private:
                     const char* q = static_cast<const char*>(g_.brick_data) + size_t(b) * 729 * size_t(g_.bits / 8);
                     for (int i = 0; i < 729 * (g_.bits / 8); i += 64) __builtin_prefetch(q + i);
                 }
-                const BrickInfo& e = surface_cells(b);
-                for (int i = 0; i < 8; ++i) mask[i] = e.mask[i].load(std::memory_order_relaxed);
+                const BrickMask& e = surface_cells(b);
+                for (int i = 0; i < 8; ++i) mask[i] = e.word[i].load(std::memory_order_relaxed);
                 off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
             }
             ++steps;
@@ -1251,8 +1265,9 @@ private:
     const float* clear_ = nullptr;
     const float* tile_clear_ = nullptr;
     std::shared_ptr<BrickTable> table_;  // per stored brick, filled on first use
-    BrickInfo* info_ = nullptr;          // table_'s entries
-    uint64_t stamp_ = 0;                 // table_'s stamp
+    BrickMask* mask_ = nullptr;          // table_'s entries
+    BrickInfo* info_ = nullptr;
+    uint32_t stamp_ = 0;                 // table_'s stamp
 };
 
 constexpr float Tracer::kBackground[3];
