@@ -54,26 +54,37 @@ std::string GridView::validate() const {
     if (n_nodes > 0 && (!node_child || !node_value)) return "missing node arrays";
     if (n_bricks > 0 && (!brick_data || !brick_offset || !brick_scale))
         return "missing brick arrays";
+    // Branch-free reductions (they vectorize); the loops run on every render.
     const int64_t n_tiles = int64_t(tiles) * tiles * tiles;
-    for (int64_t t = 0; t < n_tiles; ++t) {
-        const int32_t c = tile_child[t];
-        if (c < -1 || c >= n_nodes) return "tile_child index out of range";
-    }
     const int64_t n_slots = int64_t(n_nodes) * kTileBricks * kTileBricks * kTileBricks;
-    for (int64_t s = 0; s < n_slots; ++s) {
-        const int32_t c = node_child[s];
-        if (c < -1 || c >= n_bricks) return "node_child index out of range";
-    }
+    auto any_out_of_range = [](const int32_t* c, int64_t n, int32_t limit) {
+        // c < −1 or c ≥ limit, as one unsigned compare of c + 1 against limit + 1
+        const uint32_t bound = uint32_t(limit) + 1u;
+        uint32_t bad = 0;
+        for (int64_t i = 0; i < n; ++i) bad |= uint32_t(uint32_t(c[i]) + 1u >= bound);
+        return bad != 0;
+    };
+    if (any_out_of_range(tile_child, n_tiles, n_nodes)) return "tile_child index out of range";
+    if (any_out_of_range(node_child, n_slots, n_bricks)) return "node_child index out of range";
     // NaN far values or brick maps turn every step of a sphere tracer into NaN
-    for (int64_t t = 0; t < n_tiles; ++t)
-        if (std::isnan(tile_value[t])) return "tile_value contains NaN";
-    for (int64_t s = 0; s < n_slots; ++s)
-        if ((node_value[s] & 0x7fffu) > 0x7c00u) return "node_value contains NaN";
+    auto float_bits = [](const float* v, int64_t i) {
+        uint32_t b;
+        std::memcpy(&b, v + i, 4);
+        return b;
+    };
+    uint32_t nan = 0;
+    for (int64_t t = 0; t < n_tiles; ++t) nan |= uint32_t((float_bits(tile_value, t) & 0x7fffffffu) > 0x7f800000u);
+    if (nan) return "tile_value contains NaN";
+    for (int64_t s = 0; s < n_slots; ++s) nan |= uint32_t((node_value[s] & 0x7fffu) > 0x7c00u);
+    if (nan) return "node_value contains NaN";
+    uint32_t nonfinite = 0, negative = 0;
     for (int64_t b = 0; b < n_bricks; ++b) {
-        if (!std::isfinite(brick_offset[b]) || !std::isfinite(brick_scale[b]))
-            return "brick_offset / brick_scale contain non-finite values";
-        if (brick_scale[b] < 0) return "brick_scale has negative entries";
+        const uint32_t o = float_bits(brick_offset, b), sc = float_bits(brick_scale, b);
+        nonfinite |= uint32_t((o & 0x7f800000u) == 0x7f800000u) | uint32_t((sc & 0x7f800000u) == 0x7f800000u);
+        negative |= uint32_t(sc > 0x80000000u);  // below −0 (−0 itself is a zero scale)
     }
+    if (nonfinite) return "brick_offset / brick_scale contain non-finite values";
+    if (negative) return "brick_scale has negative entries";
     return {};
 }
 
