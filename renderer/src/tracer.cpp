@@ -647,6 +647,12 @@ private:
         return inside_ball(p);
     }
 
+    void prefetch_brick(int b) const {
+        const size_t bytes = 729 * size_t(g_.bits / 8);
+        const char* q = static_cast<const char*>(g_.brick_data) + size_t(b) * bytes;
+        for (size_t i = 0; i < bytes; i += 64) __builtin_prefetch(q + i);
+    }
+
     /// Clearance of a point of the closed domain box.
     float inside_ball(const float p[3]) const {
         int cell[3];
@@ -890,10 +896,7 @@ private:
                     t = std::max(t_in, t_call) + kNudge;
                     break;
                 }
-                {  // the cells this ray reads next are in this brick: fetch its lines in parallel
-                    const char* q = static_cast<const char*>(g_.brick_data) + size_t(b) * 729 * size_t(g_.bits / 8);
-                    for (int i = 0; i < 729 * (g_.bits / 8); i += 64) __builtin_prefetch(q + i);
-                }
+                prefetch_brick(b);  // the cells this ray reads next are in it: fetch its lines in parallel
                 const BrickMask& e = surface_cells(b);
                 for (int i = 0; i < 8; ++i) mask[i] = e.word[i].load(std::memory_order_relaxed);
                 off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
