@@ -25,7 +25,7 @@ add_library(sdfbake_core STATIC
 )
 target_include_directories(sdfbake_core PUBLIC renderer/include)
 target_link_libraries(sdfbake_core PUBLIC OpenVDB::openvdb TBB::tbb)
-target_compile_options(sdfbake_core PRIVATE -O3 -Wall -Wextra)
+target_compile_options(sdfbake_core PRIVATE -O3 -fno-math-errno -Wall -Wextra)
 
 nanobind_add_module(_core NB_STATIC renderer/bindings.cpp)
 target_link_libraries(_core PRIVATE sdfbake_core)
