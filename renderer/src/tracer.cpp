@@ -851,10 +851,11 @@ private:
         for (int a = 0; a < 3; ++a) {
             const float p = o[a] + t * d[a];
             cell[a] = std::min(std::max(int(std::floor(p)), 0), N - 1);
+            const float inv = 1 / d[a];  // one division per axis
             if (d[a] > 1e-12f) {
-                stepc[a] = 1, tdelta[a] = 1 / d[a], tmax[a] = (float(cell[a] + 1) - o[a]) / d[a];
+                stepc[a] = 1, tdelta[a] = inv, tmax[a] = (float(cell[a] + 1) - o[a]) * inv;
             } else if (d[a] < -1e-12f) {
-                stepc[a] = -1, tdelta[a] = -1 / d[a], tmax[a] = (float(cell[a]) - o[a]) / d[a];
+                stepc[a] = -1, tdelta[a] = -inv, tmax[a] = (float(cell[a]) - o[a]) * inv;
             } else {
                 stepc[a] = 0, tdelta[a] = kInf, tmax[a] = kInf;
             }
