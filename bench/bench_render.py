@@ -3,9 +3,14 @@
 Bakes pymeshlab's bunny at 256³ and 512³ once (cached under bench/results/tmp/), renders 512²
 and 1024² views (threads 1 and 2) and a 36-frame turntable per mode, and writes
 bench/results/render.json and bench/results/render.md: distance queries per pixel (frustum
-levels, pixel level, total), wall time (best of 3 after a warm-up), Mrays/s per core (rays =
-W·H primary rays, Mrays/s divided by the thread count), seconds per turntable, and Embree's ray
-cast of the repaired mesh for the same camera rays (timed without ray generation, one thread).
+levels, pixel level, total), time (best of --repeats after a warm-up; "call" = the Python call
+from argument checks to returned arrays, "wall" = the tracer's own clock), Mrays/s per core
+(rays = W·H primary rays, from the call time, divided by the thread count), seconds per
+turntable, and Embree's ray cast of the repaired mesh for the same camera rays (scene.run only,
+without numpy's ray generation; one thread, and two threads on two halves of the rays, since
+embreex releases the GIL). Embree and the tracer are timed in alternating rounds, so a slow
+spell of the machine hits both. OpenBLAS is held to one thread (its idle workers would share
+the cores).
 
 Modes: "frustum" (recursive frustum tracing, per-pixel below), "pixel" (per-pixel tracing with
 region-exit jumps and the brick map), "sphere" (plain per-pixel sphere tracing: steps of the
@@ -21,9 +26,12 @@ import importlib.util
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: no spinning BLAS workers
+
+import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 TMP = HERE / "results" / "tmp"
@@ -71,65 +79,99 @@ def bunny_grid(n: int, bits: int = 8):
     return load_grid(path)
 
 
-def embree_anchor(cam, V: np.ndarray, F: np.ndarray, M: np.ndarray, repeats: int = 3) -> dict:
-    from embreex import rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
+class EmbreeAnchor:
+    """embreex ray cast of the repaired mesh for one camera's rays (scene built and committed on
+    the first run, outside the timings)."""
 
-    Vw = (np.c_[V, np.ones(len(V))] @ M.T)[:, :3]
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, Vw[F].astype(np.float32))
-    o, d = cam.rays()
-    o = o.reshape(-1, 3).astype(np.float32)
-    d = d.reshape(-1, 3).astype(np.float32)
-    best = np.inf
-    for _ in range(repeats):
+    def __init__(self, cam, V: np.ndarray, F: np.ndarray, M: np.ndarray):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        Vw = (np.c_[V, np.ones(len(V))] @ M.T)[:, :3]
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(self.scene, Vw[F].astype(np.float32))
         t0 = time.perf_counter()
-        res = scene.run(o, d, output=1)
-        best = min(best, time.perf_counter() - t0)
-    hit = res["geomID"].reshape(cam.height, cam.width) >= 0
-    t = np.where(hit, res["tfar"].reshape(cam.height, cam.width), np.inf)
-    return {"seconds": best, "mrays_per_s": o.shape[0] / best / 1e6, "hit": hit, "depth": t}
+        o, d = cam.rays()
+        self.raygen_seconds = time.perf_counter() - t0
+        self.o = o.reshape(-1, 3).astype(np.float32)
+        self.d = d.reshape(-1, 3).astype(np.float32)
+        res = self.scene.run(self.o, self.d, output=1)  # builds the BVH
+        self.hit = res["geomID"].reshape(cam.height, cam.width) >= 0
+        self.depth = np.where(self.hit, res["tfar"].reshape(cam.height, cam.width), np.inf)
+        half = len(self.o) // 2
+        self.halves = [slice(0, half), slice(half, None)]
+        self.pool = ThreadPoolExecutor(2)
+        self.best = {1: np.inf, 2: np.inf}
+
+    def time(self) -> None:
+        t0 = time.perf_counter()
+        self.scene.run(self.o, self.d, output=1)
+        self.best[1] = min(self.best[1], time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        list(self.pool.map(lambda s: self.scene.run(self.o[s], self.d[s], output=1), self.halves))
+        self.best[2] = min(self.best[2], time.perf_counter() - t0)
 
 
 MODES = ("frustum", "pixel", "sphere")
 
 
-def best_of(grid, cam, repeats: int = 3, **kw):
-    from sdfbake.renderer.turntable import render
+class Best:
+    """Best of several renders of one configuration: keeps the fastest call's stats (and its
+    images only for the accuracy comparison), so earlier results do not pin memory."""
 
-    render(grid, cam, **kw)  # warm up (page in the mmap, build the brick map)
-    runs = [render(grid, cam, **kw) for _ in range(repeats)]
-    return min(runs, key=lambda x: x.stats["wall_s"])
+    def __init__(self, grid, cam, **kw):
+        from sdfbake.renderer.turntable import render
+
+        self.render, self.grid, self.cam, self.kw = render, grid, cam, kw
+        r = render(grid, cam, **kw)  # warm up: page in the mmap, build the brick map and tables
+        self.stats, self.mask, self.depth, self.call_s = r.stats, r.mask, r.depth, np.inf
+        del r
+
+    def time(self) -> None:
+        t0 = time.perf_counter()
+        r = self.render(self.grid, self.cam, **self.kw)
+        call = time.perf_counter() - t0
+        if call < self.call_s:
+            self.call_s, self.stats = call, dict(r.stats, call_s=call)
+        del r
 
 
 def markdown(results: dict) -> str:
-    rows = ["| grid | image | mode | threads | frustum q/px | pixel q/px | total q/px | wall ms | "
-            "Mrays/s/core | vs sphere (queries) | vs Embree (time, 1 thread) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| grid | image | mode | threads | frustum q/px | pixel q/px | total q/px | cell steps/px | "
+            "call ms (wall) | Mrays/s/core | vs sphere (queries) | vs Embree, same threads (time) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in results["cases"]:
         sphere_q = c["modes"]["sphere"]["1"]["total_queries_per_pixel"]
         for mode in MODES:
             for th, s in c["modes"][mode].items():
+                emb = c["embree"]["seconds_by_threads"].get(th)
+                vs = f"{emb / s['call_s']:.2f}×" if emb else "–"
                 rows.append(
                     f"| {c['resolution']}³ | {c['size']}² | {mode} | {th} | {s['frustum_queries_per_pixel']:.2f} | "
                     f"{s['pixel_queries_per_pixel']:.2f} | {s['total_queries_per_pixel']:.2f} | "
-                    f"{1e3 * s['wall_s']:.1f} | {s['mrays_per_s_per_core']:.2f} | "
-                    f"{sphere_q / s['total_queries_per_pixel']:.2f}× | "
-                    f"{c['embree']['seconds'] / s['wall_s'] * int(th):.2f}× |")
+                    f"{s['cell_steps_per_pixel']:.2f} | {1e3 * s['call_s']:.1f} ({1e3 * s['wall_s']:.1f}) | "
+                    f"{s['mrays_per_s_per_core']:.2f} | {sphere_q / s['total_queries_per_pixel']:.2f}× | {vs} |")
         e = c["embree"]
-        rows.append(f"| {c['resolution']}³ | {c['size']}² | Embree (mesh) | 1 | – | – | – | "
-                    f"{1e3 * e['seconds']:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen) | "
-                    f"{e['mrays_per_s']:.2f} | – | 1.00× |")
+        for th, sec in e["seconds_by_threads"].items():
+            rows.append(f"| {c['resolution']}³ | {c['size']}² | Embree (mesh) | {th} | – | – | – | – | "
+                        f"{1e3 * sec:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen) | "
+                        f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f} | – | 1.00× |")
     rows += ["", "| grid | mode | frames | size | seconds (wall, all cores) | trace seconds | pixel q/px | total q/px |",
              "|---|---|---|---|---|---|---|---|"]
     for t in results["turntables"]:
         rows.append(f"| {t['resolution']}³ | {t['mode']} | {t['frames']} | {t['size']}² | {t['seconds']:.2f} | "
                     f"{t['trace_seconds']:.2f} | {t['pixel_queries_per_pixel']:.2f} | {t['total_queries_per_pixel']:.2f} |")
+    if results.get("over_relaxation"):
+        rows += ["", "| grid | image | ω (frustum over-relaxation) | frustum q/px | total q/px | call ms (1 thread) |",
+                 "|---|---|---|---|---|---|"]
+        for t in results["over_relaxation"]:
+            rows.append(f"| {t['resolution']}³ | {t['size']}² | {t['omega']:.2f} | {t['frustum_queries_per_pixel']:.3f} | "
+                        f"{t['total_queries_per_pixel']:.3f} | {1e3 * t['call_s']:.1f} |")
     if results.get("tile_sizes"):
         rows += ["", "| grid | image | tile size | total q/px | wall ms (1 thread) |", "|---|---|---|---|---|"]
         for t in results["tile_sizes"]:
             rows.append(f"| {t['resolution']}³ | {t['size']}² | {t['tile_size']} | {t['total_queries_per_pixel']:.2f} | "
-                        f"{1e3 * t['wall_s']:.1f} |")
+                        f"{1e3 * t['call_s']:.1f} |")
     return "\n".join(rows) + "\n"
 
 
@@ -140,6 +182,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=36)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--tile-sizes", type=int, nargs="*", default=[8, 16, 32])
+    ap.add_argument("--repeats", type=int, default=10, help="timed rounds per configuration (best counts)")
     ap.add_argument("--out", default=str(HERE / "results" / "render.json"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -148,48 +191,66 @@ def main() -> int:
     from sdfbake.renderer.turntable import render, stored_bounds
 
     V, F, M = repaired_bunny()
-    results = {"cpu_count": os.cpu_count(), "cases": [], "turntables": [], "tile_sizes": []}
+    results = {"cpu_count": os.cpu_count(), "repeats": args.repeats, "cases": [], "turntables": [],
+               "tile_sizes": [], "over_relaxation": []}
     for n in args.resolutions:
         grid = bunny_grid(n)
         lo, hi = stored_bounds(grid)
         center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
         for size in args.sizes:
             cam = turntable(center, radius, 8, 20.0, 35.0, size)[1]
-            t0 = time.perf_counter()
-            cam.rays()
-            raygen = time.perf_counter() - t0
-            anchor = embree_anchor(cam, V, F, M)
+            anchor = EmbreeAnchor(cam, V, F, M)
+            runs = {(mode, th): Best(grid, cam, mode=mode, threads=th) for mode in MODES for th in args.threads}
+            if size == max(args.sizes):
+                for ts in args.tile_sizes:
+                    runs[("tile", ts)] = Best(grid, cam, mode="frustum", threads=1, tile_size=ts)
+                for om in (1.0, 1.3, 1.6):
+                    runs[("omega", om)] = Best(grid, cam, mode="frustum", threads=1, over_relaxation=om)
+            for _ in range(args.repeats):  # alternating rounds: Embree, then every configuration
+                anchor.time()
+                for r in runs.values():
+                    r.time()
             case = {"resolution": n, "size": size, "modes": {},
-                    "embree": {"seconds": anchor["seconds"], "mrays_per_s": anchor["mrays_per_s"],
-                               "raygen_seconds": raygen, "timed": "scene.run only, one thread, float32 rays"}}
+                    "embree": {"seconds": anchor.best[1], "mrays_per_s": size * size / anchor.best[1] / 1e6,
+                               "seconds_by_threads": {str(k): v for k, v in anchor.best.items()},
+                               "raygen_seconds": anchor.raygen_seconds,
+                               "timed": "scene.run only, float32 rays; 2 threads: two halves of the rays"}}
             for mode in MODES:
                 case["modes"][mode] = {}
                 for th in args.threads:
-                    r = best_of(grid, cam, mode=mode, threads=th)
+                    r = runs[(mode, th)]
                     s = {k: v for k, v in r.stats.items() if k != "histogram"}
-                    s["mrays_per_s_per_core"] = s["mrays_per_s"] / th
-                    both = (r.mask == 1) & anchor["hit"]
-                    s["mask_agreement_vs_embree"] = float(((r.mask == 1) == anchor["hit"]).mean())
+                    s["mrays_per_s_per_core"] = size * size / s["call_s"] / 1e6 / th
+                    both = (r.mask == 1) & anchor.hit
+                    s["mask_agreement_vs_embree"] = float(((r.mask == 1) == anchor.hit).mean())
                     s["depth_p99_voxels_vs_embree"] = float(
-                        np.percentile(np.abs(r.depth[both] - anchor["depth"][both]), 99) / grid.voxel_size
+                        np.percentile(np.abs(r.depth[both] - anchor.depth[both]), 99) / grid.voxel_size
                     ) if both.any() else None
                     case["modes"][mode][str(th)] = s
-                    log.info("%d³ %d² %-7s %d thr: %.2f frustum + %.2f pixel = %.2f q/px, %.1f ms, "
-                             "%.2f Mrays/s/core (embree %.2f Mrays/s)", n, size, mode, th,
+                    log.info("%d³ %d² %-7s %d thr: %.2f frustum + %.2f pixel = %.2f q/px, %.1f ms call "
+                             "(%.1f wall), %.2f Mrays/s/core (embree %.1f ms)", n, size, mode, th,
                              s["frustum_queries_per_pixel"], s["pixel_queries_per_pixel"],
-                             s["total_queries_per_pixel"], 1e3 * s["wall_s"], s["mrays_per_s_per_core"],
-                             anchor["mrays_per_s"])
+                             s["total_queries_per_pixel"], 1e3 * s["call_s"], 1e3 * s["wall_s"],
+                             s["mrays_per_s_per_core"], 1e3 * anchor.best[th] if th in anchor.best else -1)
             f1 = case["modes"]["frustum"]["1"]
             case["query_reduction_vs_sphere"] = case["modes"]["sphere"]["1"]["total_queries_per_pixel"] / f1["total_queries_per_pixel"]
             case["query_reduction_vs_pixel"] = case["modes"]["pixel"]["1"]["total_queries_per_pixel"] / f1["total_queries_per_pixel"]
-            case["speedup_vs_embree_1_thread"] = anchor["seconds"] / f1["wall_s"]
+            case["speedup_vs_embree_1_thread"] = anchor.best[1] / f1["call_s"]
+            if "2" in case["modes"]["frustum"]:
+                case["speedup_vs_embree_2_threads"] = anchor.best[2] / case["modes"]["frustum"]["2"]["call_s"]
             results["cases"].append(case)
-            if size == max(args.sizes):
-                for ts in args.tile_sizes:
-                    r = best_of(grid, cam, mode="frustum", threads=1, tile_size=ts)
-                    results["tile_sizes"].append({"resolution": n, "size": size, "tile_size": ts,
+            for key, r in runs.items():
+                if key[0] == "tile":
+                    results["tile_sizes"].append({"resolution": n, "size": size, "tile_size": key[1],
                                                   "total_queries_per_pixel": r.stats["total_queries_per_pixel"],
-                                                  "wall_s": r.stats["wall_s"]})
+                                                  "call_s": r.call_s})
+                elif key[0] == "omega":
+                    results["over_relaxation"].append({
+                        "resolution": n, "size": size, "omega": key[1], "call_s": r.call_s,
+                        "frustum_queries_per_pixel": r.stats["frustum_queries_per_pixel"],
+                        "total_queries_per_pixel": r.stats["total_queries_per_pixel"]})
+            anchor.pool.shutdown()
+            del runs, anchor
         for mode in MODES:
             cams = turntable(center, radius, args.frames, 20.0, 35.0, 512)
             t0 = time.perf_counter()

@@ -71,7 +71,15 @@ def targets_table() -> list[str]:
         emb = ", ".join(f"{c['speedup_vs_embree_1_thread']:.2f}× ({c['resolution']}³, {c['size']}²)"
                         for c in render["cases"])
         ok = all(c["speedup_vs_embree_1_thread"] > 1 for c in render["cases"])
-        rows.append(f"| 3 | faster than Embree on the same image (1 thread each) | {emb} | {_verdict(ok)} |")
+        n_ok, n_all = sum(c["speedup_vs_embree_1_thread"] > 1 for c in render["cases"]), len(render["cases"])
+        verdict = _verdict(ok) if ok else f"**not met** (faster in {n_ok} of {n_all})"
+        rows.append(f"| 3 | faster than Embree on the same image (1 thread each; > 1× is faster) | {emb} "
+                    f"| {verdict} |")
+        two = [c for c in render["cases"] if "speedup_vs_embree_2_threads" in c]
+        if two:
+            emb2 = ", ".join(f"{c['speedup_vs_embree_2_threads']:.2f}× ({c['resolution']}³, {c['size']}²)" for c in two)
+            ok2 = all(c["speedup_vs_embree_2_threads"] > 1 for c in two)
+            rows.append(f"| 3 | (the same, 2 threads each) | {emb2} | {_verdict(ok2) if ok2 else '**not met**'} |")
     if val:
         lo, hi = min(r["ratio"] for r in val["runs"]), max(r["ratio"] for r in val["runs"])
         rows.append(f"| 4 | validation adds ≤ 50% to bake + render | {100 * lo:.0f}–{100 * hi:.0f}% "

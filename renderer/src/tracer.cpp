@@ -12,6 +12,9 @@
 #if defined(__linux__)
 #include <sys/mman.h>
 #endif
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 #include <algorithm>
 #include <atomic>
@@ -366,8 +369,26 @@ struct Hit {
     float n[3] = {0, 0, 0};  // voxel-space gradient direction (unnormalised)
 };
 
+/// One thread's copy of the tile it renders: the tracer writes pixels here (in L1), and the
+/// finished tile goes to the images row by row, with streaming stores where the rows are
+/// aligned — output that is not read again then neither evicts the grid's bricks from the
+/// caches nor has its lines read before they are written.
+struct Staging {
+    int x0 = 0, y0 = 0, w = 0, h = 0;
+    std::vector<float> rgb, depth, normal;
+    std::vector<uint8_t> mask;
+    std::vector<uint32_t> queries;
+    void begin(int bx0, int by0, int bx1, int by1) {
+        x0 = bx0, y0 = by0, w = bx1 - bx0, h = by1 - by0;
+        const size_t n = size_t(w) * h;
+        if (depth.size() < n) rgb.resize(3 * n), depth.resize(n), normal.resize(3 * n), mask.resize(n), queries.resize(n);
+    }
+    size_t at(int px, int py) const { return size_t(py - y0) * w + (px - x0); }
+};
+
 /// Counters of one thread (integer sums: the totals do not depend on the thread count).
 struct TileCounters {
+    Staging* out = nullptr;  // where this thread's pixels go
     uint64_t frustum_queries = 0, frustums = 0, ao_queries = 0, pixel_queries = 0, hits = 0, cell_steps = 0;
     uint64_t histogram[kQueryHistogramBins] = {};
     void pixel(uint32_t queries, bool hit) {
@@ -455,8 +476,8 @@ namespace {
 
 class Tracer {
 public:
-    Tracer(const GridView& g, const Camera& cam, const RenderOptions& opt, RenderImages& img, TraceCache* cache)
-        : s_(g), g_(g), cam_(cam), rg_(cam), opt_(opt), img_(img), n_(float(g.resolution)) {
+    Tracer(const GridView& g, const Camera& cam, const RenderOptions& opt, TraceCache* cache)
+        : s_(g), g_(g), cam_(cam), rg_(cam), opt_(opt), n_(float(g.resolution)) {
         h_ = g.voxel_size;
         offset_ = float(opt.offset / h_);
         // A point q of the rendered surface has d(q) − offset ≤ spread + quantization error.
@@ -1138,13 +1159,14 @@ private:
         pixel_voxel_ray(px, py, o, d);
         uint32_t q = 0;
         const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, t_start, q, tc);
-        const size_t i = size_t(py) * img_.width + px;
-        img_.queries[i] = q;
+        Staging& img = *tc.out;
+        const size_t i = img.at(px, py);
+        img.queries[i] = q;
         tc.pixel(q, hit.hit);
         if (!hit.hit) {
-            img_.depth[i] = kInf;
-            img_.mask[i] = 0;
-            for (int a = 0; a < 3; ++a) img_.normal[3 * i + a] = 0, img_.rgb[3 * i + a] = kBackground[a];
+            img.depth[i] = kInf;
+            img.mask[i] = 0;
+            for (int a = 0; a < 3; ++a) img.normal[3 * i + a] = 0, img.rgb[3 * i + a] = kBackground[a];
             return;
         }
         float n[3] = {hit.n[0], hit.n[1], hit.n[2]};
@@ -1152,9 +1174,9 @@ private:
         if (!(len > 0)) n[0] = -d[0], n[1] = -d[1], n[2] = -d[2], len = 1;
         const float inv_len = 1.0f / len;
         for (float& v : n) v *= inv_len;
-        img_.depth[i] = float(hit.t * h_);
-        img_.mask[i] = 1;
-        for (int a = 0; a < 3; ++a) img_.normal[3 * i + a] = n[a];
+        img.depth[i] = float(hit.t * h_);
+        img.mask[i] = 1;
+        for (int a = 0; a < 3; ++a) img.normal[3 * i + a] = n[a];
         const float lambert = std::fabs(n[0] * d[0] + n[1] * d[1] + n[2] * d[2]);
         float ao = 1;
         if (opt_.ambient_occlusion) {
@@ -1174,7 +1196,7 @@ private:
             ao = std::min(std::max(1.0f - 1.6f * occ, 0.0f), 1.0f);
         }
         const float shade = (0.12f + 0.88f * lambert) * ao;
-        for (int a = 0; a < 3; ++a) img_.rgb[3 * i + a] = kAlbedo[a] * shade;
+        for (int a = 0; a < 3; ++a) img.rgb[3 * i + a] = kAlbedo[a] * shade;
     }
 
     // ---- recursive frustum tracing --------------------------------------------------------
@@ -1233,13 +1255,14 @@ private:
     /// Pixels [x0, x1) × [y0, y1) miss (no queries): row by row.
     void miss(int x0, int y0, int x1, int y1, TileCounters& tc) const {
         const size_t w = size_t(x1 - x0);
+        Staging& img = *tc.out;
         for (int y = y0; y < y1; ++y) {
-            const size_t i = size_t(y) * img_.width + x0;
-            std::memset(img_.queries.data() + i, 0, w * sizeof(uint32_t));
-            std::memset(img_.mask.data() + i, 0, w);
-            std::fill_n(img_.depth.data() + i, w, kInf);
-            std::memset(img_.normal.data() + 3 * i, 0, 3 * w * sizeof(float));
-            float* rgb = img_.rgb.data() + 3 * i;
+            const size_t i = img.at(x0, y);
+            std::memset(img.queries.data() + i, 0, w * sizeof(uint32_t));
+            std::memset(img.mask.data() + i, 0, w);
+            std::fill_n(img.depth.data() + i, w, kInf);
+            std::memset(img.normal.data() + 3 * i, 0, 3 * w * sizeof(float));
+            float* rgb = img.rgb.data() + 3 * i;
             for (size_t x = 0; x < w; ++x) rgb[3 * x] = kBackground[0], rgb[3 * x + 1] = kBackground[1], rgb[3 * x + 2] = kBackground[2];
         }
         tc.histogram[0] += w * size_t(y1 - y0);
@@ -1253,7 +1276,6 @@ private:
     const Camera& cam_;
     const RayGen rg_;
     const RenderOptions& opt_;
-    RenderImages& img_;
     float n_;
     double h_;
     float offset_, e_max_;
@@ -1279,6 +1301,38 @@ constexpr float Tracer::kAlbedo[3];
 
 }  // namespace
 
+namespace {
+/// Copies n bytes to dst; streaming stores when both ends are 16-byte aligned and n is a
+/// multiple of 16 (dst lines are not read first and not kept in the caches).
+void copy_out(void* dst, const void* src, size_t n) {
+#if defined(__SSE2__)
+    if ((reinterpret_cast<uintptr_t>(dst) & 15) == 0 && (n & 15) == 0) {
+        auto* d = static_cast<__m128i*>(dst);
+        const auto* s = static_cast<const unsigned char*>(src);
+        for (size_t i = 0; i < n / 16; ++i) _mm_stream_si128(d + i, _mm_loadu_si128(reinterpret_cast<const __m128i*>(s + 16 * i)));
+        return;
+    }
+#endif
+    std::memcpy(dst, src, n);
+}
+void stream_fence() {
+#if defined(__SSE2__)
+    _mm_sfence();
+#endif
+}
+void flush(const Staging& t, RenderImages& img) {
+    const size_t w = size_t(t.w);
+    for (int r = 0; r < t.h; ++r) {
+        const size_t src = size_t(r) * w, dst = size_t(t.y0 + r) * img.width + t.x0;
+        copy_out(img.depth.data() + dst, t.depth.data() + src, w * sizeof(float));
+        copy_out(img.queries.data() + dst, t.queries.data() + src, w * sizeof(uint32_t));
+        copy_out(img.rgb.data() + 3 * dst, t.rgb.data() + 3 * src, 3 * w * sizeof(float));
+        copy_out(img.normal.data() + 3 * dst, t.normal.data() + 3 * src, 3 * w * sizeof(float));
+        std::memcpy(img.mask.data() + dst, t.mask.data() + src, w);
+    }
+}
+}  // namespace
+
 std::string render(const GridView& grid, const Camera& cam, const RenderOptions& opt, RenderImages& img,
                    RenderStats& stats, TraceCache* cache) {
     if (std::string err = grid.validate(); !err.empty()) return "invalid grid: " + err;
@@ -1298,17 +1352,23 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     img.mask.allocate(np);
     img.queries.allocate(np);
 
-    const Tracer tracer(grid, cam, opt, img, cache);
+    const Tracer tracer(grid, cam, opt, cache);
     const int ts = opt.tile_size;
     const int ntx = (cam.width + ts - 1) / ts, nty = (cam.height + ts - 1) / ts;
     tbb::enumerable_thread_specific<TileCounters> counters;
+    tbb::enumerable_thread_specific<Staging> staging;
     auto body = [&](const tbb::blocked_range<int>& range) {
         TileCounters& tc = counters.local();
+        Staging& out = staging.local();
+        tc.out = &out;
         for (int i = range.begin(); i != range.end(); ++i) {
             const int tx = i % ntx, ty = i / ntx;
-            tracer.render_tile(tx * ts, ty * ts, std::min((tx + 1) * ts, cam.width),
-                               std::min((ty + 1) * ts, cam.height), tc);
+            const int x0 = tx * ts, y0 = ty * ts, x1 = std::min(x0 + ts, cam.width), y1 = std::min(y0 + ts, cam.height);
+            out.begin(x0, y0, x1, y1);
+            tracer.render_tile(x0, y0, x1, y1, tc);
+            flush(out, img);
         }
+        stream_fence();  // this thread's streaming stores are visible before the render returns
     };
     if (opt.threads > 0) {
         tbb::task_arena arena(opt.threads);
