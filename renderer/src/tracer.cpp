@@ -104,6 +104,15 @@ constexpr int kMaxSteps = 4096;
 constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this split instead
 constexpr float kInsideSolid = -1.0f;     // clearance marker: a far bound says "inside the solid"
 
+/// ⌊x⌋ as an int without a libm call or SSE4.1's roundss: truncate, then step down for negative
+/// non-integers. NaN and |x| ≥ 1e9 come out as ∓1e9 (callers clamp to the grid anyway).
+inline int floor_int(float x) {
+    x = x > -1e9f ? x : -1e9f;  // NaN too
+    x = x < 1e9f ? x : 1e9f;
+    const int i = int(x);
+    return i - int(x < float(i));
+}
+
 struct Vec3 {
     double x, y, z;
 };
@@ -642,7 +651,7 @@ private:
     // ---- conservative clearance (radius of a ball free of the rendered surface) ---------
     /// Cell of voxel point p, clamped into [0, N).
     void cell_of(const float p[3], int cell[3]) const {
-        for (int a = 0; a < 3; ++a) cell[a] = std::min(std::max(int(std::floor(p[a])), 0), nb_ * 8 - 1);
+        for (int a = 0; a < 3; ++a) cell[a] = std::min(std::max(floor_int(p[a]), 0), nb_ * 8 - 1);
     }
 
     static float inner_distance(const float p[3], const float lo[3], float size) {
@@ -871,7 +880,7 @@ private:
         const int N = g_.resolution;
         for (int a = 0; a < 3; ++a) {
             const float p = o[a] + t * d[a];
-            cell[a] = std::min(std::max(int(std::floor(p)), 0), N - 1);
+            cell[a] = std::min(std::max(floor_int(p), 0), N - 1);
             const float inv = 1 / d[a];  // one division per axis
             if (d[a] > 1e-12f) {
                 stepc[a] = 1, tdelta[a] = inv, tmax[a] = (float(cell[a] + 1) - o[a]) * inv;
