@@ -570,48 +570,53 @@ private:
         }
     }
 
-    /// The bounding cone (cone_of) of pixels [x0, x1) × [y0, y1) in voxel units, built from the
-    /// float pixel rays the pixels themselves trace (pixel_voxel_ray of the four corner pixels)
-    /// and one double centre ray: 1 double ray instead of 5. The image-plane footprint of a
-    /// cone around the centre ray is an ellipse (convex), so the corner rays bound every pixel
-    /// ray in between; the bounds are rounded up by more than the float rays' error.
+    /// The bounding cone (cone_of) of pixels [x0, x1) × [y0, y1) in voxel units: one double
+    /// centre ray, and the corner pixels' angles to it from their image-plane coordinates
+    /// (perspective) or their float origins (orthographic). The image-plane footprint of a cone
+    /// around the centre ray is an ellipse (convex), so the corner rays bound every pixel ray in
+    /// between; the bounds are rounded up by more than the float pixel rays' error.
     void voxel_cone(int x0, int y0, int x1, int y1, float oc[3], float dc[3], float& a0, float& k) const {
         double wo[3], wd[3];
         rg_.ray(0.5 * (x0 + x1), 0.5 * (y0 + y1), wo, wd);
-        double cd[3], co[3];
+        double co[3];
         for (int a = 0; a < 3; ++a) {
             co[a] = (wo[a] - g_.origin[a]) / h_;
             oc[a] = float(co[a]);
             dc[a] = float(wd[a]);
-            cd[a] = wd[a];
         }
-        const int xs[2] = {x0, x1 - 1}, ys[2] = {y0, y1 - 1};
-        double amax = 0, tmax = 0;
-        for (int x : xs)
-            for (int y : ys) {
+        if (!cam_.orthographic) {
+            // tan of the angle between a corner pixel's ray and the centre ray, in the camera's
+            // orthonormal frame where a ray is (1, a, b) = fwd + a right + b up: |v × c| / (v · c)
+            // with v × c = (a b0 − b a0, b − b0, a0 − a) — well conditioned for tiny angles, no
+            // 3-D rays, one square root.
+            const double W = cam_.width, H = cam_.height;
+            auto ra = [&](double xs) { return rg_.k * (2.0 * xs / W - 1.0) * rg_.aspect; };
+            auto rb = [&](double ys) { return rg_.k * (1.0 - 2.0 * ys / H); };
+            const double ca = ra(0.5 * (x0 + x1)), cb = rb(0.5 * (y0 + y1));
+            double t2 = 0;
+            for (double xs : {x0 + 0.5, x1 - 0.5})
+                for (double ys : {y0 + 0.5, y1 - 0.5}) {
+                    const double ax = ra(xs), by = rb(ys);
+                    const double c0 = ax * cb - by * ca, c1 = by - cb, c2 = ca - ax;
+                    const double dot = std::max(1 + ax * ca + by * cb, 1e-6);
+                    t2 = std::max(t2, (c0 * c0 + c1 * c1 + c2 * c2) / (dot * dot));
+                }
+            a0 = 0;
+            k = float(std::sqrt(t2) * (1 + 1e-5) + 3e-7);  // + the float pixel rays' error (a few 1e-8)
+            return;
+        }
+        // orthographic: parallel rays, a cylinder through the corner pixels' float origins
+        double amax = 0;
+        for (int x : {x0, x1 - 1})
+            for (int y : {y0, y1 - 1}) {
                 float o[3], d[3];
                 pixel_voxel_ray(x, y, o, d);
-                if (cam_.orthographic) {
-                    const double e0 = o[0] - co[0], e1 = o[1] - co[1], e2 = o[2] - co[2];
-                    amax = std::max(amax, e0 * e0 + e1 * e1 + e2 * e2);
-                } else {
-                    // tan of the angle as |d × c| / (d · c): well conditioned for tiny angles
-                    // (1 − cos² is not, in float-rounded directions).
-                    const double x0c = double(d[1]) * cd[2] - double(d[2]) * cd[1];
-                    const double x1c = double(d[2]) * cd[0] - double(d[0]) * cd[2];
-                    const double x2c = double(d[0]) * cd[1] - double(d[1]) * cd[0];
-                    const double dot = double(d[0]) * cd[0] + double(d[1]) * cd[1] + double(d[2]) * cd[2];
-                    tmax = std::max(tmax, std::sqrt(x0c * x0c + x1c * x1c + x2c * x2c) / std::max(dot, 1e-6));
-                }
+                const double e0 = o[0] - co[0], e1 = o[1] - co[1], e2 = o[2] - co[2];
+                amax = std::max(amax, e0 * e0 + e1 * e1 + e2 * e2);
             }
-        if (cam_.orthographic) {
-            const double tol = 4e-7 * (std::fabs(co[0]) + std::fabs(co[1]) + std::fabs(co[2]) + n_);
-            a0 = float(std::sqrt(amax) * (1 + 1e-6) + tol);
-            k = 0;
-        } else {
-            a0 = 0;
-            k = float(tmax * (1 + 1e-5) + 3e-7);  // + float ray error (a few 1e-8 per component)
-        }
+        const double tol = 4e-7 * (std::fabs(co[0]) + std::fabs(co[1]) + std::fabs(co[2]) + n_);
+        a0 = float(std::sqrt(amax) * (1 + 1e-6) + tol);
+        k = 0;
     }
 
     float footprint(float t) const { return footprint0_ + footprint_slope_ * t; }
