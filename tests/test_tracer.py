@@ -602,9 +602,8 @@ def test_brick_bounds_and_surface_cells_match_numpy(bits, bunny_grid, sphere_gri
     # surface-cell masks at a few offsets
     values = (t["brick_offset"][:, None, None, None].astype(np.float64)
               + t["brick_scale"][:, None, None, None].astype(np.float64) * codes) / h  # voxel units
-    corners = lambda v: np.stack([v[:, i:i + 8, j:j + 8, l:l + 8]  # noqa: E731
-                                  for i in (0, 1) for j in (0, 1) for l in (0, 1)], axis=-1)
-    cmin = corners(values).min(axis=-1)
+    cmin = np.stack([values[:, i:i + 8, j:j + 8, k:k + 8]  # each cell's 8 corners
+                     for i in (0, 1) for j in (0, 1) for k in (0, 1)], axis=-1).min(axis=-1)
     steps = np.abs(t["brick_scale"].astype(np.float64))[:, None, None, None] / h
     for offset_vox in (0.0, 0.7, -1.3):
         masks = _core.surface_cells(*args, bricks, offset_vox * h)

@@ -45,3 +45,61 @@ def test_turntable_outputs(tmp_path, grid):
 def test_stored_bounds_cover_the_sphere(grid):
     lo, hi = stored_bounds(grid)
     assert (lo <= 0.1 - SPHERE_R).all() and (hi >= 0.1 + SPHERE_R).all()
+
+
+def _images(out):
+    return [np.asarray(out[k]).tobytes() for k in ("rgb", "depth", "normal", "mask", "queries")]
+
+
+def test_trace_cache_gives_the_same_images(grid):
+    """A TraceCache (per-brick tables kept across renders) changes nothing in the images: not
+    for repeated renders, not when the offset changes (one table per offset), not when the
+    cache is handed another grid's arrays (it starts over) — checked bitwise against renders
+    without a cache."""
+    from test_tracer import render as core_render
+
+    from sdfbake.renderer import _core
+    from sdfbake.renderer.camera import turntable
+
+    lo, hi = stored_bounds(grid)
+    cams = turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 3, 20.0, 35.0, 96)
+    other = {k: np.array(v, copy=True) for k, v in grid.tensors.items()}
+    other["brick_offset"] = other["brick_offset"] + np.float32(0.5 * grid.voxel_size)  # a thinner sphere
+    other_grid = type(grid)(**{**vars(grid), "tensors": other})
+    cache = _core.TraceCache()
+    h = float(grid.voxel_size)
+    for g in (grid, other_grid, grid):
+        for cam in cams:
+            for offset in (0.0, 0.6 * h, -0.4 * h, 0.0):
+                plain = core_render(g, cam, offset=offset)
+                cached = core_render(g, cam, offset=offset, cache=cache)
+                assert plain["mask"].any()
+                assert _images(plain) == _images(cached)
+    # the thinner sphere really is another surface: a stale cache would have shown it
+    a, b = core_render(grid, cams[0]), core_render(other_grid, cams[0])
+    assert a["mask"].sum() > b["mask"].sum()
+
+
+def test_loader_grids_get_a_cache_and_others_do_not(tmp_path, grid):
+    """Only the loader's grids (brick tensors over a read-only memory map) get a TraceCache;
+    a grid with writeable arrays could change between renders and is traced without one."""
+    from test_tile import sphere_sparse, world_matrix
+
+    from sdfbake.pipeline import tile
+    from sdfbake.pipeline.grid import load_grid
+    from sdfbake.renderer import turntable as tt
+    from sdfbake.renderer.camera import turntable
+
+    path = tmp_path / "ball.safetensors"
+    tensors, meta, _ = tile.quantize(sphere_sparse(32, (0.5, 0.5, 0.5), 0.3), 8, world_matrix(1.0, (0, 0, 0)),
+                                     source_sha256="0" * 64, source_name="ball.obj")
+    tile.write_grid(path, tensors, meta)
+    loaded = load_grid(path)
+    assert not loaded.tensors["brick_data"].flags.writeable
+    cache = tt._trace_cache(loaded)
+    assert cache is not None and tt._trace_cache(loaded) is cache
+    assert tt._trace_cache(grid) is None  # the tests' SimpleNamespace grids
+    lo, hi = stored_bounds(loaded)
+    cam = turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 2, 20.0, 35.0, 64)[1]
+    first, second = tt.render(loaded, cam), tt.render(loaded, cam)
+    assert first.mask.any() and first.depth.tobytes() == second.depth.tobytes()
