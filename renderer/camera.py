@@ -50,19 +50,23 @@ class Camera:
         """Origins and unit directions, each (H, W, 3) float64, pixel centres, row py = 0 at the top."""
         forward, right, true_up = self.basis()
         aspect = self.width / self.height
-        px = (np.arange(self.width) + 0.5) / self.width * 2.0 - 1.0
-        py = 1.0 - (np.arange(self.height) + 0.5) / self.height * 2.0
-        sx, sy = np.meshgrid(px * aspect, py)  # (H, W)
+        sx = ((np.arange(self.width) + 0.5) / self.width * 2.0 - 1.0) * aspect  # (W,)
+        sy = 1.0 - (np.arange(self.height) + 0.5) / self.height * 2.0  # (H,)
         eye = np.asarray(self.eye, dtype=np.float64)
+        shape = (self.height, self.width, 3)
+        # separable: a per-column and a per-row term, summed once into the (H, W, 3) result
         if self.orthographic:
             half = self.ortho_height / 2.0
-            origins = eye + half * (sx[..., None] * right + sy[..., None] * true_up)
-            dirs = np.broadcast_to(forward, origins.shape).copy()
+            origins = np.add((eye + half * sy[:, None] * true_up)[:, None, :],
+                             (half * sx[:, None] * right)[None, :, :])
+            dirs = np.empty(shape)
+            dirs[...] = forward
         else:
             k = math.tan(math.radians(self.fov_deg) / 2.0)
-            dirs = forward + k * (sx[..., None] * right + sy[..., None] * true_up)
-            dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
-            origins = np.broadcast_to(eye, dirs.shape).copy()
+            dirs = np.add((forward + k * sy[:, None] * true_up)[:, None, :], (k * sx[:, None] * right)[None, :, :])
+            dirs /= np.sqrt(np.einsum("ijk,ijk->ij", dirs, dirs))[..., None]
+            origins = np.empty(shape)
+            origins[...] = eye
         return origins, dirs
 
 
