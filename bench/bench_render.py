@@ -168,7 +168,7 @@ def markdown(results: dict) -> str:
             rows.append(f"| {t['resolution']}³ | {t['size']}² | {t['omega']:.2f} | {t['frustum_queries_per_pixel']:.3f} | "
                         f"{t['total_queries_per_pixel']:.3f} | {1e3 * t['call_s']:.1f} |")
     if results.get("tile_sizes"):
-        rows += ["", "| grid | image | tile size | total q/px | wall ms (1 thread) |", "|---|---|---|---|---|"]
+        rows += ["", "| grid | image | tile size | total q/px | call ms (1 thread) |", "|---|---|---|---|---|"]
         for t in results["tile_sizes"]:
             rows.append(f"| {t['resolution']}³ | {t['size']}² | {t['tile_size']} | {t['total_queries_per_pixel']:.2f} | "
                         f"{1e3 * t['call_s']:.1f} |")
