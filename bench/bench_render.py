@@ -136,6 +136,12 @@ class Best:
         del r
 
 
+def _table(header: list[str], body: list[list]) -> list[str]:
+    """A markdown table, preceded by a blank line."""
+    return ["", "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+            *("| " + " | ".join(str(x) for x in row) + " |" for row in body)]
+
+
 def markdown(results: dict) -> str:
     rows = ["| grid | image | mode | threads | frustum q/px | pixel q/px | total q/px | cell steps/px | "
             "call ms (wall) | Mrays/s/core | vs sphere (queries) | vs Embree, same threads (time) |",
@@ -156,22 +162,21 @@ def markdown(results: dict) -> str:
             rows.append(f"| {c['resolution']}³ | {c['size']}² | Embree (mesh) | {th} | – | – | – | – | "
                         f"{1e3 * sec:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen) | "
                         f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f} | – | 1.00× |")
-    rows += ["", "| grid | mode | frames | size | seconds (wall, all cores) | trace seconds | pixel q/px | total q/px |",
-             "|---|---|---|---|---|---|---|---|"]
-    for t in results["turntables"]:
-        rows.append(f"| {t['resolution']}³ | {t['mode']} | {t['frames']} | {t['size']}² | {t['seconds']:.2f} | "
-                    f"{t['trace_seconds']:.2f} | {t['pixel_queries_per_pixel']:.2f} | {t['total_queries_per_pixel']:.2f} |")
+    rows += _table(["grid", "mode", "frames", "size", "seconds (wall, all cores)", "trace seconds", "pixel q/px",
+                    "total q/px"],
+                   [[f"{t['resolution']}³", t["mode"], t["frames"], f"{t['size']}²", f"{t['seconds']:.2f}",
+                     f"{t['trace_seconds']:.2f}", f"{t['pixel_queries_per_pixel']:.2f}",
+                     f"{t['total_queries_per_pixel']:.2f}"] for t in results["turntables"]])
     if results.get("over_relaxation"):
-        rows += ["", "| grid | image | ω (frustum over-relaxation) | frustum q/px | total q/px | call ms (1 thread) |",
-                 "|---|---|---|---|---|---|"]
-        for t in results["over_relaxation"]:
-            rows.append(f"| {t['resolution']}³ | {t['size']}² | {t['omega']:.2f} | {t['frustum_queries_per_pixel']:.3f} | "
-                        f"{t['total_queries_per_pixel']:.3f} | {1e3 * t['call_s']:.1f} |")
+        rows += _table(["grid", "image", "ω (frustum over-relaxation)", "frustum q/px", "total q/px",
+                        "call ms (1 thread)"],
+                       [[f"{t['resolution']}³", f"{t['size']}²", f"{t['omega']:.2f}",
+                         f"{t['frustum_queries_per_pixel']:.3f}", f"{t['total_queries_per_pixel']:.3f}",
+                         f"{1e3 * t['call_s']:.1f}"] for t in results["over_relaxation"]])
     if results.get("tile_sizes"):
-        rows += ["", "| grid | image | tile size | total q/px | call ms (1 thread) |", "|---|---|---|---|---|"]
-        for t in results["tile_sizes"]:
-            rows.append(f"| {t['resolution']}³ | {t['size']}² | {t['tile_size']} | {t['total_queries_per_pixel']:.2f} | "
-                        f"{1e3 * t['call_s']:.1f} |")
+        rows += _table(["grid", "image", "tile size", "total q/px", "call ms (1 thread)"],
+                       [[f"{t['resolution']}³", f"{t['size']}²", t["tile_size"], f"{t['total_queries_per_pixel']:.2f}",
+                         f"{1e3 * t['call_s']:.1f}"] for t in results["tile_sizes"]])
     return "\n".join(rows) + "\n"
 
 
