@@ -323,7 +323,7 @@ void add_tracer_bindings(nb::module_& m) {
         "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "points"_a,
         "For world points (n,3) float64: (stored brick index (n,) int32, -1 where none or outside\n"
         "the domain; that brick's Lipschitz bound (n,) float32 of its interpolant, dimensionless)\n"
-        "(docs/TRACING.md, in-brick jumps).");
+        "(docs/TRACING.md, in-brick clearance).");
 
     m.def(
         "surface_cells",

@@ -473,7 +473,7 @@ def test_brick_map_follows_arrays_edited_in_place(sphere_grid):
 def test_brick_gradient_bound_is_a_lipschitz_bound(which, sphere_grid, box_grid, bunny_grid):
     """Brute force: for random point pairs inside one stored brick, the interpolant (both
     interpolations) changes by at most the brick's bound times their distance — the bound the
-    in-brick sphere steps and the DDA's multi-cell jumps rely on (docs/TRACING.md)."""
+    frustums' in-brick clearance relies on (docs/TRACING.md)."""
     g = {"sphere": sphere_grid, "box": box_grid, "bunny": bunny_grid}[which]
     h, origin = float(g.voxel_size), np.asarray(g.origin, np.float64)
     args = (g.tensors, g.resolution, h, tuple(origin))
@@ -519,10 +519,10 @@ def test_frustum_matches_pixel_odd_sizes_and_tiles(sphere_grid, orthographic):
 @pytest.mark.parametrize("orthographic", [False, True])
 @pytest.mark.parametrize("interpolation", ["trilinear", "tetrahedral"])
 def test_near_miss_rays_match_plain_cell_traversal(sphere_grid, orthographic, interpolation):
-    """Silhouette rays that pass within a voxel or two of the surface: the fast modes' in-brick
-    jumps (exit-point value / brick Lipschitz bound, proven-free cells not read, the Bernstein
-    no-root test) must decide hit / miss exactly as plain sphere tracing, whose cell traversal
-    takes no jumps."""
+    """Silhouette rays that pass within a voxel or two of the surface: the fast modes'
+    surface-cell walk (cells outside the masks crossed unread, the Bernstein and monotone tests
+    of the cell solve) must decide hit / miss exactly as plain sphere tracing, which reads every
+    cell near the surface."""
     cam = Camera((0.3, 0.2, 2.6), (0.0, 0.0, 0.0), width=384, height=384, fov_deg=30.0,
                  orthographic=orthographic, ortho_height=1.4)
     ref = render(sphere_grid, cam, mode="sphere", interpolation=interpolation)
