@@ -102,6 +102,7 @@ constexpr float kBernsteinTol = 1e-5f;   // relative: float error allowance of t
 constexpr float kNudge = 1e-3f;           // voxels: push past a region face
 constexpr int kMaxSteps = 4096;
 constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this split instead
+constexpr float kWalkBelow = 2.5f;        // voxels: ≤ 4×4 frustums narrower than this go to pixels
 constexpr float kInsideSolid = -1.0f;     // clearance marker: a far bound says "inside the solid"
 
 /// ⌊x⌋ as an int without a libm call or SSE4.1's roundss: truncate, then step down for negative
@@ -1257,6 +1258,14 @@ private:
             const float dt = frustum_step(R, a0, k, tq);
             tq = t + omega * dt;
             t += dt;
+        }
+        // A small frustum (≤ 4×4 pixels) whose cross-section is already narrow (fine pixels) hands
+        // its pixels to the walk here rather than to 2×2 frustums: they cross a few more cells
+        // (bit tests), which costs less than the 2×2 level's queries near the surface.
+        if (x1 - x0 <= 4 && y1 - y0 <= 4 && a0 + k * t < kWalkBelow) {
+            for (int y = y0; y < y1; ++y)
+                for (int x = x0; x < x1; ++x) trace_and_shade(x, y, t, tc);
+            return;
         }
         // Children start where the parent stopped: the parent's frustum up to t is free.
         const int xm = (x1 - x0) > 1 ? (x0 + x1) / 2 : x1, ym = (y1 - y0) > 1 ? (y0 + y1) / 2 : y1;
