@@ -143,25 +143,26 @@ def _table(header: list[str], body: list[list]) -> list[str]:
 
 
 def markdown(results: dict) -> str:
-    rows = ["| grid | image | mode | threads | frustum q/px | pixel q/px | total q/px | cell steps/px | "
-            "call ms (wall) | Mrays/s/core | vs sphere (queries) | vs Embree, same threads (time) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    body = []
     for c in results["cases"]:
         sphere_q = c["modes"]["sphere"]["1"]["total_queries_per_pixel"]
+        grid, image = f"{c['resolution']}³", f"{c['size']}²"
         for mode in MODES:
             for th, s in c["modes"][mode].items():
                 emb = c["embree"]["seconds_by_threads"].get(th)
-                vs = f"{emb / s['call_s']:.2f}×" if emb else "–"
-                rows.append(
-                    f"| {c['resolution']}³ | {c['size']}² | {mode} | {th} | {s['frustum_queries_per_pixel']:.2f} | "
-                    f"{s['pixel_queries_per_pixel']:.2f} | {s['total_queries_per_pixel']:.2f} | "
-                    f"{s['cell_steps_per_pixel']:.2f} | {1e3 * s['call_s']:.1f} ({1e3 * s['wall_s']:.1f}) | "
-                    f"{s['mrays_per_s_per_core']:.2f} | {sphere_q / s['total_queries_per_pixel']:.2f}× | {vs} |")
+                body.append([grid, image, mode, th, f"{s['frustum_queries_per_pixel']:.2f}",
+                             f"{s['pixel_queries_per_pixel']:.2f}", f"{s['total_queries_per_pixel']:.2f}",
+                             f"{s['cell_steps_per_pixel']:.2f}", f"{1e3 * s['call_s']:.1f} ({1e3 * s['wall_s']:.1f})",
+                             f"{s['mrays_per_s_per_core']:.2f}", f"{sphere_q / s['total_queries_per_pixel']:.2f}×",
+                             f"{emb / s['call_s']:.2f}×" if emb else "–"])
         e = c["embree"]
         for th, sec in e["seconds_by_threads"].items():
-            rows.append(f"| {c['resolution']}³ | {c['size']}² | Embree (mesh) | {th} | – | – | – | – | "
-                        f"{1e3 * sec:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen) | "
-                        f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f} | – | 1.00× |")
+            body.append([grid, image, "Embree (mesh)", th, "–", "–", "–", "–",
+                         f"{1e3 * sec:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen)",
+                         f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f}", "–", "1.00×"])
+    rows = _table(["grid", "image", "mode", "threads", "frustum q/px", "pixel q/px", "total q/px", "cell steps/px",
+                   "call ms (wall)", "Mrays/s/core", "vs sphere (queries)", "vs Embree, same threads (time)"],
+                  body)[1:]
     rows += _table(["grid", "mode", "frames", "size", "seconds (wall, all cores)", "trace seconds", "pixel q/px",
                     "total q/px"],
                    [[f"{t['resolution']}³", t["mode"], t["frames"], f"{t['size']}²", f"{t['seconds']:.2f}",

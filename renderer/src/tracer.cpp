@@ -63,7 +63,7 @@ void* image_alloc(size_t bytes, bool zero_fresh) {
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
     if (size >= kHuge) madvise(p, size, MADV_HUGEPAGE);  // advice only
 #endif
-    std::lock_guard<std::mutex> lock(image_pool().mutex);
+    std::lock_guard<std::mutex> lock(pool.mutex);
     pool.live.emplace(p, size);
     return p;
 }
@@ -394,6 +394,14 @@ struct Staging {
         if (depth.size() < n) rgb.resize(3 * n), depth.resize(n), normal.resize(3 * n), mask.resize(n), queries.resize(n);
     }
     size_t at(int px, int py) const { return size_t(py - y0) * w + (px - x0); }
+    /// n missed pixels from index i: no depth (inf), mask 0, normal 0, background colour.
+    void background(size_t i, size_t n, const float colour[3]) {
+        std::fill_n(depth.data() + i, n, std::numeric_limits<float>::infinity());
+        std::memset(mask.data() + i, 0, n);
+        std::memset(normal.data() + 3 * i, 0, 3 * n * sizeof(float));
+        for (float* c = rgb.data() + 3 * i; c != rgb.data() + 3 * (i + n); c += 3)
+            c[0] = colour[0], c[1] = colour[1], c[2] = colour[2];
+    }
 };
 
 /// Counters of one thread (integer sums: the totals do not depend on the thread count).
@@ -1179,9 +1187,7 @@ private:
         img.queries[i] = q;
         tc.pixel(q, hit.hit);
         if (!hit.hit) {
-            img.depth[i] = kInf;
-            img.mask[i] = 0;
-            for (int a = 0; a < 3; ++a) img.normal[3 * i + a] = 0, img.rgb[3 * i + a] = kBackground[a];
+            img.background(i, 1, kBackground);
             return;
         }
         float n[3] = {hit.n[0], hit.n[1], hit.n[2]};
@@ -1282,11 +1288,7 @@ private:
         for (int y = y0; y < y1; ++y) {
             const size_t i = img.at(x0, y);
             std::memset(img.queries.data() + i, 0, w * sizeof(uint32_t));
-            std::memset(img.mask.data() + i, 0, w);
-            std::fill_n(img.depth.data() + i, w, kInf);
-            std::memset(img.normal.data() + 3 * i, 0, 3 * w * sizeof(float));
-            float* rgb = img.rgb.data() + 3 * i;
-            for (size_t x = 0; x < w; ++x) rgb[3 * x] = kBackground[0], rgb[3 * x + 1] = kBackground[1], rgb[3 * x + 2] = kBackground[2];
+            img.background(i, w, kBackground);
         }
         tc.histogram[0] += w * size_t(y1 - y0);
     }
