@@ -821,8 +821,8 @@ private:
             cell_of(p, cell);
             const int bx = cell[0] >> 3, by = cell[1] >> 3, bz = cell[2] >> 3;
             const size_t ci = cell_index(bx, by, bz);
-            if (brick_[ci] >= 0) {
-                const int status = walk(o, d, t, t1, queries, tc, hit);
+            if (const int b = brick_[ci]; b >= 0) {
+                const int status = walk(o, d, t, t1, b, queries, tc, hit);
                 if (status != kResume) return hit;
                 continue;
             }
@@ -911,8 +911,9 @@ private:
     /// mask has its bit; every other cell has all corners > 0, so no root, and is crossed with a
     /// bit test. Returns kHit (hit filled), kMiss (left the domain) or kResume (entered a brick
     /// cell without stored samples; t is just inside it).
-    int walk(const float o[3], const float d[3], float& t, float t_end, uint32_t& queries, TileCounters& tc,
-             Hit& hit) const {
+    /// b_first: the stored brick holding the ray's point at t (the caller looked it up).
+    int walk(const float o[3], const float d[3], float& t, float t_end, int b_first, uint32_t& queries,
+             TileCounters& tc, Hit& hit) const {
         const unsigned N = unsigned(g_.resolution);
         int cell[3], stepc[3];
         float tmax[3], tdelta[3];
@@ -924,7 +925,7 @@ private:
         const int sx = stepc[0], sy = stepc[1], sz = stepc[2];
         const float dx = tdelta[0], dy = tdelta[1], dz = tdelta[2];
         const int wx = sx > 0 ? 0 : 7, wy = sy > 0 ? 0 : 7, wz = sz > 0 ? 0 : 7;  // local cell on entering a brick
-        int b = -1;
+        int b = b_first;
         float off = 0, sc = 0;
         uint64_t mask[8] = {};
         const float t_call = t;
@@ -935,8 +936,8 @@ private:
         for (unsigned iter = 0; iter < 3 * N + 3; ++iter) {
             const float t_out = std::min(std::min(tx, ty), std::min(tz, t_end));
             if (new_brick) {  // the brick is looked up once per brick, not per cell
+                if (iter > 0) b = brick_[cell_index(cx >> 3, cy >> 3, cz >> 3)];
                 new_brick = false;
-                b = brick_[cell_index(cx >> 3, cy >> 3, cz >> 3)];
                 if (b < 0) {
                     t = std::max(t_in, t_call) + kNudge;
                     break;
