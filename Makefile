@@ -22,10 +22,12 @@ apt:
 
 venv: $(VENV)/.deps-stamp
 
+# setuptools + wheel: with --no-build-isolation, sdist-only dependencies (connection_pool,
+# from Snakemake) build with the venv's own setuptools, which a fresh venv lacks.
 $(VENV)/.deps-stamp: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
-	$(PIP) install -q scikit-build-core nanobind
+	$(PIP) install -q scikit-build-core nanobind setuptools wheel
 	$(PIP) install -q --no-build-isolation '.[test]'
 	touch $@
 

@@ -517,6 +517,7 @@ public:
         boundary_clearance_ = compute_boundary_clearance();
         table_ = cache ? cache->state().table(g, offset_) : std::make_shared<BrickTable>(g.n_bricks, offset_);
         mask_ = table_->mask, info_ = table_->info, stamp_ = table_->stamp;
+        brick_bytes_ = 729 * size_t(g.bits / 8);
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
         for (int a = 0; a < 3; ++a) eye_v[a] = (cam.eye[a] - g.origin[a]) / h_;
@@ -689,12 +690,6 @@ private:
             return std::sqrt(out + c * c);
         }
         return inside_ball(p);
-    }
-
-    void prefetch_brick(int b) const {
-        const size_t bytes = 729 * size_t(g_.bits / 8);
-        const char* q = static_cast<const char*>(g_.brick_data) + size_t(b) * bytes;
-        for (size_t i = 0; i < bytes; i += 64) __builtin_prefetch(q + i);
     }
 
     /// Clearance of a point of the closed domain box.
@@ -914,66 +909,91 @@ private:
     /// b_first: the stored brick holding the ray's point at t (the caller looked it up).
     int walk(const float o[3], const float d[3], float& t, float t_end, int b_first, uint32_t& queries,
              TileCounters& tc, Hit& hit) const {
-        const unsigned N = unsigned(g_.resolution);
+        const int N = g_.resolution;
         int cell[3], stepc[3];
         float tmax[3], tdelta[3];
         dda_init(o, d, t, cell, stepc, tmax, tdelta);
         // The DDA state in scalars (registers) and a branch-free step: the axis a ray steps along
-        // next is close to random, a branch on it mispredicts about every other cell.
-        int cx = cell[0], cy = cell[1], cz = cell[2];
+        // next is close to random, a branch on it mispredicts about every other cell. Inside a
+        // brick the cell is its local index li = 64 lx + 8 ly + lz (the mask's bit) and the cells
+        // left along each axis (this one included); the brick is left when one of those runs out.
         float tx = tmax[0], ty = tmax[1], tz = tmax[2];
-        const int sx = stepc[0], sy = stepc[1], sz = stepc[2];
         const float dx = tdelta[0], dy = tdelta[1], dz = tdelta[2];
-        const int wx = sx > 0 ? 0 : 7, wy = sy > 0 ? 0 : 7, wz = sz > 0 ? 0 : 7;  // local cell on entering a brick
+        const int sx = stepc[0], sy = stepc[1], sz = stepc[2];
+        const int dlx = 64 * sx, dly = 8 * sy, dlz = sz;
+        int bx = cell[0] & ~7, by = cell[1] & ~7, bz = cell[2] & ~7;  // the brick's first cell
+        auto left = [](int l, int s) { return s > 0 ? 8 - l : s < 0 ? l + 1 : 1 << 30; };
+        int rx = left(cell[0] & 7, sx), ry = left(cell[1] & 7, sy), rz = left(cell[2] & 7, sz);
+        int li = ((cell[0] & 7) << 6) | ((cell[1] & 7) << 3) | (cell[2] & 7);
         int b = b_first;
-        float off = 0, sc = 0;
-        uint64_t mask[8] = {};
+        const std::atomic<uint64_t>* mask = enter_brick(b);
+        float off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
         const float t_call = t;
         float t_in = t;
         uint64_t steps = 0;
         int status = kResume;
-        bool new_brick = true;
-        for (unsigned iter = 0; iter < 3 * N + 3; ++iter) {
+        for (int iter = 0; iter < 3 * N + 3; ++iter) {
             const float t_out = std::min(std::min(tx, ty), std::min(tz, t_end));
-            if (new_brick) {  // the brick is looked up once per brick, not per cell
-                if (iter > 0) b = brick_[cell_index(cx >> 3, cy >> 3, cz >> 3)];
-                new_brick = false;
-                if (b < 0) {
-                    t = std::max(t_in, t_call) + kNudge;
-                    break;
-                }
-                prefetch_brick(b);  // the cells this ray reads next are in it: fetch its lines in parallel
-                const BrickMask& e = surface_cells(b);
-                for (int i = 0; i < 8; ++i) mask[i] = e.word[i].load(std::memory_order_relaxed);
-                off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
-            }
             ++steps;
-            if ((mask[cx & 7] >> (((cy & 7) << 3) | (cz & 7))) & 1) {
+            if ((mask[li >> 6].load(std::memory_order_relaxed) >> (li & 63)) & 1) {
                 ++queries;
                 float c[8], f_exit;
-                const int here[3] = {cx, cy, cz};
-                s_.corners_affine(b, cx & 7, cy & 7, cz & 7, off, sc, c);
+                const int lx = li >> 6, ly = (li >> 3) & 7, lz = li & 7;
+                const int here[3] = {bx + lx, by + ly, bz + lz};
+                s_.corners_affine(b, lx, ly, lz, off, sc, c);
                 if (solve_cell(o, d, here, c, t_in, t_out, hit, f_exit)) {
                     status = kHit;
                     break;
                 }
             }
-            // the axis of the smallest crossing, ties broken as in cells()
-            const bool lt = tx < ty;
-            const bool ax = lt & (tx < tz), ay = !lt & (ty < tz), az = !(ax | ay);
-            cx += ax ? sx : 0, cy += ay ? sy : 0, cz += az ? sz : 0;
-            tx += ax ? dx : 0.0f, ty += ay ? dy : 0.0f, tz += az ? dz : 0.0f;
-            if (t_out >= t_end || unsigned(cx) >= N || unsigned(cy) >= N || unsigned(cz) >= N) {
+            if (t_out >= t_end) {
                 t = t_end;
                 status = kMiss;
                 break;
             }
-            new_brick = (ax & ((cx & 7) == wx)) | (ay & ((cy & 7) == wy)) | (az & ((cz & 7) == wz));
+            // the axis of the smallest crossing, ties broken as in cells()
+            const bool lt = tx < ty;
+            const bool ax = lt & (tx < tz), ay = !lt & (ty < tz), az = !(ax | ay);
+            li += ax ? dlx : ay ? dly : dlz;
+            tx += ax ? dx : 0.0f, ty += ay ? dy : 0.0f, tz += az ? dz : 0.0f;
+            rx -= ax, ry -= ay, rz -= az;
             t_in = t_out;
+            if ((rx == 0) | (ry == 0) | (rz == 0)) {  // into the next brick along that axis
+                if (rx == 0) bx += 8 * sx, rx = 8, li -= 512 * sx;  // li: back into [0, 512)
+                if (ry == 0) by += 8 * sy, ry = 8, li -= 64 * sy;
+                if (rz == 0) bz += 8 * sz, rz = 8, li -= 8 * sz;
+                if (unsigned(bx) >= unsigned(N) || unsigned(by) >= unsigned(N) || unsigned(bz) >= unsigned(N)) {
+                    t = t_end;
+                    status = kMiss;
+                    break;
+                }
+                b = brick_[cell_index(bx >> 3, by >> 3, bz >> 3)];
+                if (b < 0) {
+                    t = std::max(t_in, t_call) + kNudge;
+                    break;
+                }
+                mask = enter_brick(b);
+                off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
+            }
         }
         if (status == kResume && b >= 0) t = std::max(t_in, t_call) + kNudge;  // out of iterations
         tc.cell_steps += steps;
         return status;
+    }
+
+    /// Entering stored brick b: its lines are fetched in parallel (the cells this ray reads next
+    /// are in it) and its surface-cell mask is filled if it is not yet.
+    const std::atomic<uint64_t>* enter_brick(int b) const {
+        const char* q = static_cast<const char*>(g_.brick_data) + size_t(b) * brick_bytes_;
+        if (brick_bytes_ == 729) {  // 8 bits: 12 or 13 lines, unrolled
+#pragma GCC unroll 12
+            for (int i = 0; i < 12; ++i) __builtin_prefetch(q + 64 * i);
+            __builtin_prefetch(q + 728);
+        } else {
+            for (size_t i = 0; i < brick_bytes_; i += 64) __builtin_prefetch(q + i);
+            __builtin_prefetch(q + brick_bytes_ - 1);
+        }
+        return surface_cells(b).word;
     }
 
     /// Plain sphere tracing's cell-by-cell traversal (3D DDA) from t: every cell is read (one
@@ -1320,6 +1340,7 @@ private:
     BrickMask* mask_ = nullptr;          // table_'s entries
     BrickInfo* info_ = nullptr;
     uint32_t stamp_ = 0;                 // table_'s stamp
+    size_t brick_bytes_ = 0;             // one brick's samples
 };
 
 constexpr float Tracer::kBackground[3];
