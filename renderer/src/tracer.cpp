@@ -105,6 +105,16 @@ constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this sp
 constexpr float kWalkBelow = 2.5f;        // voxels: ≤ 4×4 frustums narrower than this go to pixels
 constexpr float kInsideSolid = -1.0f;     // clearance marker: a far bound says "inside the solid"
 
+/// v where c holds, else 0, by masking its bits: the compiler turns `c ? v : 0` into a branch,
+/// which the walk's near-random choice of axis mispredicts about every other cell.
+inline float keep_if(bool c, float v) {
+    uint32_t u;
+    std::memcpy(&u, &v, 4);
+    u &= 0u - uint32_t(c);
+    std::memcpy(&v, &u, 4);
+    return v;
+}
+
 /// ⌊x⌋ as an int without a libm call or SSE4.1's roundss: truncate, then step down for negative
 /// non-integers. NaN and |x| ≥ 1e9 come out as ∓1e9 (callers clamp to the grid anyway).
 inline int floor_int(float x) {
@@ -954,8 +964,8 @@ private:
             // the axis of the smallest crossing, ties broken as in cells()
             const bool lt = tx < ty;
             const bool ax = lt & (tx < tz), ay = !lt & (ty < tz), az = !(ax | ay);
-            li += ax ? dlx : ay ? dly : dlz;
-            tx += ax ? dx : 0.0f, ty += ay ? dy : 0.0f, tz += az ? dz : 0.0f;
+            li += (dlx & -int(ax)) | (dly & -int(ay)) | (dlz & -int(az));
+            tx += keep_if(ax, dx), ty += keep_if(ay, dy), tz += keep_if(az, dz);
             rx -= ax, ry -= ay, rz -= az;
             t_in = t_out;
             if ((rx == 0) | (ry == 0) | (rz == 0)) {  // into the next brick along that axis
