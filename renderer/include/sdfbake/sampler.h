@@ -167,7 +167,21 @@ public:
         static constexpr int kOff[8] = {0, 1, 9, 10, 81, 82, 90, 91};
         if (g_.bits == 8) {
             const uint8_t* q = static_cast<const uint8_t*>(g_.brick_data) + base;
+#if defined(__SSE2__)
+            // the four x-pairs of codes in one 64-bit word, widened to 2 × 4 lanes (the same
+            // values as the loop below: exact integers, one multiply and one add each)
+            uint16_t pair[4];
+            for (int i = 0; i < 4; ++i) std::memcpy(&pair[i], q + kOff[2 * i], 2);
+            uint64_t word;
+            std::memcpy(&word, pair, 8);
+            const __m128i zero = _mm_setzero_si128();
+            const __m128i w16 = _mm_unpacklo_epi8(_mm_cvtsi64_si128(int64_t(word)), zero);
+            const __m128 vsc = _mm_set1_ps(sc), voff = _mm_set1_ps(off);
+            _mm_storeu_ps(c, _mm_add_ps(voff, _mm_mul_ps(vsc, _mm_cvtepi32_ps(_mm_unpacklo_epi16(w16, zero)))));
+            _mm_storeu_ps(c + 4, _mm_add_ps(voff, _mm_mul_ps(vsc, _mm_cvtepi32_ps(_mm_unpackhi_epi16(w16, zero)))));
+#else
             for (int i = 0; i < 8; ++i) c[i] = off + sc * float(q[kOff[i]]);
+#endif
         } else {
             const uint16_t* q = static_cast<const uint16_t*>(g_.brick_data) + base;
             for (int i = 0; i < 8; ++i) c[i] = off + sc * float(q[kOff[i]]);
