@@ -642,15 +642,15 @@ private:
     float footprint(float t) const { return footprint0_ + footprint_slope_ * t; }
 
     /// Clip the ray to the domain box [0, N]^3.
-    bool clip(const float o[3], const float d[3], float& t0, float& t1) const {
+    /// inv: 1 / d per axis (inverse_direction).
+    bool clip(const float o[3], const float d[3], const float inv[3], float& t0, float& t1) const {
         t0 = 0, t1 = kInf;
         for (int a = 0; a < 3; ++a) {
             if (std::fabs(d[a]) < 1e-12f) {
                 if (o[a] < 0 || o[a] > n_) return false;
                 continue;
             }
-            const float inv = 1.0f / d[a];
-            float ta = (0 - o[a]) * inv, tb = (n_ - o[a]) * inv;
+            float ta = (0 - o[a]) * inv[a], tb = (n_ - o[a]) * inv[a];
             if (ta > tb) std::swap(ta, tb);
             t0 = std::max(t0, ta);
             t1 = std::min(t1, tb);
@@ -659,13 +659,18 @@ private:
     }
 
     /// Ray parameter where it leaves box [lo, hi] (the ray is inside it at t).
-    static float exit_t(const float o[3], const float d[3], const float lo[3], const float hi[3]) {
+    static float exit_t(const float o[3], const float d[3], const float inv[3], const float lo[3], const float hi[3]) {
         float te = kInf;
         for (int a = 0; a < 3; ++a) {
-            if (d[a] > 1e-12f) te = std::min(te, (hi[a] - o[a]) / d[a]);
-            else if (d[a] < -1e-12f) te = std::min(te, (lo[a] - o[a]) / d[a]);
+            if (d[a] > 1e-12f) te = std::min(te, (hi[a] - o[a]) * inv[a]);
+            else if (d[a] < -1e-12f) te = std::min(te, (lo[a] - o[a]) * inv[a]);
         }
         return te;
+    }
+
+    /// 1 / d per axis: the divisions that clipping, far-cell exits and the DDA share.
+    static void inverse_direction(const float d[3], float inv[3]) {
+        for (int a = 0; a < 3; ++a) inv[a] = 1.0f / d[a];
     }
 
     size_t cell_index(int bx, int by, int bz) const { return (size_t(bx) * nb_ + by) * nb_ + bz; }
@@ -816,8 +821,9 @@ private:
     /// stored bricks are walked cell by cell over their surface-cell masks (walk).
     Hit trace(const float o[3], const float d[3], float t_start, uint32_t& queries, TileCounters& tc) const {
         Hit hit;
-        float t0, t1;
-        if (!clip(o, d, t0, t1)) return hit;
+        float inv[3], t0, t1;
+        inverse_direction(d, inv);
+        if (!clip(o, d, inv, t0, t1)) return hit;
         float t = std::max(t_start, t0);
         for (int step = 0; step < kMaxSteps && t <= t1; ++step) {
             float p[3];
@@ -827,7 +833,7 @@ private:
             const int bx = cell[0] >> 3, by = cell[1] >> 3, bz = cell[2] >> 3;
             const size_t ci = cell_index(bx, by, bz);
             if (const int b = brick_[ci]; b >= 0) {
-                const int status = walk(o, d, t, t1, b, queries, tc, hit);
+                const int status = walk(o, d, inv, t, t1, b, queries, tc, hit);
                 if (status != kResume) return hit;
                 continue;
             }
@@ -842,12 +848,12 @@ private:
             // point's own ball (every point of the closed box has clearance ≥ c).
             const float base[3] = {float(bx * 8), float(by * 8), float(bz * 8)};
             const float hi[3] = {base[0] + 8, base[1] + 8, base[2] + 8};
-            float t_next = exit_t(o, d, base, hi) + c;
+            float t_next = exit_t(o, d, inv, base, hi) + c;
             const float tcl = tile_clear_[tile_index(bx, by, bz)];
             if (tcl >= 0) {  // a far tile: its box may be left further on
                 const float tlo[3] = {float((bx >> 3) * 64), float((by >> 3) * 64), float((bz >> 3) * 64)};
                 const float thi[3] = {tlo[0] + 64, tlo[1] + 64, tlo[2] + 64};
-                t_next = std::max(t_next, exit_t(o, d, tlo, thi) + tcl);
+                t_next = std::max(t_next, exit_t(o, d, inv, tlo, thi) + tcl);
             }
             t = std::max(t_next, t) + kNudge;
         }
@@ -859,8 +865,9 @@ private:
     /// brick map); the same cell-by-cell traversal near the surface.
     Hit trace_sphere(const float o[3], const float d[3], uint32_t& queries) const {
         Hit hit;
-        float t0, t1;
-        if (!clip(o, d, t0, t1)) return hit;
+        float inv[3], t0, t1;
+        inverse_direction(d, inv);
+        if (!clip(o, d, inv, t0, t1)) return hit;
         float t = t0;
         for (int step = 0; step < kMaxSteps && t <= t1; ++step) {
             float p[3];
@@ -885,7 +892,7 @@ private:
                 t += clearance;
                 continue;
             }
-            const int status = cells(o, d, t, t1, queries, hit);
+            const int status = cells(o, d, inv, t, t1, queries, hit);
             if (status != kResume) return hit;
         }
         return hit;
@@ -894,13 +901,13 @@ private:
     static constexpr int kHit = 0, kMiss = 1, kResume = 2;
 
     /// 3D DDA state of the ray at t: its cell, the steps and the crossing parameters.
-    void dda_init(const float o[3], const float d[3], float t, int cell[3], int stepc[3], float tmax[3],
-                  float tdelta[3]) const {
+    void dda_init(const float o[3], const float d[3], const float inv3[3], float t, int cell[3], int stepc[3],
+                  float tmax[3], float tdelta[3]) const {
         const int N = g_.resolution;
         for (int a = 0; a < 3; ++a) {
             const float p = o[a] + t * d[a];
             cell[a] = std::min(std::max(floor_int(p), 0), N - 1);
-            const float inv = 1 / d[a];  // one division per axis
+            const float inv = inv3[a];
             if (d[a] > 1e-12f) {
                 stepc[a] = 1, tdelta[a] = inv, tmax[a] = (float(cell[a] + 1) - o[a]) * inv;
             } else if (d[a] < -1e-12f) {
@@ -917,12 +924,12 @@ private:
     /// bit test. Returns kHit (hit filled), kMiss (left the domain) or kResume (entered a brick
     /// cell without stored samples; t is just inside it).
     /// b_first: the stored brick holding the ray's point at t (the caller looked it up).
-    int walk(const float o[3], const float d[3], float& t, float t_end, int b_first, uint32_t& queries,
+    int walk(const float o[3], const float d[3], const float inv[3], float& t, float t_end, int b_first, uint32_t& queries,
              TileCounters& tc, Hit& hit) const {
         const int N = g_.resolution;
         int cell[3], stepc[3];
         float tmax[3], tdelta[3];
-        dda_init(o, d, t, cell, stepc, tmax, tdelta);
+        dda_init(o, d, inv, t, cell, stepc, tmax, tdelta);
         // The DDA state in scalars (registers) and a branch-free step: the axis a ray steps along
         // next is close to random, a branch on it mispredicts about every other cell. Inside a
         // brick the cell is its local index li = 64 lx + 8 ly + lz (the mask's bit) and the cells
@@ -1010,11 +1017,12 @@ private:
     /// query each; not the first, which the caller's query just read) and solved exactly when a
     /// corner is ≤ 0. Returns kHit (hit filled), kMiss (left the domain) or kResume (a cell well
     /// above the surface, or a brick without samples: back to sphere steps from t).
-    int cells(const float o[3], const float d[3], float& t, float t_end, uint32_t& queries, Hit& hit) const {
+    int cells(const float o[3], const float d[3], const float inv[3], float& t, float t_end, uint32_t& queries,
+              Hit& hit) const {
         const int N = g_.resolution;
         int cell[3], stepc[3];
         float tmax[3], tdelta[3];
-        dda_init(o, d, t, cell, stepc, tmax, tdelta);
+        dda_init(o, d, inv, t, cell, stepc, tmax, tdelta);
         const float resume_above = kSwitch + 2 * e_max_ + 1;
         size_t brick_key = ~size_t(0);
         int b = -1;
