@@ -115,6 +115,47 @@ inline float keep_if(bool c, float v) {
     return v;
 }
 
+/// The walk's DDA crossings: the ray parameters t where it crosses the next cell face along each
+/// axis, their increments, and the choice of the axis to step along: the smallest crossing, ties
+/// to the later axis (as in Tracer::cells()). Branch-free: the choice is close to random from
+/// cell to cell, a branch on it would mispredict about every other time.
+struct Crossings {
+#if defined(__SSE2__)
+    // lanes x, y, z and a NaN (every comparison with it is false, so its lane is never chosen)
+    __m128 t, dt;
+    Crossings(const float t3[3], const float dt3[3])
+        : t(_mm_setr_ps(t3[0], t3[1], t3[2], std::numeric_limits<float>::quiet_NaN())),
+          dt(_mm_setr_ps(dt3[0], dt3[1], dt3[2], 0.0f)) {}
+    __m128 yxx() const { return _mm_shuffle_ps(t, t, _MM_SHUFFLE(3, 0, 0, 1)); }
+    __m128 zzy() const { return _mm_shuffle_ps(t, t, _MM_SHUFFLE(3, 1, 2, 2)); }
+    float next() const { return _mm_cvtss_f32(_mm_min_ss(_mm_min_ss(t, yxx()), zzy())); }
+    /// Steps along the chosen axis; returns it as a bit (1 x, 2 y, 4 z).
+    int step() {
+        // x: tx < ty and tx < tz; y: ty ≤ tx and ty < tz; z: tz ≤ tx and tz ≤ ty
+        const __m128 a = yxx(), b = zzy();
+        const __m128 first = _mm_castsi128_ps(_mm_setr_epi32(-1, 0, 0, 0));
+        const __m128 two = _mm_castsi128_ps(_mm_setr_epi32(-1, -1, 0, 0));
+        const __m128 ca = _mm_or_ps(_mm_and_ps(first, _mm_cmplt_ps(t, a)), _mm_andnot_ps(first, _mm_cmple_ps(t, a)));
+        const __m128 cb = _mm_or_ps(_mm_and_ps(two, _mm_cmplt_ps(t, b)), _mm_andnot_ps(two, _mm_cmple_ps(t, b)));
+        const __m128 m = _mm_and_ps(ca, cb);
+        t = _mm_add_ps(t, _mm_and_ps(m, dt));
+        return _mm_movemask_ps(m);
+    }
+#else
+    float t[3], dt[3];
+    Crossings(const float t3[3], const float dt3[3]) {
+        for (int a = 0; a < 3; ++a) t[a] = t3[a], dt[a] = dt3[a];
+    }
+    float next() const { return std::min(std::min(t[0], t[1]), t[2]); }
+    int step() {
+        const bool lt = t[0] < t[1];
+        const bool ax = lt & (t[0] < t[2]), ay = !lt & (t[1] < t[2]), az = !(ax | ay);
+        t[0] += keep_if(ax, dt[0]), t[1] += keep_if(ay, dt[1]), t[2] += keep_if(az, dt[2]);
+        return int(ax) | int(ay) << 1 | int(az) << 2;
+    }
+#endif
+};
+
 /// ⌊x⌋ as an int without a libm call or SSE4.1's roundss: truncate, then step down for negative
 /// non-integers. NaN and |x| ≥ 1e9 come out as ∓1e9 (callers clamp to the grid anyway).
 inline int floor_int(float x) {
@@ -930,17 +971,17 @@ private:
         int cell[3], stepc[3];
         float tmax[3], tdelta[3];
         dda_init(o, d, inv, t, cell, stepc, tmax, tdelta);
-        // The DDA state in scalars (registers) and a branch-free step: the axis a ray steps along
-        // next is close to random, a branch on it mispredicts about every other cell. Inside a
-        // brick the cell is its local index li = 64 lx + 8 ly + lz (the mask's bit) and the cells
-        // left along each axis (this one included); the brick is left when one of those runs out.
-        float tx = tmax[0], ty = tmax[1], tz = tmax[2];
-        const float dx = tdelta[0], dy = tdelta[1], dz = tdelta[2];
+        // Inside a brick the cell is its local index li = 64 lx + 8 ly + lz (the mask's bit), and
+        // the cells left along each axis (this one included) are the bytes of `left`: the brick
+        // is left when one of them runs out. An axis the ray does not move along keeps 0x7f.
+        Crossings cross(tmax, tdelta);
         const int sx = stepc[0], sy = stepc[1], sz = stepc[2];
-        const int dlx = 64 * sx, dly = 8 * sy, dlz = sz;
+        const int dli[5] = {0, 64 * sx, 8 * sy, 0, sz};        // by Crossings::step()'s bit
+        const uint32_t dleft[5] = {0, 1u, 1u << 8, 0, 1u << 16};
         int bx = cell[0] & ~7, by = cell[1] & ~7, bz = cell[2] & ~7;  // the brick's first cell
-        auto left = [](int l, int s) { return s > 0 ? 8 - l : s < 0 ? l + 1 : 1 << 30; };
-        int rx = left(cell[0] & 7, sx), ry = left(cell[1] & 7, sy), rz = left(cell[2] & 7, sz);
+        auto cells_left = [](int l, int s) { return uint32_t(s > 0 ? 8 - l : s < 0 ? l + 1 : 0x7f); };
+        uint32_t left = cells_left(cell[0] & 7, sx) | cells_left(cell[1] & 7, sy) << 8 |
+                        cells_left(cell[2] & 7, sz) << 16 | 0x7fu << 24;
         int li = ((cell[0] & 7) << 6) | ((cell[1] & 7) << 3) | (cell[2] & 7);
         int b = b_first;
         const std::atomic<uint64_t>* mask = enter_brick(b);
@@ -950,7 +991,7 @@ private:
         uint64_t steps = 0;
         int status = kResume;
         for (int iter = 0; iter < 3 * N + 3; ++iter) {
-            const float t_out = std::min(std::min(tx, ty), std::min(tz, t_end));
+            const float t_out = std::min(cross.next(), t_end);
             ++steps;
             if ((mask[li >> 6].load(std::memory_order_relaxed) >> (li & 63)) & 1) {
                 ++queries;
@@ -968,17 +1009,14 @@ private:
                 status = kMiss;
                 break;
             }
-            // the axis of the smallest crossing, ties broken as in cells()
-            const bool lt = tx < ty;
-            const bool ax = lt & (tx < tz), ay = !lt & (ty < tz), az = !(ax | ay);
-            li += (dlx & -int(ax)) | (dly & -int(ay)) | (dlz & -int(az));
-            tx += keep_if(ax, dx), ty += keep_if(ay, dy), tz += keep_if(az, dz);
-            rx -= ax, ry -= ay, rz -= az;
+            const int axis = cross.step();
+            li += dli[axis];
+            left -= dleft[axis];
             t_in = t_out;
-            if ((rx == 0) | (ry == 0) | (rz == 0)) {  // into the next brick along that axis
-                if (rx == 0) bx += 8 * sx, rx = 8, li -= 512 * sx;  // li: back into [0, 512)
-                if (ry == 0) by += 8 * sy, ry = 8, li -= 64 * sy;
-                if (rz == 0) bz += 8 * sz, rz = 8, li -= 8 * sz;
+            if ((left - 0x01010101u) & ~left & 0x80808080u) {  // a byte ran out: into the next brick
+                if (!(left & 0xffu)) bx += 8 * sx, left |= 8u, li -= 512 * sx;  // li: back into [0, 512)
+                if (!(left & 0xff00u)) by += 8 * sy, left |= 8u << 8, li -= 64 * sy;
+                if (!(left & 0xff0000u)) bz += 8 * sz, left |= 8u << 16, li -= 8 * sz;
                 if (unsigned(bx) >= unsigned(N) || unsigned(by) >= unsigned(N) || unsigned(bz) >= unsigned(N)) {
                     t = t_end;
                     status = kMiss;
