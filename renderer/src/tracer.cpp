@@ -1298,64 +1298,122 @@ private:
     }
 
     // ---- recursive frustum tracing --------------------------------------------------------
-    void frustum(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
-        if (x1 - x0 == 1 && y1 - y0 == 1) {
-            trace_and_shade(x0, y0, t, tc);
-            return;
-        }
+    /// One frustum's march along its centre ray (docs/TRACING.md "Frustum step").
+    struct March {
+        int x0, y0, x1, y1;
+        float oc[3], dc[3], a0, k;  // voxel_cone
+        float t, tq;                // proven empty up to t; the next query point
+        int steps;
+        enum { kGoing, kStopped, kMissed } state;
+    };
+
+    void march_begin(March& m, int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
         ++tc.frustums;
-        float oc[3], dc[3], a0, k;
-        voxel_cone(x0, y0, x1, y1, oc, dc, a0, k);
+        m.x0 = x0, m.y0 = y0, m.x1 = x1, m.y1 = y1;
+        voxel_cone(x0, y0, x1, y1, m.oc, m.dc, m.a0, m.k);
         // No domain point (so no surface) projects on the centre ray before the nearest box
         // corner's projection: a linear function over the box is smallest at a vertex.
         float t_box = kInf;
         for (int i = 0; i < 8; ++i) {
             const float corner[3] = {(i & 4) ? n_ : 0.0f, (i & 2) ? n_ : 0.0f, (i & 1) ? n_ : 0.0f};
-            t_box = std::min(t_box, (corner[0] - oc[0]) * dc[0] + (corner[1] - oc[1]) * dc[1] +
-                                        (corner[2] - oc[2]) * dc[2]);
+            t_box = std::min(t_box, (corner[0] - m.oc[0]) * m.dc[0] + (corner[1] - m.oc[1]) * m.dc[1] +
+                                        (corner[2] - m.oc[2]) * m.dc[2]);
         }
-        t = std::max(t, t_box - kNudge);
-        // Over-relaxed stepping (Keinert et al. 2014, "Enhanced sphere tracing"): query ω steps
-        // ahead; where that ball does not reach back to the proven-empty t, fall back to t.
-        const float omega = opt_.over_relaxation;
-        float tq = t;  // the next query point; the frustum is proven empty up to t
-        for (int step = 0; step < kMaxSteps; ++step) {
-            if (t > t_far_) {  // the whole frustum is past the domain: every pixel misses
-                miss(x0, y0, x1, y1, tc);
-                return;
-            }
-            float p[3];
-            for (int a = 0; a < 3; ++a) p[a] = oc[a] + tq * dc[a];
-            const float R = ball(p);
-            ++tc.frustum_queries;
-            const float rho = a0 + k * tq;
-            const bool near = R <= rho * (1 + opt_.split_margin) + kMinAdvance;
-            if (tq > t && !(frustum_back_cover(R, a0, k, tq) >= tq - t)) {
-                // The over-relaxed step went too far: the ball at tq does not reach back to t.
-                if (near) break;  // the surface is close ahead: split at t
-                tq = t;
-                continue;
-            }
-            t = tq;  // empty up to tq (covered, or tq was t)
-            if (near) break;
-            const float dt = frustum_step(R, a0, k, tq);
-            tq = t + omega * dt;
-            t += dt;
+        m.t = m.tq = std::max(t, t_box - kNudge);
+        m.steps = 0;
+        m.state = March::kGoing;
+    }
+
+    /// One query of the march. Over-relaxed stepping (Keinert et al. 2014, "Enhanced sphere
+    /// tracing"): query ω steps ahead; where that ball does not reach back to the proven-empty t,
+    /// fall back to t.
+    void march_step(March& m, TileCounters& tc) const {
+        if (m.steps++ >= kMaxSteps) {
+            m.state = March::kStopped;
+            return;
+        }
+        if (m.t > t_far_) {  // the whole frustum is past the domain: every pixel misses
+            m.state = March::kMissed;
+            return;
+        }
+        float p[3];
+        for (int a = 0; a < 3; ++a) p[a] = m.oc[a] + m.tq * m.dc[a];
+        const float R = ball(p);
+        ++tc.frustum_queries;
+        const float rho = m.a0 + m.k * m.tq;
+        const bool near = R <= rho * (1 + opt_.split_margin) + kMinAdvance;
+        if (m.tq > m.t && !(frustum_back_cover(R, m.a0, m.k, m.tq) >= m.tq - m.t)) {
+            // The over-relaxed step went too far: the ball at tq does not reach back to t.
+            if (near) m.state = March::kStopped;  // the surface is close ahead: split at t
+            m.tq = m.t;
+            return;
+        }
+        m.t = m.tq;  // empty up to tq (covered, or tq was t)
+        if (near) {
+            m.state = March::kStopped;
+            return;
+        }
+        const float dt = frustum_step(R, m.a0, m.k, m.tq);
+        m.tq = m.t + opt_.over_relaxation * dt;
+        m.t += dt;
+    }
+
+    /// Recursive frustum tracing of pixels [x0, x1) × [y0, y1) from t (the tile: one frustum).
+    void frustum(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
+        if (x1 - x0 == 1 && y1 - y0 == 1) {
+            trace_and_shade(x0, y0, t, tc);
+            return;
+        }
+        March m;
+        march_begin(m, x0, y0, x1, y1, t, tc);
+        while (m.state == March::kGoing) march_step(m, tc);
+        finish_march(m, tc);
+    }
+
+    /// A stopped march: its pixels miss, go to the walk, or to 4 children.
+    void finish_march(const March& m, TileCounters& tc) const {
+        if (m.state == March::kMissed) {
+            miss(m.x0, m.y0, m.x1, m.y1, tc);
+            return;
         }
         // A small frustum (≤ 4×4 pixels) whose cross-section is already narrow (fine pixels) hands
         // its pixels to the walk here rather than to 2×2 frustums: they cross a few more cells
         // (bit tests), which costs less than the 2×2 level's queries near the surface.
-        if (x1 - x0 <= 4 && y1 - y0 <= 4 && a0 + k * t < kWalkBelow) {
-            for (int y = y0; y < y1; ++y)
-                for (int x = x0; x < x1; ++x) trace_and_shade(x, y, t, tc);
+        if (m.x1 - m.x0 <= 4 && m.y1 - m.y0 <= 4 && m.a0 + m.k * m.t < kWalkBelow) {
+            for (int y = m.y0; y < m.y1; ++y)
+                for (int x = m.x0; x < m.x1; ++x) trace_and_shade(x, y, m.t, tc);
             return;
         }
-        // Children start where the parent stopped: the parent's frustum up to t is free.
+        split(m.x0, m.y0, m.x1, m.y1, m.t, tc);
+    }
+
+    /// The (up to 4) children of [x0, x1) × [y0, y1), starting where the parent stopped (its
+    /// frustum up to t is free). Their marches are independent chains of queries (each query
+    /// waits for the last one's result): stepping them in turn lets the core overlap them.
+    void split(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
         const int xm = (x1 - x0) > 1 ? (x0 + x1) / 2 : x1, ym = (y1 - y0) > 1 ? (y0 + y1) / 2 : y1;
-        frustum(x0, y0, xm, ym, t, tc);
-        if (xm < x1) frustum(xm, y0, x1, ym, t, tc);
-        if (ym < y1) frustum(x0, ym, xm, y1, t, tc);
-        if (xm < x1 && ym < y1) frustum(xm, ym, x1, y1, t, tc);
+        const int rx[2][2] = {{x0, xm}, {xm, x1}}, ry[2][2] = {{y0, ym}, {ym, y1}};
+        March kids[4];
+        int n = 0;
+        for (int j = 0; j < 2; ++j)
+            for (int i = 0; i < 2; ++i) {
+                const int cx0 = rx[i][0], cx1 = rx[i][1], cy0 = ry[j][0], cy1 = ry[j][1];
+                if (cx0 >= cx1 || cy0 >= cy1) continue;
+                if (cx1 - cx0 == 1 && cy1 - cy0 == 1) {
+                    trace_and_shade(cx0, cy0, t, tc);
+                    continue;
+                }
+                march_begin(kids[n++], cx0, cy0, cx1, cy1, t, tc);
+            }
+        for (bool going = true; going;) {
+            going = false;
+            for (int i = 0; i < n; ++i)
+                if (kids[i].state == March::kGoing) {
+                    march_step(kids[i], tc);
+                    going = true;
+                }
+        }
+        for (int i = 0; i < n; ++i) finish_march(kids[i], tc);
     }
 
     /// Pixels [x0, x1) × [y0, y1) miss (no queries): row by row.
