@@ -776,13 +776,18 @@ private:
     /// (Sampler::brick_gradient_bound), both filled on first use (tens of ns with SSE2);
     /// returns the bound.
     float fill(int b) const {
-        BrickInfo& e = info_[b];
-        if (e.stamp.load(std::memory_order_acquire) == stamp_) {
+        const BrickInfo& e = info_[b];
+        if (__builtin_expect(e.stamp.load(std::memory_order_acquire) == stamp_, 1)) {
             const uint32_t bits = e.lip_bits.load(std::memory_order_relaxed);
             float lip;
             std::memcpy(&lip, &bits, 4);
             return lip;
         }
+        return fill_now(b);
+    }
+    /// fill's first use of brick b (out of line: the hot callers keep only the stamp check).
+    __attribute__((noinline)) float fill_now(int b) const {
+        BrickInfo& e = info_[b];
         uint64_t mask[8];
         s_.surface_cells(b, s_.brick_offset_voxels(b) - offset_, mask);
         for (int i = 0; i < 8; ++i) mask_[b].word[i].store(mask[i], std::memory_order_relaxed);
