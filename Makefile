@@ -44,7 +44,9 @@ demo: setup
 test: setup
 	$(VENV)/bin/pytest -q
 
+# valgrind: bench_instructions.py counts the tracer's instructions with callgrind.
 bench: setup
+	@$(MAKE) --no-print-directory apt APT_PACKAGES=valgrind
 	$(PY) bench/run_all.py
 
 lint:

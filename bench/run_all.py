@@ -20,6 +20,7 @@ ROOT = HERE.parent
 BENCHES = [
     ("bench_bake.py", "bake", "Bake: sdf + tile on the bunny (issue 2)"),
     ("bench_render.py", "render", "Tracer: frustum vs per-pixel, and Embree (issue 3)"),
+    ("bench_instructions.py", "instructions", "Tracer: instructions per frame, callgrind (issue 3)"),
     ("bench_validate.py", "validate", "Validation cost and the demo (issue 4)"),
     ("bench_dag.py", "dag", "Time to DAG for large manifests (issue 5)"),
     ("bench_hostile.py", "hostile", "Hostile inputs and how each ended (issue 5)"),

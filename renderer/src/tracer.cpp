@@ -1129,16 +1129,27 @@ private:
         bp[nb++] = 0;
         float k0 = 0, k1 = 0, k2 = 0, k3 = 0;  // trilinear: the interpolant along the ray
         if (opt_.interpolation == Interpolation::Trilinear) {
-            const float A = c[0], B = c[4] - c[0], C = c[2] - c[0], D = c[1] - c[0];
-            const float E = c[6] - c[4] - c[2] + c[0], F = c[5] - c[4] - c[1] + c[0];
-            const float G = c[3] - c[2] - c[1] + c[0];
-            const float H = c[7] - c[6] - c[5] - c[3] + c[4] + c[2] + c[1] - c[0];
+            // The trilinear interpolant along p(s) = x0 + s d as nested lerps, one axis at a time:
+            // along x each edge is linear in s, along y each face quadratic, along z the cubic
+            // k0 + k1 s + k2 s² + k3 s³ (about half the operations of its expanded monomials).
             const float dx = d[0], dy = d[1], dz = d[2], x = x0[0], y = x0[1], z = x0[2];
-            k0 = A + B * x + C * y + D * z + E * x * y + F * x * z + G * y * z + H * x * y * z;
-            k3 = H * dx * dy * dz;
-            k2 = E * dx * dy + F * dx * dz + G * dy * dz + H * (x * dy * dz + y * dx * dz + z * dx * dy);
-            k1 = B * dx + C * dy + D * dz + E * (x * dy + y * dx) + F * (x * dz + z * dx) +
-                             G * (y * dz + z * dy) + H * (x * y * dz + x * z * dy + y * z * dx);
+            float ea[4], eb[4];  // x-edges (y, z) = (j >> 1, j & 1): ea + eb s
+            for (int j = 0; j < 4; ++j) {
+                const float delta = c[4 + j] - c[j];
+                ea[j] = c[j] + delta * x, eb[j] = delta * dx;
+            }
+            float g[2][3];  // z = 0, 1 faces: g0 + g1 s + g2 s²
+            for (int zz = 0; zz < 2; ++zz) {
+                const float ga = ea[2 + zz] - ea[zz], gb = eb[2 + zz] - eb[zz];
+                g[zz][0] = ea[zz] + y * ga;
+                g[zz][1] = eb[zz] + y * gb + dy * ga;
+                g[zz][2] = dy * gb;
+            }
+            const float w0 = g[1][0] - g[0][0], w1 = g[1][1] - g[0][1], w2 = g[1][2] - g[0][2];
+            k0 = g[0][0] + z * w0;
+            k1 = g[0][1] + z * w1 + dz * w0;
+            k2 = g[0][2] + z * w2 + dz * w1;
+            k3 = dz * w2;
             // Bernstein form on [0, len]: the cubic lies in the hull of its control values, so
             // all of them clearly positive means no root in this cell (no breakpoints needed).
             {
