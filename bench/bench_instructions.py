@@ -75,6 +75,7 @@ def main() -> int:
         log.error("bench_instructions: valgrind is not installed (apt-get install valgrind)")
         return 2
     import bench_render as br
+
     from sdfbake.pipeline.atomic import write_json
 
     cases = [tuple(int(v) for v in c.split("x")) for c in args.cases]
@@ -83,7 +84,7 @@ def main() -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(2) as pool:
         for n, size in cases:
-            lo, hi = pool.map(lambda k: counts(n, size, k, Path(tmp), args.extension), (2, 5))
+            lo, hi = (f.result() for f in [pool.submit(counts, n, size, k, Path(tmp), args.extension) for k in (2, 5)])
             ir, bc, bcm = ((b - a) / 3 for a, b in zip(lo, hi))
             rows.append({"resolution": n, "size": size, "instructions": ir, "branches": bc, "mispredicts": bcm,
                          "instructions_per_pixel": ir / size**2})

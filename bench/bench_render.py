@@ -3,7 +3,7 @@
 Bakes pymeshlab's bunny at 256³ and 512³ once (cached under bench/results/tmp/), renders 512²
 and 1024² views (threads 1 and 2) and a 36-frame turntable per mode, and writes
 bench/results/render.json and bench/results/render.md: distance queries per pixel (frustum
-levels, pixel level, total), time (best of --repeats after a warm-up; "call" = the Python call
+levels, pixel level, total), time (best of --repeats (20) after a warm-up; "call" = the Python call
 from argument checks to returned arrays, "wall" = the tracer's own clock), Mrays/s per core
 (rays = W·H primary rays, from the call time, divided by the thread count), seconds per
 turntable, and Embree's ray cast of the repaired mesh for the same camera rays (scene.run only,
@@ -188,7 +188,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=36)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--tile-sizes", type=int, nargs="*", default=[8, 16, 32])
-    ap.add_argument("--repeats", type=int, default=10, help="timed rounds per configuration (best counts)")
+    ap.add_argument("--repeats", type=int, default=20, help="timed rounds per configuration (best counts)")
     ap.add_argument("--out", default=str(HERE / "results" / "render.json"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")

@@ -67,6 +67,8 @@ def targets_table() -> list[str]:
                     f"| {_verdict(ok) if ok or not ok_big else 'met at 1024², **not at 512²**'} |")
         rays = ", ".join(f"{c['modes']['frustum']['1']['mrays_per_s_per_core']:.2f} ({c['resolution']}³)"
                          for c in big)
+        rays += " (Embree on the same machine and rays: " + ", ".join(
+            f"{c['embree']['mrays_per_s']:.2f}" for c in big) + "; the rate moves with the machine)"
         ok = all(c["modes"]["frustum"]["1"]["mrays_per_s_per_core"] >= 10 for c in big)
         rows.append(f"| 3 | ≥ 10 M primary rays/s per core at 1024² | {rays} | {_verdict(ok)} |")
         emb = ", ".join(f"{c['speedup_vs_embree_1_thread']:.2f}× ({c['resolution']}³, {c['size']}²)"
