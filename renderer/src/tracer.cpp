@@ -1314,7 +1314,7 @@ private:
     }
 
     // ---- recursive frustum tracing --------------------------------------------------------
-    /// One frustum's march along its centre ray (docs/TRACING.md "Frustum step").
+    /// One frustum's march along its centre ray (docs/TRACING.md, "Recursive frustum tracing").
     struct March {
         int x0, y0, x1, y1;
         float oc[3], dc[3], a0, k;  // voxel_cone
