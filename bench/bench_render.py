@@ -102,14 +102,17 @@ class EmbreeAnchor:
         self.halves = [slice(0, half), slice(half, None)]
         self.pool = ThreadPoolExecutor(2)
         self.best = {1: np.inf, 2: np.inf}
+        self.rounds: dict[int, list[float]] = {1: [], 2: []}  # every round's time
 
     def time(self) -> None:
         t0 = time.perf_counter()
         self.scene.run(self.o, self.d, output=1)
-        self.best[1] = min(self.best[1], time.perf_counter() - t0)
+        self.rounds[1].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         list(self.pool.map(lambda s: self.scene.run(self.o[s], self.d[s], output=1), self.halves))
-        self.best[2] = min(self.best[2], time.perf_counter() - t0)
+        self.rounds[2].append(time.perf_counter() - t0)
+        for th in (1, 2):
+            self.best[th] = min(self.best[th], self.rounds[th][-1])
 
 
 MODES = ("frustum", "pixel", "sphere")
@@ -125,12 +128,14 @@ class Best:
         self.render, self.grid, self.cam, self.kw = render, grid, cam, kw
         r = render(grid, cam, **kw)  # warm up: page in the mmap, build the brick map and tables
         self.stats, self.mask, self.depth, self.call_s = r.stats, r.mask, r.depth, np.inf
+        self.calls: list[float] = []  # every round's call time
         del r
 
     def time(self) -> None:
         t0 = time.perf_counter()
         r = self.render(self.grid, self.cam, **self.kw)
         call = time.perf_counter() - t0
+        self.calls.append(call)
         if call < self.call_s:
             self.call_s, self.stats = call, dict(r.stats, call_s=call)
         del r
@@ -140,6 +145,12 @@ def _table(header: list[str], body: list[list]) -> list[str]:
     """A markdown table, preceded by a blank line."""
     return ["", "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
             *("| " + " | ".join(str(x) for x in row) + " |" for row in body)]
+
+
+def median_ratio(case: dict, mode: str, th: str) -> str:
+    """Embree ÷ ours, median over the rounds (frustum mode only)."""
+    key = f"speedup_vs_embree_{th}_thread{'s' if int(th) > 1 else ''}_median_of_rounds"
+    return f"{case[key]:.2f}×" if mode == "frustum" and key in case else "–"
 
 
 def markdown(results: dict) -> str:
@@ -154,14 +165,15 @@ def markdown(results: dict) -> str:
                              f"{s['pixel_queries_per_pixel']:.2f}", f"{s['total_queries_per_pixel']:.2f}",
                              f"{s['cell_steps_per_pixel']:.2f}", f"{1e3 * s['call_s']:.1f} ({1e3 * s['wall_s']:.1f})",
                              f"{s['mrays_per_s_per_core']:.2f}", f"{sphere_q / s['total_queries_per_pixel']:.2f}×",
-                             f"{emb / s['call_s']:.2f}×" if emb else "–"])
+                             f"{emb / s['call_s']:.2f}×" if emb else "–", median_ratio(c, mode, th)])
         e = c["embree"]
         for th, sec in e["seconds_by_threads"].items():
             body.append([grid, image, "Embree (mesh)", th, "–", "–", "–", "–",
                          f"{1e3 * sec:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen)",
-                         f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f}", "–", "1.00×"])
+                         f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f}", "–", "1.00×", "1.00×"])
     rows = _table(["grid", "image", "mode", "threads", "frustum q/px", "pixel q/px", "total q/px", "cell steps/px",
-                   "call ms (wall)", "Mrays/s/core", "vs sphere (queries)", "vs Embree, same threads (time)"],
+                   "call ms (wall)", "Mrays/s/core", "vs sphere (queries)", "vs Embree, same threads (best ÷ best)",
+                   "vs Embree (median of per-round ratios)"],
                   body)[1:]
     rows += _table(["grid", "mode", "frames", "size", "seconds (wall, all cores)", "trace seconds", "pixel q/px",
                     "total q/px"],
@@ -242,6 +254,12 @@ def main() -> int:
             case["query_reduction_vs_sphere"] = case["modes"]["sphere"]["1"]["total_queries_per_pixel"] / f1["total_queries_per_pixel"]
             case["query_reduction_vs_pixel"] = case["modes"]["pixel"]["1"]["total_queries_per_pixel"] / f1["total_queries_per_pixel"]
             case["speedup_vs_embree_1_thread"] = anchor.best[1] / f1["call_s"]
+            # The same ratio round by round (Embree and the tracer ran back to back), median over
+            # the rounds: less sensitive to one lucky or unlucky round than the ratio of bests.
+            for th in args.threads:
+                per_round = np.array(anchor.rounds[th]) / np.array(runs[("frustum", th)].calls)
+                case[f"speedup_vs_embree_{th}_thread{'s' if th > 1 else ''}_median_of_rounds"] = float(
+                    np.median(per_round))
             if "2" in case["modes"]["frustum"]:
                 case["speedup_vs_embree_2_threads"] = anchor.best[2] / case["modes"]["frustum"]["2"]["call_s"]
             results["cases"].append(case)

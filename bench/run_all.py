@@ -71,16 +71,22 @@ def targets_table() -> list[str]:
             f"{c['embree']['mrays_per_s']:.2f}" for c in big) + "; the rate moves with the machine)"
         ok = all(c["modes"]["frustum"]["1"]["mrays_per_s_per_core"] >= 10 for c in big)
         rows.append(f"| 3 | ≥ 10 M primary rays/s per core at 1024² | {rays} | {_verdict(ok)} |")
-        emb = ", ".join(f"{c['speedup_vs_embree_1_thread']:.2f}× ({c['resolution']}³, {c['size']}²)"
-                        for c in render["cases"])
+        def med(c: dict, key: str) -> str:
+            return f" / {c[key]:.2f}×" if key in c else ""
+
+        emb = ", ".join(f"{c['speedup_vs_embree_1_thread']:.2f}×{med(c, 'speedup_vs_embree_1_thread_median_of_rounds')} "
+                        f"({c['resolution']}³, {c['size']}²)" for c in render["cases"])
         ok = all(c["speedup_vs_embree_1_thread"] > 1 for c in render["cases"])
         n_ok, n_all = sum(c["speedup_vs_embree_1_thread"] > 1 for c in render["cases"]), len(render["cases"])
         verdict = _verdict(ok) if ok else f"**not met** (faster in {n_ok} of {n_all})"
-        rows.append(f"| 3 | faster than Embree on the same image (1 thread each; > 1× is faster) | {emb} "
+        rows.append(f"| 3 | faster than Embree on the same image (1 thread each; > 1× is faster; best ÷ best "
+                    f"/ median of per-round ratios) | {emb} "
                     f"| {verdict} |")
         two = [c for c in render["cases"] if "speedup_vs_embree_2_threads" in c]
         if two:
-            emb2 = ", ".join(f"{c['speedup_vs_embree_2_threads']:.2f}× ({c['resolution']}³, {c['size']}²)" for c in two)
+            emb2 = ", ".join(f"{c['speedup_vs_embree_2_threads']:.2f}×"
+                             f"{med(c, 'speedup_vs_embree_2_threads_median_of_rounds')} "
+                             f"({c['resolution']}³, {c['size']}²)" for c in two)
             ok2 = all(c["speedup_vs_embree_2_threads"] > 1 for c in two)
             rows.append(f"| 3 | (the same, 2 threads each) | {emb2} | {_verdict(ok2) if ok2 else '**not met**'} |")
     if val:
