@@ -105,16 +105,6 @@ constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this sp
 constexpr float kWalkBelow = 2.5f;        // voxels: ≤ 4×4 frustums narrower than this go to pixels
 constexpr float kInsideSolid = -1.0f;     // clearance marker: a far bound says "inside the solid"
 
-/// v where c holds, else 0, by masking its bits: the compiler turns `c ? v : 0` into a branch,
-/// which the walk's near-random choice of axis mispredicts about every other cell.
-inline float keep_if(bool c, float v) {
-    uint32_t u;
-    std::memcpy(&u, &v, 4);
-    u &= 0u - uint32_t(c);
-    std::memcpy(&v, &u, 4);
-    return v;
-}
-
 /// The walk's DDA crossings: the ray parameters t where it crosses the next cell face along each
 /// axis, their increments, and the choice of the axis to step along: the smallest crossing, ties
 /// to the later axis (as in Tracer::cells()). Branch-free: the choice is close to random from
@@ -141,7 +131,7 @@ struct Crossings {
         t = _mm_add_ps(t, _mm_and_ps(m, dt));
         return _mm_movemask_ps(m);
     }
-#else
+#else  // the same choice in scalars (not branch-free where the compiler makes the selects branches)
     float t[3], dt[3];
     Crossings(const float t3[3], const float dt3[3]) {
         for (int a = 0; a < 3; ++a) t[a] = t3[a], dt[a] = dt3[a];
@@ -150,7 +140,7 @@ struct Crossings {
     int step() {
         const bool lt = t[0] < t[1];
         const bool ax = lt & (t[0] < t[2]), ay = !lt & (t[1] < t[2]), az = !(ax | ay);
-        t[0] += keep_if(ax, dt[0]), t[1] += keep_if(ay, dt[1]), t[2] += keep_if(az, dt[2]);
+        t[0] += ax ? dt[0] : 0.0f, t[1] += ay ? dt[1] : 0.0f, t[2] += az ? dt[2] : 0.0f;
         return int(ax) | int(ay) << 1 | int(az) << 2;
     }
 #endif
@@ -989,8 +979,8 @@ private:
                         cells_left(cell[2] & 7, sz) << 16 | 0x7fu << 24;
         int li = ((cell[0] & 7) << 6) | ((cell[1] & 7) << 3) | (cell[2] & 7);
         int b = b_first;
-        const std::atomic<uint64_t>* mask = enter_brick(b);
-        float off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
+        float off, sc;
+        const std::atomic<uint64_t>* mask = enter_brick(b, off, sc);
         const float t_call = t;
         float t_in = t;
         uint64_t steps = 0;
@@ -1032,8 +1022,7 @@ private:
                     t = std::max(t_in, t_call) + kNudge;
                     break;
                 }
-                mask = enter_brick(b);
-                off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
+                mask = enter_brick(b, off, sc);
             }
         }
         if (status == kResume && b >= 0) t = std::max(t_in, t_call) + kNudge;  // out of iterations
@@ -1042,8 +1031,10 @@ private:
     }
 
     /// Entering stored brick b: its lines are fetched in parallel (the cells this ray reads next
-    /// are in it) and its surface-cell mask is filled if it is not yet.
-    const std::atomic<uint64_t>* enter_brick(int b) const {
+    /// are in it), its surface-cell mask is filled if it is not yet and returned, and off / sc
+    /// get its dequantization in voxels with the render offset subtracted.
+    const std::atomic<uint64_t>* enter_brick(int b, float& off, float& sc) const {
+        off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
         const char* q = static_cast<const char*>(g_.brick_data) + size_t(b) * brick_bytes_;
         if (brick_bytes_ == 729) {  // 8 bits: 12 or 13 lines, unrolled
 #pragma GCC unroll 12
@@ -1376,14 +1367,30 @@ private:
 
     /// Recursive frustum tracing of pixels [x0, x1) × [y0, y1) from t (the tile: one frustum).
     void frustum(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
-        if (x1 - x0 == 1 && y1 - y0 == 1) {
-            trace_and_shade(x0, y0, t, tc);
-            return;
+        const int rect[4] = {x0, y0, x1, y1};
+        march_all(&rect, 1, t, tc);
+    }
+
+    /// Frustums for rectangles {x0, y0, x1, y1} (single pixels are traced at once), all from t.
+    /// Their marches are independent chains of queries (each query waits for the last one's
+    /// result): stepping them in turn lets the core overlap them.
+    void march_all(const int (*rects)[4], int n_rects, float t, TileCounters& tc) const {
+        March m[4];
+        int n = 0;
+        for (int r = 0; r < n_rects; ++r) {
+            const int x0 = rects[r][0], y0 = rects[r][1], x1 = rects[r][2], y1 = rects[r][3];
+            if (x1 - x0 == 1 && y1 - y0 == 1) trace_and_shade(x0, y0, t, tc);
+            else march_begin(m[n++], x0, y0, x1, y1, t, tc);
         }
-        March m;
-        march_begin(m, x0, y0, x1, y1, t, tc);
-        while (m.state == March::kGoing) march_step(m, tc);
-        finish_march(m, tc);
+        for (bool going = true; going;) {
+            going = false;
+            for (int i = 0; i < n; ++i)
+                if (m[i].state == March::kGoing) {
+                    march_step(m[i], tc);
+                    going = true;
+                }
+        }
+        for (int i = 0; i < n; ++i) finish_march(m[i], tc);
     }
 
     /// A stopped march: its pixels miss, go to the walk, or to 4 children.
@@ -1403,33 +1410,19 @@ private:
         split(m.x0, m.y0, m.x1, m.y1, m.t, tc);
     }
 
-    /// The (up to 4) children of [x0, x1) × [y0, y1), starting where the parent stopped (its
-    /// frustum up to t is free). Their marches are independent chains of queries (each query
-    /// waits for the last one's result): stepping them in turn lets the core overlap them.
+    /// The (up to 4) children of [x0, x1) × [y0, y1) (2 when one side is a single pixel),
+    /// starting where the parent stopped: its frustum up to t is free.
     void split(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
         const int xm = (x1 - x0) > 1 ? (x0 + x1) / 2 : x1, ym = (y1 - y0) > 1 ? (y0 + y1) / 2 : y1;
-        const int rx[2][2] = {{x0, xm}, {xm, x1}}, ry[2][2] = {{y0, ym}, {ym, y1}};
-        March kids[4];
+        int kids[4][4];
         int n = 0;
-        for (int j = 0; j < 2; ++j)
-            for (int i = 0; i < 2; ++i) {
-                const int cx0 = rx[i][0], cx1 = rx[i][1], cy0 = ry[j][0], cy1 = ry[j][1];
-                if (cx0 >= cx1 || cy0 >= cy1) continue;
-                if (cx1 - cx0 == 1 && cy1 - cy0 == 1) {
-                    trace_and_shade(cx0, cy0, t, tc);
-                    continue;
-                }
-                march_begin(kids[n++], cx0, cy0, cx1, cy1, t, tc);
-            }
-        for (bool going = true; going;) {
-            going = false;
-            for (int i = 0; i < n; ++i)
-                if (kids[i].state == March::kGoing) {
-                    march_step(kids[i], tc);
-                    going = true;
-                }
-        }
-        for (int i = 0; i < n; ++i) finish_march(kids[i], tc);
+        auto add = [&](int a0, int b0, int a1, int b1) {
+            if (a0 >= a1 || b0 >= b1) return;
+            kids[n][0] = a0, kids[n][1] = b0, kids[n][2] = a1, kids[n][3] = b1;
+            ++n;
+        };
+        add(x0, y0, xm, ym), add(xm, y0, x1, ym), add(x0, ym, xm, y1), add(xm, ym, x1, y1);
+        march_all(kids, n, t, tc);
     }
 
     /// Pixels [x0, x1) × [y0, y1) miss (no queries): row by row.
