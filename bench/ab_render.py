@@ -15,7 +15,6 @@ and depth sum per case, so a change that alters the images shows.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import subprocess
@@ -30,24 +29,18 @@ CASES = [(256, 512), (256, 1024), (512, 512), (512, 1024)]
 def child(so: str, reps: int) -> dict:
     """Best frame time (ms), hits and depth sum per case for one build (run in a fresh process)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    spec = importlib.util.spec_from_file_location("sdfbake.renderer._core", so)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    sys.modules["sdfbake.renderer._core"] = mod
     sys.path.insert(0, str(HERE))
     import bench_render as br
-    import numpy as np
 
-    from sdfbake.renderer.camera import turntable
-    from sdfbake.renderer.turntable import render, stored_bounds
+    br.use_extension(so)
+    from sdfbake.renderer.turntable import render
 
     out = {}
     for n, size in CASES:
         grid = br.bunny_grid(n)
-        lo, hi = stored_bounds(grid)
-        cam = turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 8, 20.0, 35.0, size)[1]
+        cam = br.bench_camera(grid, size)
         r = render(grid, cam, mode="frustum", threads=1)  # warm-up: tables, brick map
-        best = np.inf
+        best = float("inf")
         for _ in range(reps):
             t0 = time.perf_counter()
             render(grid, cam, mode="frustum", threads=1)

@@ -29,20 +29,15 @@ HERE = Path(__file__).resolve().parent
 log = logging.getLogger("bench_instructions")
 
 CHILD = """
-import importlib.util, os, sys
+import os, sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-if {extension!r}:  # another build of the extension (A/B): imported in place of the installed one
-    spec = importlib.util.spec_from_file_location("sdfbake.renderer._core", {extension!r})
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    sys.modules["sdfbake.renderer._core"] = mod
 sys.path.insert(0, {bench!r})
-import numpy as np, bench_render as br
-from sdfbake.renderer.camera import turntable
-from sdfbake.renderer.turntable import render, stored_bounds
+import bench_render as br
+if {extension!r}:
+    br.use_extension({extension!r})
+from sdfbake.renderer.turntable import render
 g = br.bunny_grid({n})
-lo, hi = stored_bounds(g)
-cam = turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 8, 20.0, 35.0, {size})[1]
+cam = br.bench_camera(g, {size})
 for _ in range({renders}):
     r = render(g, cam, mode="frustum", threads=1)
 print(r.stats["total_queries_per_pixel"])

@@ -25,6 +25,7 @@ import argparse
 import importlib.util
 import logging
 import os
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -59,6 +60,29 @@ def repaired_bunny() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     TMP.mkdir(parents=True, exist_ok=True)
     np.savez(cache, V=V2, F=F2, M=M)
     return V2, F2, M
+
+
+def use_extension(path: str) -> None:
+    """Import another build's `_core*.so` in place of the installed extension (A/B of builds);
+    call before anything imports sdfbake.renderer."""
+    spec = importlib.util.spec_from_file_location("sdfbake.renderer._core", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sys.modules["sdfbake.renderer._core"] = mod
+
+
+def turntable_views(grid, frames: int, size: int) -> list:
+    """A turntable around the grid's stored bounds: 20° elevation, 35° field of view, size²."""
+    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.turntable import stored_bounds
+
+    lo, hi = stored_bounds(grid)
+    return turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), frames, 20.0, 35.0, size)
+
+
+def bench_camera(grid, size: int):
+    """The benchmark's view of a grid: frame 1 of an 8-frame turntable_views."""
+    return turntable_views(grid, 8, size)[1]
 
 
 def bunny_grid(n: int, bits: int = 8):
@@ -149,8 +173,8 @@ def _table(header: list[str], body: list[list]) -> list[str]:
 
 def median_ratio(case: dict, mode: str, th: str) -> str:
     """Embree ÷ ours, median over the rounds (frustum mode only)."""
-    key = f"speedup_vs_embree_{th}_thread{'s' if int(th) > 1 else ''}_median_of_rounds"
-    return f"{case[key]:.2f}×" if mode == "frustum" and key in case else "–"
+    ratio = case.get("speedup_vs_embree_median_of_rounds", {}).get(th)
+    return f"{ratio:.2f}×" if mode == "frustum" and ratio is not None else "–"
 
 
 def markdown(results: dict) -> str:
@@ -205,18 +229,15 @@ def main() -> int:
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from sdfbake.pipeline.atomic import write_json
-    from sdfbake.renderer.camera import turntable
-    from sdfbake.renderer.turntable import render, stored_bounds
+    from sdfbake.renderer.turntable import render
 
     V, F, M = repaired_bunny()
     results = {"cpu_count": os.cpu_count(), "repeats": args.repeats, "cases": [], "turntables": [],
                "tile_sizes": [], "over_relaxation": []}
     for n in args.resolutions:
         grid = bunny_grid(n)
-        lo, hi = stored_bounds(grid)
-        center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
         for size in args.sizes:
-            cam = turntable(center, radius, 8, 20.0, 35.0, size)[1]
+            cam = bench_camera(grid, size)
             anchor = EmbreeAnchor(cam, V, F, M)
             runs = {(mode, th): Best(grid, cam, mode=mode, threads=th) for mode in MODES for th in args.threads}
             if size == max(args.sizes):
@@ -256,10 +277,9 @@ def main() -> int:
             case["speedup_vs_embree_1_thread"] = anchor.best[1] / f1["call_s"]
             # The same ratio round by round (Embree and the tracer ran back to back), median over
             # the rounds: less sensitive to one lucky or unlucky round than the ratio of bests.
-            for th in args.threads:
-                per_round = np.array(anchor.rounds[th]) / np.array(runs[("frustum", th)].calls)
-                case[f"speedup_vs_embree_{th}_thread{'s' if th > 1 else ''}_median_of_rounds"] = float(
-                    np.median(per_round))
+            case["speedup_vs_embree_median_of_rounds"] = {
+                str(th): float(np.median(np.array(anchor.rounds[th]) / np.array(runs[("frustum", th)].calls)))
+                for th in args.threads}
             if "2" in case["modes"]["frustum"]:
                 case["speedup_vs_embree_2_threads"] = anchor.best[2] / case["modes"]["frustum"]["2"]["call_s"]
             results["cases"].append(case)
@@ -276,7 +296,7 @@ def main() -> int:
             anchor.pool.shutdown()
             del runs, anchor
         for mode in MODES:
-            cams = turntable(center, radius, args.frames, 20.0, 35.0, 512)
+            cams = turntable_views(grid, args.frames, 512)
             t0 = time.perf_counter()
             stats = [render(grid, c, mode=mode, threads=0).stats for c in cams]
             results["turntables"].append({

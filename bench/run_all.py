@@ -71,10 +71,11 @@ def targets_table() -> list[str]:
             f"{c['embree']['mrays_per_s']:.2f}" for c in big) + "; the rate moves with the machine)"
         ok = all(c["modes"]["frustum"]["1"]["mrays_per_s_per_core"] >= 10 for c in big)
         rows.append(f"| 3 | ≥ 10 M primary rays/s per core at 1024² | {rays} | {_verdict(ok)} |")
-        def med(c: dict, key: str) -> str:
-            return f" / {c[key]:.2f}×" if key in c else ""
+        def med(c: dict, threads: str) -> str:
+            ratio = c.get("speedup_vs_embree_median_of_rounds", {}).get(threads)
+            return f" / {ratio:.2f}×" if ratio is not None else ""
 
-        emb = ", ".join(f"{c['speedup_vs_embree_1_thread']:.2f}×{med(c, 'speedup_vs_embree_1_thread_median_of_rounds')} "
+        emb = ", ".join(f"{c['speedup_vs_embree_1_thread']:.2f}×{med(c, '1')} "
                         f"({c['resolution']}³, {c['size']}²)" for c in render["cases"])
         ok = all(c["speedup_vs_embree_1_thread"] > 1 for c in render["cases"])
         n_ok, n_all = sum(c["speedup_vs_embree_1_thread"] > 1 for c in render["cases"]), len(render["cases"])
@@ -85,7 +86,7 @@ def targets_table() -> list[str]:
         two = [c for c in render["cases"] if "speedup_vs_embree_2_threads" in c]
         if two:
             emb2 = ", ".join(f"{c['speedup_vs_embree_2_threads']:.2f}×"
-                             f"{med(c, 'speedup_vs_embree_2_threads_median_of_rounds')} "
+                             f"{med(c, '2')} "
                              f"({c['resolution']}³, {c['size']}²)" for c in two)
             ok2 = all(c["speedup_vs_embree_2_threads"] > 1 for c in two)
             rows.append(f"| 3 | (the same, 2 threads each) | {emb2} | {_verdict(ok2) if ok2 else '**not met**'} |")
