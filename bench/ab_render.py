@@ -8,9 +8,6 @@ and depth sum per case, so a change that alters the images shows.
 
     .venv/bin/python bench/ab_render.py OLD.so NEW.so [--rounds 5] [--reps 6] [--out FILE.json]
 
-A build may name its tracer kernel after an @ (`X.so@baseline`, `X.so@x86-64-v3`: the
-SDFBAKE_TRACER_ISA of its processes); without one it runs the best its CPU has.
-
 (Build an older commit's extension with `git worktree add /tmp/old REV && cmake -S /tmp/old
 -B /tmp/old/build -DPython_EXECUTABLE=$PWD/.venv/bin/python && cmake --build /tmp/old/build`.)
 """
@@ -29,21 +26,14 @@ HERE = Path(__file__).resolve().parent
 CASES = [(256, 512), (256, 1024), (512, 512), (512, 1024)]
 
 
-def child(build: str, reps: int) -> dict:
+def child(so: str, reps: int) -> dict:
     """Best frame time (ms), hits and depth sum per case for one build (run in a fresh process)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    so, _, isa = build.partition("@")
-    if isa:
-        os.environ["SDFBAKE_TRACER_ISA"] = isa
     sys.path.insert(0, str(HERE))
     import bench_render as br
 
     br.use_extension(so)
-    from sdfbake.renderer import _core
     from sdfbake.renderer.turntable import render
-
-    if isa and _core.tracer_isa() != isa:
-        raise SystemExit(f"{so}: kernel {isa!r} not available here (runs {_core.tracer_isa()!r})")
 
     out = {}
     for n, size in CASES:
@@ -62,7 +52,7 @@ def child(build: str, reps: int) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("builds", nargs="*", help="_core*.so files, each optionally @KERNEL; the first is the reference")
+    ap.add_argument("builds", nargs="*", help="_core*.so files; the first is the reference")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--reps", type=int, default=6)
     ap.add_argument("--out", help="write the results here (JSON)")

@@ -146,28 +146,18 @@ class Best:
     """Best of several renders of one configuration: keeps the fastest call's stats (and its
     images only for the accuracy comparison), so earlier results do not pin memory."""
 
-    def __init__(self, grid, cam, isa: str = "auto", **kw):
+    def __init__(self, grid, cam, **kw):
         from sdfbake.renderer.turntable import render
 
-        self.render, self.grid, self.cam, self.kw, self.isa = render, grid, cam, kw, isa
-        r = self._render()  # warm up: page in the mmap, build the brick map and tables
+        self.render, self.grid, self.cam, self.kw = render, grid, cam, kw
+        r = render(grid, cam, **kw)  # warm up: page in the mmap, build the brick map and tables
         self.stats, self.mask, self.depth, self.call_s = r.stats, r.mask, r.depth, np.inf
         self.calls: list[float] = []  # every round's call time
         del r
 
-    def _render(self):
-        """One render with this configuration's tracer kernel (the process's choice is restored)."""
-        from sdfbake.renderer import _core
-
-        previous = _core.set_tracer_isa(self.isa)
-        try:
-            return self.render(self.grid, self.cam, **self.kw)
-        finally:
-            _core.set_tracer_isa(previous)
-
     def time(self) -> None:
         t0 = time.perf_counter()
-        r = self._render()
+        r = self.render(self.grid, self.cam, **self.kw)
         call = time.perf_counter() - t0
         self.calls.append(call)
         if call < self.call_s:
@@ -187,21 +177,15 @@ def median_ratio(case: dict, mode: str, th: str) -> str:
     return f"{ratio:.2f}×" if mode == "frustum" and ratio is not None else "–"
 
 
-# The frustum mode once more with the baseline (SSE2) tracer kernel, where the CPU also runs the
-# x86-64-v3 one (what a machine without AVX2 gets; the images are the same).
-BASELINE_KERNEL = "frustum-baseline"
-MODE_LABELS = {BASELINE_KERNEL: "frustum, baseline kernel"}
-
-
 def markdown(results: dict) -> str:
     body = []
     for c in results["cases"]:
         sphere_q = c["modes"]["sphere"]["1"]["total_queries_per_pixel"]
         grid, image = f"{c['resolution']}³", f"{c['size']}²"
-        for mode in c["modes"]:
+        for mode in MODES:
             for th, s in c["modes"][mode].items():
                 emb = c["embree"]["seconds_by_threads"].get(th)
-                body.append([grid, image, MODE_LABELS.get(mode, mode), th, f"{s['frustum_queries_per_pixel']:.2f}",
+                body.append([grid, image, mode, th, f"{s['frustum_queries_per_pixel']:.2f}",
                              f"{s['pixel_queries_per_pixel']:.2f}", f"{s['total_queries_per_pixel']:.2f}",
                              f"{s['cell_steps_per_pixel']:.2f}", f"{1e3 * s['call_s']:.1f} ({1e3 * s['wall_s']:.1f})",
                              f"{s['mrays_per_s_per_core']:.2f}", f"{sphere_q / s['total_queries_per_pixel']:.2f}×",
@@ -215,9 +199,6 @@ def markdown(results: dict) -> str:
                    "call ms (wall)", "Mrays/s/core", "vs sphere (queries)", "vs Embree, same threads (best ÷ best)",
                    "vs Embree (median of per-round ratios)"],
                   body)[1:]
-    if results.get("tracer_isa"):
-        rows = [f"Tracer kernel: {results['tracer_isa']} (of {', '.join(results['tracer_isas'])}), "
-                "every row without a kernel named.", ""] + rows
     rows += _table(["grid", "mode", "frames", "size", "seconds (wall, all cores)", "trace seconds", "pixel q/px",
                     "total q/px"],
                    [[f"{t['resolution']}³", t["mode"], t["frames"], f"{t['size']}²", f"{t['seconds']:.2f}",
@@ -248,21 +229,17 @@ def main() -> int:
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from sdfbake.pipeline.atomic import write_json
-    from sdfbake.renderer import _core
     from sdfbake.renderer.turntable import render
 
     V, F, M = repaired_bunny()
     results = {"cpu_count": os.cpu_count(), "repeats": args.repeats, "cases": [], "turntables": [],
-               "tile_sizes": [], "over_relaxation": [], "tracer_isa": _core.tracer_isa(),
-               "tracer_isas": _core.tracer_isas()}
+               "tile_sizes": [], "over_relaxation": []}
     for n in args.resolutions:
         grid = bunny_grid(n)
         for size in args.sizes:
             cam = bench_camera(grid, size)
             anchor = EmbreeAnchor(cam, V, F, M)
             runs = {(mode, th): Best(grid, cam, mode=mode, threads=th) for mode in MODES for th in args.threads}
-            if _core.tracer_isa() != "baseline":
-                runs[(BASELINE_KERNEL, 1)] = Best(grid, cam, isa="baseline", mode="frustum", threads=1)
             if size == max(args.sizes):
                 for ts in args.tile_sizes:
                     runs[("tile", ts)] = Best(grid, cam, mode="frustum", threads=1, tile_size=ts)
@@ -277,8 +254,10 @@ def main() -> int:
                                "seconds_by_threads": {str(k): v for k, v in anchor.best.items()},
                                "raygen_seconds": anchor.raygen_seconds,
                                "timed": "scene.run only, float32 rays; 2 threads: two halves of the rays"}}
-            for (mode, th), r in runs.items():
-                if mode in MODES or mode == BASELINE_KERNEL:
+            for mode in MODES:
+                case["modes"][mode] = {}
+                for th in args.threads:
+                    r = runs[(mode, th)]
                     s = {k: v for k, v in r.stats.items() if k != "histogram"}
                     s["mrays_per_s_per_core"] = size * size / s["call_s"] / 1e6 / th
                     both = (r.mask == 1) & anchor.hit
@@ -286,7 +265,7 @@ def main() -> int:
                     s["depth_p99_voxels_vs_embree"] = float(
                         np.percentile(np.abs(r.depth[both] - anchor.depth[both]), 99) / grid.voxel_size
                     ) if both.any() else None
-                    case["modes"].setdefault(mode, {})[str(th)] = s
+                    case["modes"][mode][str(th)] = s
                     log.info("%d³ %d² %-7s %d thr: %.2f frustum + %.2f pixel = %.2f q/px, %.1f ms call "
                              "(%.1f wall), %.2f Mrays/s/core (embree %.1f ms)", n, size, mode, th,
                              s["frustum_queries_per_pixel"], s["pixel_queries_per_pixel"],

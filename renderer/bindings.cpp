@@ -6,7 +6,6 @@
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/array.h>
 #include <nanobind/stl/string.h>
-#include <nanobind/stl/vector.h>
 
 #include <array>
 #include <map>
@@ -247,7 +246,6 @@ void add_tracer_bindings(nb::module_& m) {
             d["cell_steps"] = st.cell_steps;
             d["hits"] = st.hits;
             d["wall_s"] = st.wall_s;
-            d["isa"] = st.isa;
             return d;
         },
         "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "bits"_a = 0, "eye"_a, "target"_a,
@@ -265,22 +263,7 @@ void add_tracer_bindings(nb::module_& m) {
         "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
         "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries, cell_steps,\n"
-        "ao_queries, frustums, hits, wall_s, isa (the kernel that ran: tracer_isa()).");
-
-    m.def("tracer_isas", &sdfbake::tracer_isas,
-          "The tracer kernels this CPU runs: 'baseline' (SSE2) and, on x86-64 with AVX2/BMI2, 'x86-64-v3'.");
-    m.def("tracer_isa", &sdfbake::tracer_isa, "The tracer kernel render() uses now.");
-    m.def(
-        "set_tracer_isa",
-        [](const std::string& name) {
-            const std::string previous = sdfbake::tracer_isa();
-            if (std::string err = sdfbake::set_tracer_isa(name); !err.empty()) throw nb::value_error(err.c_str());
-            return previous;
-        },
-        "name"_a,
-        "Use kernel `name` ('baseline', 'x86-64-v3' or 'auto': the best) from now on, in this process;\n"
-        "returns the previous one. The images are bitwise the same; for tests and benchmarks.\n"
-        "The environment variable SDFBAKE_TRACER_ISA sets the starting choice.");
+        "ao_queries, frustums, hits, wall_s.");
 
     m.def(
         "sample",

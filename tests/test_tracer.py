@@ -264,57 +264,6 @@ def test_threads_bitwise_identical(sphere_grid, mode):
     assert a["frustum_queries"] == b["frustum_queries"]
 
 
-def test_tracer_isa_choice():
-    assert _core.tracer_isas()[0] == "baseline"
-    assert _core.tracer_isa() in _core.tracer_isas()
-    with pytest.raises(ValueError, match="unknown tracer instruction set 'avx9000'"):
-        _core.set_tracer_isa("avx9000")
-    assert _core.set_tracer_isa("auto") == _core.tracer_isa() == _core.tracer_isas()[-1]
-    # the environment variable picks the kernel a process starts with
-    import os
-    import subprocess
-    import sys
-
-    code = "from sdfbake.renderer import _core; print(_core.tracer_isa())"
-    env = dict(os.environ, SDFBAKE_TRACER_ISA="baseline")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "baseline"
-
-
-@pytest.mark.skipif("x86-64-v3" not in _core.tracer_isas(), reason="this CPU runs only the baseline kernel")
-@pytest.mark.parametrize("mode", ["frustum", "pixel", "sphere"])
-@pytest.mark.parametrize("interpolation", ["trilinear", "tetrahedral"])
-def test_kernels_bitwise_identical(sphere_grid, box_grid, bunny_grid, mode, interpolation):
-    """The x86-64-v3 kernel (AVX2, no FMA) renders exactly what the baseline one does; the rest of
-    the suite runs the best kernel of the machine, so this also carries it to the baseline."""
-    from sdfbake.renderer.turntable import stored_bounds
-
-    lo, hi = stored_bounds(bunny_grid)
-    center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
-    from sdfbake.renderer.camera import turntable
-
-    scenes = [(sphere_grid, CAMERAS["perspective"], {"ao": True}),
-              (sphere_grid, CAMERAS["orthographic"], {"offset": 0.05}),
-              (box_grid, CAMERAS["perspective"], {}),
-              (bunny_grid, turntable(center, radius, 8, 20.0, 35.0, 256)[3], {"ao": True})]
-    previous = _core.tracer_isa()
-    try:
-        for grid, cam, kw in scenes:
-            out = {}
-            for isa in ("baseline", "x86-64-v3"):
-                _core.set_tracer_isa(isa)
-                out[isa] = render(grid, cam, mode=mode, interpolation=interpolation, threads=2, **kw)
-                assert out[isa]["isa"] == isa
-            a, b = out["baseline"], out["x86-64-v3"]
-            assert a["mask"].any()
-            for key in ("rgb", "depth", "normal", "mask", "queries", "histogram"):
-                assert a[key].tobytes() == b[key].tobytes(), key
-            for key in ("frustum_queries", "pixel_queries", "cell_steps", "frustums"):
-                assert a[key] == b[key], key
-    finally:
-        _core.set_tracer_isa(previous)
-
-
 def test_offset_grows_the_sphere(sphere_grid):
     cam = CAMERAS["perspective"]
     out = render(sphere_grid, cam, offset=0.05)

@@ -61,7 +61,6 @@ struct RenderStats {
     uint64_t cell_steps = 0;       ///< fast modes: cells the per-pixel DDA crossed (a bit test
                                    ///< each; those that may hold the surface are also queries)
     double wall_s = 0;             ///< tracing + shading, seconds
-    std::string isa;               ///< the kernel that rendered (tracer_isa())
     std::vector<uint64_t> histogram = std::vector<uint64_t>(kQueryHistogramBins, 0);  ///< pixel-level queries per pixel
 };
 
@@ -148,16 +147,6 @@ private:
 /// brick_offset and brick_scale stay unchanged while the cache lives.
 std::string render(const GridView& grid, const Camera& camera, const RenderOptions& options,
                    RenderImages& images, RenderStats& stats, TraceCache* cache = nullptr);
-
-/// The tracer is compiled twice, for baseline x86-64 (SSE2) and for x86-64-v3 (AVX2, BMI1/2,
-/// LZCNT, POPCNT; no FMA, so the images are bitwise the same), and render() runs the best one
-/// the CPU has (elsewhere than x86-64 only the baseline). tracer_isas(): the kernels this CPU
-/// runs; tracer_isa(): the one in use. The environment variable SDFBAKE_TRACER_ISA (read on
-/// first use: baseline, x86-64-v3 or auto) or set_tracer_isa() choose another; set_tracer_isa
-/// returns an error message (empty on success) for an unknown or unsupported name.
-std::vector<std::string> tracer_isas();
-std::string tracer_isa();
-std::string set_tracer_isa(const std::string& name);
 
 /// The frustum step: a frustum whose cross-section at centre-ray parameter t is a disk of radius
 /// ρ(t) = a + k t (k = tan of the bounding cone's half-angle, a = its radius at t = 0, both ≥ 0)
