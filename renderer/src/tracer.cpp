@@ -414,6 +414,21 @@ std::shared_ptr<const BrickMap> cached_brick_map(const GridView& g, float offset
     return m;
 }
 
+/// A ball free of the rendered surface (a frustum's last query): centre p, radius r (r ≤ 0:
+/// none). Every ball inside it is free too, which lets a frustum's children and pixels start
+/// past the parent's stop without a query of their own.
+struct Ball {
+    float p[3] = {0, 0, 0};
+    float r = -1;
+    /// How far a point x may move in any direction and stay inside (≤ 0: not inside). The
+    /// margin covers the float error of the distance.
+    float reach(const float x[3]) const {
+        const float d0 = x[0] - p[0], d1 = x[1] - p[1], d2 = x[2] - p[2];
+        const float dist = std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+        return r - dist - 1e-4f * (1 + dist);
+    }
+};
+
 struct Hit {
     bool hit = false;
     float t = kInf;   // voxel units
@@ -1278,9 +1293,15 @@ private:
     }
 
     // ---- shading ----------------------------------------------------------------------
-    void trace_and_shade(int px, int py, float t_start, TileCounters& tc) const {
+    /// Pixel (px, py) traced from t_start, or further where `free_ball` holds the ray's point
+    /// at t_start (the segment up to the ball's surface is free).
+    void trace_and_shade(int px, int py, float t_start, TileCounters& tc, const Ball& free_ball = Ball()) const {
         float o[3], d[3];
         pixel_voxel_ray(px, py, o, d);
+        if (free_ball.r > 0) {
+            const float p[3] = {o[0] + t_start * d[0], o[1] + t_start * d[1], o[2] + t_start * d[2]};
+            t_start += std::max(free_ball.reach(p), 0.0f);
+        }
         uint32_t q = 0;
         const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, t_start, q, tc);
         Staging& img = *tc.out;
@@ -1327,11 +1348,14 @@ private:
         int x0, y0, x1, y1;
         float oc[3], dc[3], a0, k;  // voxel_cone
         float t, tq;                // proven empty up to t; the next query point
+        Ball last;                  // the last ball that reached back to t (passed to children)
         int steps;
         enum { kGoing, kStopped, kMissed } state;
     };
 
-    void march_begin(March& m, int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
+    /// Frustum [x0, x1) × [y0, y1) from t; where the parent's free ball holds its centre point
+    /// at t, its first step comes from the ball inside that one (no query).
+    void march_begin(March& m, int x0, int y0, int x1, int y1, float t, const Ball& parent, TileCounters& tc) const {
         ++tc.frustums;
         m.x0 = x0, m.y0 = y0, m.x1 = x1, m.y1 = y1;
         voxel_cone(x0, y0, x1, y1, m.oc, m.dc, m.a0, m.k);
@@ -1346,6 +1370,17 @@ private:
         m.t = m.tq = std::max(t, t_box - kNudge);
         m.steps = 0;
         m.state = March::kGoing;
+        m.last = Ball();
+        if (parent.r > 0) {
+            float p[3];
+            for (int a = 0; a < 3; ++a) p[a] = m.oc[a] + m.t * m.dc[a];
+            const float dt = frustum_step(parent.reach(p), m.a0, m.k, m.t);
+            if (dt > 0) {
+                m.tq = m.t + opt_.over_relaxation * dt;
+                m.t += dt;
+                m.last = parent;
+            }
+        }
     }
 
     /// One query of the march. Over-relaxed stepping (Keinert et al. 2014, "Enhanced sphere
@@ -1373,6 +1408,8 @@ private:
             return;
         }
         m.t = m.tq;  // empty up to tq (covered, or tq was t)
+        for (int a = 0; a < 3; ++a) m.last.p[a] = p[a];
+        m.last.r = R;
         if (near) {
             m.state = March::kStopped;
             return;
@@ -1385,19 +1422,20 @@ private:
     /// Recursive frustum tracing of pixels [x0, x1) × [y0, y1) from t (the tile: one frustum).
     void frustum(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
         const int rect[4] = {x0, y0, x1, y1};
-        march_all(&rect, 1, t, tc);
+        march_all(&rect, 1, t, Ball(), tc);
     }
 
     /// Frustums for rectangles {x0, y0, x1, y1} (single pixels are traced at once), all from t.
     /// Their marches are independent chains of queries (each query waits for the last one's
     /// result): stepping them in turn lets the core overlap them.
-    void march_all(const int (*rects)[4], int n_rects, float t, TileCounters& tc) const {
+    /// parent: the free ball the rectangles' frustum stopped with (r ≤ 0: none).
+    void march_all(const int (*rects)[4], int n_rects, float t, const Ball& parent, TileCounters& tc) const {
         March m[4];
         int n = 0;
         for (int r = 0; r < n_rects; ++r) {
             const int x0 = rects[r][0], y0 = rects[r][1], x1 = rects[r][2], y1 = rects[r][3];
-            if (x1 - x0 == 1 && y1 - y0 == 1) trace_and_shade(x0, y0, t, tc);
-            else march_begin(m[n++], x0, y0, x1, y1, t, tc);
+            if (x1 - x0 == 1 && y1 - y0 == 1) trace_and_shade(x0, y0, t, tc, parent);
+            else march_begin(m[n++], x0, y0, x1, y1, t, parent, tc);
         }
         for (bool going = true; going;) {
             going = false;
@@ -1421,15 +1459,15 @@ private:
         // (bit tests), which costs less than the 2×2 level's queries near the surface.
         if (m.x1 - m.x0 <= 4 && m.y1 - m.y0 <= 4 && m.a0 + m.k * m.t < kWalkBelow) {
             for (int y = m.y0; y < m.y1; ++y)
-                for (int x = m.x0; x < m.x1; ++x) trace_and_shade(x, y, m.t, tc);
+                for (int x = m.x0; x < m.x1; ++x) trace_and_shade(x, y, m.t, tc, m.last);
             return;
         }
-        split(m.x0, m.y0, m.x1, m.y1, m.t, tc);
+        split(m.x0, m.y0, m.x1, m.y1, m.t, m.last, tc);
     }
 
     /// The (up to 4) children of [x0, x1) × [y0, y1) (2 when one side is a single pixel),
     /// starting where the parent stopped: its frustum up to t is free.
-    void split(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
+    void split(int x0, int y0, int x1, int y1, float t, const Ball& parent, TileCounters& tc) const {
         const int xm = (x1 - x0) > 1 ? (x0 + x1) / 2 : x1, ym = (y1 - y0) > 1 ? (y0 + y1) / 2 : y1;
         int kids[4][4];
         int n = 0;
@@ -1439,7 +1477,7 @@ private:
             ++n;
         };
         add(x0, y0, xm, ym), add(xm, y0, x1, ym), add(x0, ym, xm, y1), add(xm, ym, x1, y1);
-        march_all(kids, n, t, tc);
+        march_all(kids, n, t, parent, tc);
     }
 
     /// Pixels [x0, x1) × [y0, y1) miss (no queries): row by row.
