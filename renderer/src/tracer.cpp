@@ -414,8 +414,8 @@ std::shared_ptr<const BrickMap> cached_brick_map(const GridView& g, float offset
     return m;
 }
 
-/// A ball free of the rendered surface (a frustum's last query): centre p, radius r (r ≤ 0:
-/// none). Every ball inside it is free too, which lets a frustum's children and pixels start
+/// A ball free of the rendered surface (a frustum query's, one that reached back to the
+/// proven t): centre p, radius r (r ≤ 0: none). Every ball inside it is free too, which lets a frustum's children and pixels start
 /// past the parent's stop without a query of their own.
 struct Ball {
     float p[3] = {0, 0, 0};
@@ -737,6 +737,7 @@ private:
     }
 
     float ball(const float p[3]) const {
+        // In the closed domain box (most queries): the projection below would be p itself.
         if (p[0] >= 0 && p[0] <= n_ && p[1] >= 0 && p[1] <= n_ && p[2] >= 0 && p[2] <= n_) return inside_ball(p);
         float out = 0;
         float pc[3];  // p projected onto the domain box
