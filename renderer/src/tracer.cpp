@@ -427,6 +427,18 @@ struct Ball {
         const float dist = std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
         return r - dist - 1e-4f * (1 + dist);
     }
+    /// How far a point x may move along the unit direction d and stay inside (0 where x is not
+    /// inside): the ray's exit from the ball shrunk by 1e-4 (1 + r), which is ≥ r − |x − p| less
+    /// that margin, and longer for a ray that does not head away from the centre. Near a tangent
+    /// the root is ill-conditioned along the ray but not across it: the point stays in the ball.
+    float exit_along(const float x[3], const float d[3]) const {
+        const float e0 = x[0] - p[0], e1 = x[1] - p[1], e2 = x[2] - p[2];
+        const float rr = r - 1e-4f * (1 + r);
+        const float c = e0 * e0 + e1 * e1 + e2 * e2 - rr * rr;  // < 0: x inside
+        if (!(rr > 0 && c < 0)) return 0;
+        const float b = e0 * d[0] + e1 * d[1] + e2 * d[2];
+        return -b + std::sqrt(b * b - c);  // the larger root of s² + 2 b s + c = 0
+    }
 };
 
 struct Hit {
@@ -1295,13 +1307,13 @@ private:
 
     // ---- shading ----------------------------------------------------------------------
     /// Pixel (px, py) traced from t_start, or further where `free_ball` holds the ray's point
-    /// at t_start (the segment up to the ball's surface is free).
+    /// at t_start (the segment up to where the ray leaves the ball is free).
     void trace_and_shade(int px, int py, float t_start, TileCounters& tc, const Ball& free_ball = Ball()) const {
         float o[3], d[3];
         pixel_voxel_ray(px, py, o, d);
         if (free_ball.r > 0) {
             const float p[3] = {o[0] + t_start * d[0], o[1] + t_start * d[1], o[2] + t_start * d[2]};
-            t_start += std::max(free_ball.reach(p), 0.0f);
+            t_start += free_ball.exit_along(p, d);
         }
         uint32_t q = 0;
         const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, t_start, q, tc);
