@@ -469,6 +469,26 @@ def test_brick_map_follows_arrays_edited_in_place(sphere_grid):
     assert again["depth"].tobytes() == before["depth"].tobytes()
 
 
+def test_brick_map_follows_brick_arrays_edited_in_place(sphere_grid, box_grid):
+    """Which stored bricks are empty (every sample above the surface: the walk leaves them like
+    far cells) depends on the bricks' codes, offsets and scales, so the map's cache key covers
+    them too: bricks lifted clear of the surface, rendered, and put back render as before (a
+    map kept from the lifted bricks would show nothing)."""
+    cam = CAMERAS["perspective"]
+    before = render(sphere_grid, cam, mode="frustum")
+    assert before["mask"].any()
+    tensors = {k: np.array(v, copy=True) for k, v in sphere_grid.tensors.items()}
+    grid = SimpleNamespace(**{**vars(sphere_grid), "tensors": tensors})
+    render(box_grid, cam, mode="frustum")  # another grid's map in the cache
+    tensors["brick_offset"][...] += np.float32(1000 * sphere_grid.voxel_size)  # all bricks empty
+    lifted = render(grid, cam, mode="frustum")
+    assert not lifted["mask"].any()
+    tensors["brick_offset"][...] = sphere_grid.tensors["brick_offset"]
+    again = render(grid, cam, mode="frustum")
+    assert again["depth"].tobytes() == before["depth"].tobytes()
+    assert again["queries"].tobytes() == before["queries"].tobytes()
+
+
 @pytest.mark.parametrize("which", ["sphere", "box", "bunny"])
 def test_brick_gradient_bound_is_a_lipschitz_bound(which, sphere_grid, box_grid, bunny_grid):
     """Brute force: for random point pairs inside one stored brick, the interpolant (both

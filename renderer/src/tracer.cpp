@@ -247,11 +247,15 @@ namespace {
 /// whole closed cell box. They replace the tile → node → brick walk in the hot loop.
 struct BrickMap {
     int nb = 0, nt = 0;
-    std::vector<int32_t> brick;    // (nb, nb, nb) stored brick index, −1: none
-    std::vector<float> clear;      // (nb, nb, nb) no brick: clearance on the closed cell box;
-                                   //   kInsideSolid where the far bound says "inside the solid"
+    std::vector<int32_t> brick;    // (nb, nb, nb) stored brick index, −1: none, −2 − b: stored
+                                   //   brick b with every sample above the surface (empty)
+    std::vector<float> clear;      // (nb, nb, nb) no brick or empty: clearance on the closed cell
+                                   //   box; kInsideSolid where the far bound says "inside the solid"
     std::vector<float> tile_clear; // (T, T, T) far tiles: the same on the tile box; −1: not far
 };
+
+/// A brick map entry's stored brick (empty or not), −1 where there is none.
+inline int stored_brick(int32_t entry) { return entry <= -2 ? -2 - entry : entry; }
 
 /// Lower envelope of parabolas (q − p)² + f[p]: out[q] = min_p of it (Felzenszwalb–Huttenlocher).
 /// v, z: scratch of n and n + 1 entries.
@@ -321,16 +325,38 @@ std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset,
                             m->clear[cell] = b >= 0 ? 0.0f : far_clear(half_to_float(g.node_value[slot]) * inv_h);
                         }
             }
-    // Distance from each cell's box to the nearest stored brick's box, in cells: the Euclidean
-    // distance transform (separable) of the stored mask dilated by one cell — along an axis the
-    // gap between boxes i and j is max(|i − j| − 1, 0), the distance from i to the dilated j.
-    // Integer-valued doubles (exact); `big` exceeds every real squared distance.
+    // Empty stored bricks: no sample may be ≤ 0 (Sampler::surface_codes, the surface-cell masks'
+    // test), so neither interpolant reaches zero in them — they hold no rendered surface and the
+    // walk leaves them like far cells. Their box's clearance from the samples' minimum V (offset
+    // subtracted): d(x) ≥ I(x) − e − spread(x) ≥ V − e − √3/2 on the box, d(q) ≤ offset + E on
+    // the surface (docs/TRACING.md "Brick map").
+    const Sampler sampler(g);
+    for (size_t c = 0; c < cells; ++c) {
+        const int b = m->brick[c];
+        if (b < 0) continue;
+        const float off = sampler.brick_offset_voxels(b) - offset;
+        int lo, hi, cmin, cmax;
+        sampler.surface_codes(b, off, lo, hi);
+        sampler.code_range(b, cmin, cmax);
+        if (hi >= lo && cmax >= lo && cmin <= hi) continue;  // a sample may be ≤ 0
+        const double sc = sampler.brick_scale_voxels(b);
+        const double v = double(off) + sc * (sc > 0 ? cmin : cmax);
+        const double bound = v * (1 - 1e-6) - 1e-6 - sampler.brick_quant_error(b) - kSqrtHalf3 - e_max;
+        m->brick[c] = -2 - b;
+        m->clear[c] = float(std::max(bound, 0.0));
+    }
+    // Distance from each cell's box to the nearest box that can hold a hit (a stored brick that is
+    // not empty, or a far cell inside the solid), in cells: the Euclidean distance transform
+    // (separable) of that mask dilated by one cell — along an axis the gap between boxes i and j
+    // is max(|i − j| − 1, 0), the distance from i to the dilated j. Integer-valued doubles
+    // (exact); `big` exceeds every real squared distance.
     const double big = 3.0 * (nb + 2) * (nb + 2);
     std::vector<double> f(cells, big);
     for (int x = 0; x < nb; ++x)
         for (int y = 0; y < nb; ++y)
             for (int z = 0; z < nb; ++z) {
-                if (m->brick[index(x, y, z)] < 0) continue;
+                const size_t c = index(x, y, z);
+                if (m->brick[c] < 0 && !(m->brick[c] == -1 && m->clear[c] < 0)) continue;
                 for (int i = std::max(x - 1, 0); i <= std::min(x + 1, nb - 1); ++i)
                     for (int j = std::max(y - 1, 0); j <= std::min(y + 1, nb - 1); ++j)
                         for (int k = std::max(z - 1, 0); k <= std::min(z + 1, nb - 1); ++k) f[index(i, j, k)] = 0;
@@ -397,8 +423,12 @@ std::shared_ptr<const BrickMap> cached_brick_map(const GridView& g, float offset
     key = hash_bytes(g.tile_value, nt3 * sizeof(float), key);
     key = hash_bytes(g.node_child, slots * sizeof(int32_t), key);
     key = hash_bytes(g.node_value, slots * sizeof(uint16_t), key);
+    // the bricks too: which of them are empty depends on their codes, offsets and scales
+    key = hash_bytes(g.brick_data, size_t(g.n_bricks) * 729 * size_t(g.bits / 8), key);
+    key = hash_bytes(g.brick_offset, size_t(g.n_bricks) * sizeof(float), key);
+    key = hash_bytes(g.brick_scale, size_t(g.n_bricks) * sizeof(float), key);
     const float params[3] = {offset, e_max, float(g.voxel_size)};
-    const int dims[2] = {g.resolution, g.tiles};
+    const int dims[3] = {g.resolution, g.tiles, g.bits};
     key = hash_bytes(params, sizeof(params), key);
     key = hash_bytes(dims, sizeof(dims), key);
     static std::mutex mutex;
@@ -512,6 +542,7 @@ uint32_t next_stamp() {
 
 /// One BrickInfo table: for one grid's bricks and one render offset.
 struct BrickTable {
+    std::shared_ptr<const BrickMap> map;       // a TraceCache's: built once with the table
     std::unique_ptr<void, PoolDeleter> block;  // the masks, then the infos
     BrickMask* mask = nullptr;
     BrickInfo* info = nullptr;
@@ -530,17 +561,23 @@ struct TraceCacheState {
     std::mutex mutex;
     const void* brick_data = nullptr;
     const float *brick_offset = nullptr, *brick_scale = nullptr;
-    int n_bricks = -1, bits = 0;
+    const void *tile_child = nullptr, *tile_value = nullptr, *node_child = nullptr, *node_value = nullptr;
+    int n_bricks = -1, n_nodes = -1, bits = 0, resolution = 0, tiles = 0;
     double voxel_size = 0;
     std::vector<std::shared_ptr<BrickTable>> tables;  // most recent last, a few offsets
 
-    std::shared_ptr<BrickTable> table(const GridView& g, float offset) {
+    /// The tables (and brick map) of grid g at this offset; e_max: E of docs/TRACING.md.
+    std::shared_ptr<BrickTable> table(const GridView& g, float offset, float e_max) {
         std::lock_guard<std::mutex> lock(mutex);
         if (brick_data != g.brick_data || brick_offset != g.brick_offset || brick_scale != g.brick_scale ||
-            n_bricks != g.n_bricks || bits != g.bits || voxel_size != g.voxel_size) {
+            tile_child != g.tile_child || tile_value != g.tile_value || node_child != g.node_child ||
+            node_value != g.node_value || n_bricks != g.n_bricks || n_nodes != g.n_nodes || bits != g.bits ||
+            resolution != g.resolution || tiles != g.tiles || voxel_size != g.voxel_size) {
             tables.clear();
             brick_data = g.brick_data, brick_offset = g.brick_offset, brick_scale = g.brick_scale;
-            n_bricks = g.n_bricks, bits = g.bits, voxel_size = g.voxel_size;
+            tile_child = g.tile_child, tile_value = g.tile_value, node_child = g.node_child, node_value = g.node_value;
+            n_bricks = g.n_bricks, n_nodes = g.n_nodes, bits = g.bits, resolution = g.resolution, tiles = g.tiles;
+            voxel_size = g.voxel_size;
         }
         for (size_t i = 0; i < tables.size(); ++i)
             if (tables[i]->offset == offset) {
@@ -550,6 +587,7 @@ struct TraceCacheState {
                 return t;
             }
         tables.push_back(std::make_shared<BrickTable>(g.n_bricks, offset));
+        tables.back()->map = build_brick_map(g, offset, e_max);
         if (tables.size() > 4) tables.erase(tables.begin());
         return tables.back();
     }
@@ -579,11 +617,13 @@ public:
             footprint0_ = 0;
             footprint_slope_ = float(2 * std::tan(cam.fov_deg * M_PI / 360.0) / cam.height);
         }
-        map_ = cached_brick_map(g, offset_, e_max_);
+        // A TraceCache's grid (arrays that cannot change) keeps its map with its tables; other
+        // grids get the map of the arrays' contents.
+        table_ = cache ? cache->state().table(g, offset_, e_max_) : std::make_shared<BrickTable>(g.n_bricks, offset_);
+        map_ = cache ? table_->map : cached_brick_map(g, offset_, e_max_);
         nb_ = map_->nb;
         brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
         boundary_clearance_ = compute_boundary_clearance();
-        table_ = cache ? cache->state().table(g, offset_) : std::make_shared<BrickTable>(g.n_bricks, offset_);
         mask_ = table_->mask, info_ = table_->info, stamp_ = table_->stamp;
         brick_bytes_ = 729 * size_t(g.bits / 8);
         // Largest centre-ray parameter at which the frustum can still meet the domain.
@@ -781,6 +821,7 @@ private:
         // The segment to a surface point first leaves the closed box, whose points all have
         // clearance ≥ c: |p − q| ≥ dist(p, ∂box) + c.
         float r = inner_distance(p, base, 8.0f) + c;
+        if (b <= -2) return std::max(r, sample_bound(-2 - b, base, p));  // an empty brick (in a node tile)
         const float tcl = tile_clear_[tile_index(bx, by, bz)];
         if (tcl >= 0) {
             const float tlo[3] = {float((bx >> 3) * 64), float((by >> 3) * 64), float((bz >> 3) * 64)};
@@ -856,6 +897,21 @@ private:
         const float via_d_max = v - e - e_max_;
         if (!(via_d_max > via_lipschitz)) return via_lipschitz;
         return std::max(via_d_max - corner_spread(f[0], f[1], f[2]), via_lipschitz);
+    }
+
+    /// Bound (1) of brick_clearance alone (valid anywhere: it rests on the 1-Lipschitz d), for
+    /// a point p in stored brick b.
+    float sample_bound(int b, const float base[3], const float p[3]) const {
+        int l[3];
+        float f[3], c[8];
+        for (int a = 0; a < 3; ++a) {
+            const float x = std::min(std::max(p[a] - base[a], 0.0f), 8.0f);
+            l[a] = std::min(int(x), 7);
+            f[a] = x - float(l[a]);
+        }
+        s_.corners(b, l[0], l[1], l[2], c);
+        const float v = interp(c, f) - offset_;
+        return v - s_.brick_quant_error(b) - e_max_ - corner_spread(f[0], f[1], f[2]);
     }
 
     float interp(const float c[8], const float f[3]) const {
@@ -1095,7 +1151,7 @@ private:
             const float t_out = std::min(std::min(tmax[0], tmax[1]), std::min(tmax[2], t_end));
             const size_t key = cell_index(cell[0] >> 3, cell[1] >> 3, cell[2] >> 3);
             if (key != brick_key) {  // the brick is looked up once per brick, not per cell
-                b = brick_[key];
+                b = stored_brick(brick_[key]);  // plain sphere tracing walks empty bricks too
                 brick_key = key;
                 if (b >= 0) off = s_.brick_offset_voxels(b) - offset_, sc = s_.brick_scale_voxels(b);
             }

@@ -266,19 +266,8 @@ public:
     /// cells whose interpolant can reach zero, since either interpolant stays within its
     /// corners' range on a cell.
     void surface_cells(int b, float off, uint64_t mask[8]) const {
-        const double sc = double(brick_scale_voxels(b));
-        const double qmax = g_.bits == 8 ? 255.0 : 65535.0;
-        int lo = 0, hi = -1;  // codes in [lo, hi] are ≤ 0
-        if (sc == 0) {
-            if (off <= 0) hi = int(qmax);
-        } else {
-            // float evaluation error of off + sc · code, in codes, plus one for the floor
-            const double slack = (std::fabs(double(off)) + std::fabs(sc) * qmax) * 3e-7 / std::fabs(sc) + 1;
-            const double x = -double(off) / sc;  // the real threshold, in codes
-            if (sc > 0) hi = int(std::min(std::max(std::floor(x + slack), -1.0), qmax));
-            else lo = int(std::min(std::max(std::ceil(x - slack), 0.0), qmax + 1)), hi = int(qmax);
-            if (lo > int(qmax)) hi = -1;
-        }
+        int lo, hi;
+        surface_codes(b, off, lo, hi);
         if (hi < lo) {  // no sample can be ≤ 0: no cell may hold the surface
             for (int i = 0; i < 8; ++i) mask[i] = 0;
             return;
@@ -287,6 +276,39 @@ public:
             cell_mask(static_cast<const uint8_t*>(g_.brick_data) + int64_t(b) * 729, uint8_t(lo), uint8_t(hi), mask);
         else
             cell_mask(static_cast<const uint16_t*>(g_.brick_data) + int64_t(b) * 729, uint16_t(lo), uint16_t(hi), mask);
+    }
+
+    /// The codes [lo, hi] of brick b whose value off + scale · code (voxel units) may be ≤ 0,
+    /// with float rounding of the threshold counted as ≤ 0 (hi < lo: none).
+    void surface_codes(int b, float off, int& lo, int& hi) const {
+        const double sc = double(brick_scale_voxels(b));
+        const double qmax = g_.bits == 8 ? 255.0 : 65535.0;
+        lo = 0, hi = -1;
+        if (sc == 0) {
+            if (off <= 0) hi = int(qmax);
+            return;
+        }
+        // float evaluation error of off + sc · code, in codes, plus one for the floor
+        const double slack = (std::fabs(double(off)) + std::fabs(sc) * qmax) * 3e-7 / std::fabs(sc) + 1;
+        const double x = -double(off) / sc;  // the real threshold, in codes
+        if (sc > 0) hi = int(std::min(std::max(std::floor(x + slack), -1.0), qmax));
+        else lo = int(std::min(std::max(std::ceil(x - slack), 0.0), qmax + 1)), hi = int(qmax);
+        if (lo > int(qmax)) hi = -1;
+    }
+
+    /// Smallest and largest code of brick b's samples.
+    void code_range(int b, int& lo, int& hi) const {
+        if (g_.bits == 8) {
+            const uint8_t* q = static_cast<const uint8_t*>(g_.brick_data) + int64_t(b) * 729;
+            uint8_t a = 255, z = 0;
+            for (int i = 0; i < 729; ++i) a = std::min(a, q[i]), z = std::max(z, q[i]);
+            lo = a, hi = z;
+        } else {
+            const uint16_t* q = static_cast<const uint16_t*>(g_.brick_data) + int64_t(b) * 729;
+            uint16_t a = 65535, z = 0;
+            for (int i = 0; i < 729; ++i) a = std::min(a, q[i]), z = std::max(z, q[i]);
+            lo = a, hi = z;
+        }
     }
 
 private:
