@@ -252,6 +252,8 @@ struct BrickMap {
     std::vector<float> clear;      // (nb, nb, nb) no brick or empty: clearance on the closed cell
                                    //   box; kInsideSolid where the far bound says "inside the solid"
     std::vector<float> tile_clear; // (T, T, T) far tiles: the same on the tile box; −1: not far
+    std::vector<int32_t> brick_cell; // (n_bricks) the cell holding each stored brick; −1: none,
+                                     //   −2: more than one
 };
 
 /// A brick map entry's stored brick (empty or not), −1 where there is none.
@@ -299,6 +301,7 @@ std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset,
     m->brick.assign(cells, -1);
     m->clear.assign(cells, 0.0f);
     m->tile_clear.assign(size_t(nt) * nt * nt, -1.0f);
+    m->brick_cell.assign(size_t(std::max(g.n_bricks, 0)), -1);
     const float inv_h = float(1.0 / g.voxel_size);
     auto far_clear = [&](float value_voxels) {  // the far bound's own clearance
         const float v = value_voxels - offset;
@@ -322,6 +325,7 @@ std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset,
                             const size_t slot = size_t(node) * 512 + (i * 8 + j) * 8 + k;
                             const int b = g.node_child[slot];
                             m->brick[cell] = b;
+                            if (b >= 0) m->brick_cell[b] = m->brick_cell[b] == -1 ? int32_t(cell) : -2;
                             m->clear[cell] = b >= 0 ? 0.0f : far_clear(half_to_float(g.node_value[slot]) * inv_h);
                         }
             }
@@ -523,6 +527,12 @@ struct BrickInfo {  // 8 bytes (8 bricks to a cache line): what frustum queries 
     std::atomic<uint32_t> lip_bits;
     std::atomic<uint32_t> stamp;  // the table's stamp once lip and mask are filled
 };
+struct BrickExt {  // 16 bytes: what frustum queries read (brick_clearance)
+    std::atomic<uint32_t> lip_bits;    // L_b, as in BrickInfo
+    std::atomic<uint32_t> inv_l_bits;  // 1 / L_ext: L_ext the largest L_b of b and its stored neighbours
+    std::atomic<uint32_t> reach_bits;  // M: the least clearance of its neighbours without a brick (≤ 8)
+    std::atomic<uint32_t> stamp;       // the table's stamp once the three are filled
+};
 struct BrickMask {  // what the walk reads
     std::atomic<uint64_t> word[8];
 };
@@ -546,13 +556,15 @@ struct BrickTable {
     std::unique_ptr<void, PoolDeleter> block;  // the masks, then the infos
     BrickMask* mask = nullptr;
     BrickInfo* info = nullptr;
+    BrickExt* ext = nullptr;
     uint32_t stamp = 0;
     float offset = 0;  // voxel units
     explicit BrickTable(int n_bricks, float off) : stamp(next_stamp()), offset(off) {
         const size_t n = size_t(std::max(n_bricks, 1));
-        block.reset(image_alloc(n * (sizeof(BrickMask) + sizeof(BrickInfo)), true));
+        block.reset(image_alloc(n * (sizeof(BrickMask) + sizeof(BrickExt) + sizeof(BrickInfo)), true));
         mask = static_cast<BrickMask*>(block.get());
-        info = reinterpret_cast<BrickInfo*>(mask + n);
+        ext = reinterpret_cast<BrickExt*>(mask + n);
+        info = reinterpret_cast<BrickInfo*>(ext + n);
     }
 };
 }  // namespace
@@ -624,7 +636,8 @@ public:
         nb_ = map_->nb;
         brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
         boundary_clearance_ = compute_boundary_clearance();
-        mask_ = table_->mask, info_ = table_->info, stamp_ = table_->stamp;
+        mask_ = table_->mask, info_ = table_->info, ext_ = table_->ext, stamp_ = table_->stamp;
+        jump_ = 6 * s_.max_quant_error();
         brick_bytes_ = 729 * size_t(g.bits / 8);
         // Largest centre-ray parameter at which the frustum can still meet the domain.
         double eye_v[3];
@@ -862,11 +875,76 @@ private:
         fill(b);
         return mask_[b];
     }
-    float lipschitz(int b) const { return fill(b); }
 
-    /// The clearance of docs/TRACING.md with the brick's own Lipschitz bound (fast modes).
+    /// Brick b's entry for frustum queries (BrickExt), filled on first use.
+    const BrickExt& extent(int b) const {
+        const BrickExt& x = ext_[b];
+        if (__builtin_expect(x.stamp.load(std::memory_order_acquire) == stamp_, 1)) return x;
+        return extent_now(b);
+    }
+    /// extent's first use of brick b: its own bound and mask (fill), its stored neighbours'
+    /// bounds (their fills), the least clearance of the neighbour cells without a brick (inside
+    /// the domain: a segment between domain points stays in it).
+    __attribute__((noinline)) const BrickExt& extent_now(int b) const {
+        BrickExt& x = ext_[b];
+        const float lip = fill(b);
+        float l_ext = lip, reach = 8;
+        const int cell = map_->brick_cell[b];
+        if (cell < 0) {
+            reach = 0, l_ext = kInf;  // not in the map once: no neighbourhood bound
+        } else {
+            const int cx = cell / (nb_ * nb_), cy = (cell / nb_) % nb_, cz = cell % nb_;
+            for (int i = std::max(cx - 1, 0); i <= std::min(cx + 1, nb_ - 1); ++i)
+                for (int j = std::max(cy - 1, 0); j <= std::min(cy + 1, nb_ - 1); ++j)
+                    for (int k = std::max(cz - 1, 0); k <= std::min(cz + 1, nb_ - 1); ++k) {
+                        const size_t ci = cell_index(i, j, k);
+                        const int nb = stored_brick(brick_[ci]);
+                        if (nb >= 0) l_ext = std::max(l_ext, fill(nb));
+                        else reach = std::min(reach, std::max(clear_[ci], 0.0f));
+                    }
+        }
+        auto bits = [](float v) {
+            uint32_t u;
+            std::memcpy(&u, &v, 4);
+            return u;
+        };
+        x.lip_bits.store(bits(lip), std::memory_order_relaxed);
+        x.inv_l_bits.store(bits(1.0f / l_ext), std::memory_order_relaxed);
+        x.reach_bits.store(bits(reach), std::memory_order_relaxed);
+        x.stamp.store(stamp_, std::memory_order_release);
+        return x;
+    }
+    static float from_bits(const std::atomic<uint32_t>& a) {
+        const uint32_t u = a.load(std::memory_order_relaxed);
+        float v;
+        std::memcpy(&v, &u, 4);
+        return v;
+    }
+
+    /// The clearance of docs/TRACING.md for the fast modes: bounds (1) and (2) with the brick's
+    /// own Lipschitz bound, and (3) across its faces with its neighbourhood's.
     float brick_clearance(int b, const float base[3], const float p[3]) const {
-        return brick_clearance(b, base, p, lipschitz(b));
+        const BrickExt& x = extent(b);
+        int l[3];
+        float f[3], c[8];
+        for (int a = 0; a < 3; ++a) {
+            const float xa = std::min(std::max(p[a] - base[a], 0.0f), 8.0f);
+            l[a] = std::min(int(xa), 7);
+            f[a] = xa - float(l[a]);
+        }
+        s_.corners(b, l[0], l[1], l[2], c);
+        const float v = interp(c, f) - offset_;
+        const float e = s_.brick_quant_error(b);
+        const float inner = inner_distance(p, base, 8.0f);
+        // (2) inside the brick (a surface point beyond its faces is further than they are); (3) in
+        // the 3×3×3 bricks around it: the interpolant is continuous but for jumps of ≤ 2 e_max
+        // at ≤ 3 faces (J), Lipschitz with L_ext; a segment into a cell without a brick first
+        // leaves the box (inner) and then has at least M to go.
+        const float via_lipschitz = std::max(std::min(v / from_bits(x.lip_bits), inner),
+                                             std::min((v - jump_) * from_bits(x.inv_l_bits), inner + from_bits(x.reach_bits)));
+        const float via_d_max = v - e - e_max_;
+        if (!(via_d_max > via_lipschitz)) return via_lipschitz;
+        return std::max(via_d_max - corner_spread(f[0], f[1], f[2]), via_lipschitz);
     }
 
     /// The same with the a-priori gradient bound √3 (1 + 2e) (1-Lipschitz samples): the plain
@@ -1586,6 +1664,8 @@ private:
     std::shared_ptr<BrickTable> table_;  // per stored brick, filled on first use
     BrickMask* mask_ = nullptr;          // table_'s entries
     BrickInfo* info_ = nullptr;
+    BrickExt* ext_ = nullptr;
+    float jump_ = 0;                     // J of docs/TRACING.md: 6 e_max
     uint32_t stamp_ = 0;                 // table_'s stamp
     size_t brick_bytes_ = 0;             // one brick's samples
 };
