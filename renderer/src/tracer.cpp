@@ -707,6 +707,34 @@ private:
     /// around the centre ray is an ellipse (convex), so the corner rays bound every pixel ray in
     /// between; the bounds are rounded up by more than the float pixel rays' error.
     void voxel_cone(int x0, int y0, int x1, int y1, float oc[3], float dc[3], float& a0, float& k) const {
+        if (!cam_.orthographic) {
+            // Every centre ray starts at the eye. tan of the angle between a corner pixel's ray
+            // and the centre ray, in the camera's orthonormal frame where a ray is (1, a, b) =
+            // fwd + a right + b up: |v × c| / (v · c) with v × c = (a b0 − b a0, b − b0, a0 − a)
+            // — well conditioned for tiny angles, no 3-D rays. No division but the direction's
+            // and the largest tan²'s (n / d² compared by cross-multiplying, d > 0): the set-up
+            // runs once per frustum.
+            const double sx = rg_.k * rg_.aspect * (2.0 / cam_.width), sy = rg_.k * (2.0 / cam_.height);
+            auto ra = [&](double xs) { return sx * xs - rg_.k * rg_.aspect; };
+            auto rb = [&](double ys) { return rg_.k - sy * ys; };
+            const double ca = ra(0.5 * (x0 + x1)), cb = rb(0.5 * (y0 + y1));
+            double v[3];
+            for (int a = 0; a < 3; ++a) v[a] = rg_.fwd[a] + ca * rg_.right[a] + cb * rg_.up[a];
+            const double inv = 1.0 / std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+            for (int a = 0; a < 3; ++a) oc[a] = eye_v_[a], dc[a] = float(v[a] * inv);
+            double num = 0, den = 1;
+            for (double xs : {x0 + 0.5, x1 - 0.5})
+                for (double ys : {y0 + 0.5, y1 - 0.5}) {
+                    const double ax = ra(xs), by = rb(ys);
+                    const double c0 = ax * cb - by * ca, c1 = by - cb, c2 = ca - ax;
+                    const double dot = std::max(1 + ax * ca + by * cb, 1e-6);
+                    const double n = c0 * c0 + c1 * c1 + c2 * c2, d = dot * dot;
+                    if (n * den > num * d) num = n, den = d;
+                }
+            a0 = 0;
+            k = float(std::sqrt(num / den) * (1 + 1e-5) + 3e-7);  // + the float pixel rays' error (a few 1e-8)
+            return;
+        }
         double wo[3], wd[3];
         rg_.ray(0.5 * (x0 + x1), 0.5 * (y0 + y1), wo, wd);
         double co[3];
@@ -714,27 +742,6 @@ private:
             co[a] = (wo[a] - g_.origin[a]) / h_;
             oc[a] = float(co[a]);
             dc[a] = float(wd[a]);
-        }
-        if (!cam_.orthographic) {
-            // tan of the angle between a corner pixel's ray and the centre ray, in the camera's
-            // orthonormal frame where a ray is (1, a, b) = fwd + a right + b up: |v × c| / (v · c)
-            // with v × c = (a b0 − b a0, b − b0, a0 − a) — well conditioned for tiny angles, no
-            // 3-D rays, one square root.
-            const double W = cam_.width, H = cam_.height;
-            auto ra = [&](double xs) { return rg_.k * (2.0 * xs / W - 1.0) * rg_.aspect; };
-            auto rb = [&](double ys) { return rg_.k * (1.0 - 2.0 * ys / H); };
-            const double ca = ra(0.5 * (x0 + x1)), cb = rb(0.5 * (y0 + y1));
-            double t2 = 0;
-            for (double xs : {x0 + 0.5, x1 - 0.5})
-                for (double ys : {y0 + 0.5, y1 - 0.5}) {
-                    const double ax = ra(xs), by = rb(ys);
-                    const double c0 = ax * cb - by * ca, c1 = by - cb, c2 = ca - ax;
-                    const double dot = std::max(1 + ax * ca + by * cb, 1e-6);
-                    t2 = std::max(t2, (c0 * c0 + c1 * c1 + c2 * c2) / (dot * dot));
-                }
-            a0 = 0;
-            k = float(std::sqrt(t2) * (1 + 1e-5) + 3e-7);  // + the float pixel rays' error (a few 1e-8)
-            return;
         }
         // orthographic: parallel rays, a cylinder through the corner pixels' float origins
         double amax = 0;
@@ -1507,20 +1514,28 @@ private:
         m.x0 = x0, m.y0 = y0, m.x1 = x1, m.y1 = y1;
         voxel_cone(x0, y0, x1, y1, m.oc, m.dc, m.a0, m.k);
         // No domain point (so no surface) projects on the centre ray before the nearest box
-        // corner's projection: a linear function over the box is smallest at a vertex.
-        float t_box = kInf;
-        for (int i = 0; i < 8; ++i) {
-            const float corner[3] = {(i & 4) ? n_ : 0.0f, (i & 2) ? n_ : 0.0f, (i & 1) ? n_ : 0.0f};
-            t_box = std::min(t_box, (corner[0] - m.oc[0]) * m.dc[0] + (corner[1] - m.oc[1]) * m.dc[1] +
-                                        (corner[2] - m.oc[2]) * m.dc[2]);
+        // corner's projection: a linear function over the box is smallest at a vertex. (Where
+        // the centre point at t is in the box, that projection is at most t: children inside.)
+        float p[3];
+        for (int a = 0; a < 3; ++a) p[a] = m.oc[a] + t * m.dc[a];
+        m.t = t;
+        if (!(p[0] >= 0 && p[0] <= n_ && p[1] >= 0 && p[1] <= n_ && p[2] >= 0 && p[2] <= n_)) {
+            float t_box = kInf;
+            for (int i = 0; i < 8; ++i) {
+                const float corner[3] = {(i & 4) ? n_ : 0.0f, (i & 2) ? n_ : 0.0f, (i & 1) ? n_ : 0.0f};
+                t_box = std::min(t_box, (corner[0] - m.oc[0]) * m.dc[0] + (corner[1] - m.oc[1]) * m.dc[1] +
+                                            (corner[2] - m.oc[2]) * m.dc[2]);
+            }
+            if (t_box - kNudge > t) {
+                m.t = t_box - kNudge;
+                for (int a = 0; a < 3; ++a) p[a] = m.oc[a] + m.t * m.dc[a];
+            }
         }
-        m.t = m.tq = std::max(t, t_box - kNudge);
+        m.tq = m.t;
         m.steps = 0;
         m.state = March::kGoing;
         m.last = Ball();
         if (parent.r > 0) {
-            float p[3];
-            for (int a = 0; a < 3; ++a) p[a] = m.oc[a] + m.t * m.dc[a];
             const float dt = frustum_step(parent.reach(p), m.a0, m.k, m.t);
             if (dt > 0) {
                 m.tq = m.t + opt_.over_relaxation * dt;
