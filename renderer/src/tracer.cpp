@@ -928,20 +928,35 @@ private:
         return v;
     }
 
+    /// The interpolant at p (in stored brick b, sample (0,0,0) at base) less the render offset;
+    /// f: p's position in its cell.
+    float brick_value(int b, const float base[3], const float p[3], float f[3]) const {
+        int l[3];
+        float c[8];
+        for (int a = 0; a < 3; ++a) {
+            const float x = std::min(std::max(p[a] - base[a], 0.0f), 8.0f);
+            l[a] = std::min(int(x), 7);
+            f[a] = x - float(l[a]);
+        }
+        s_.corners(b, l[0], l[1], l[2], c);
+        return interp(c, f) - offset_;
+    }
+
+    /// The larger of a Lipschitz bound and bound (1): 1-Lipschitz d, the interpolant (value v at
+    /// cell position f) within spread + e of it, the surface within E — valid anywhere. (1) is at
+    /// most v − e − E (spread ≥ 0): its square root is skipped when it cannot win.
+    float with_sample_bound(int b, float v, const float f[3], float via_lipschitz) const {
+        const float via_d_max = v - s_.brick_quant_error(b) - e_max_;
+        if (!(via_d_max > via_lipschitz)) return via_lipschitz;
+        return std::max(via_d_max - corner_spread(f[0], f[1], f[2]), via_lipschitz);
+    }
+
     /// The clearance of docs/TRACING.md for the fast modes: bounds (1) and (2) with the brick's
     /// own Lipschitz bound, and (3) across its faces with its neighbourhood's.
     float brick_clearance(int b, const float base[3], const float p[3]) const {
         const BrickExt& x = extent(b);
-        int l[3];
-        float f[3], c[8];
-        for (int a = 0; a < 3; ++a) {
-            const float xa = std::min(std::max(p[a] - base[a], 0.0f), 8.0f);
-            l[a] = std::min(int(xa), 7);
-            f[a] = xa - float(l[a]);
-        }
-        s_.corners(b, l[0], l[1], l[2], c);
-        const float v = interp(c, f) - offset_;
-        const float e = s_.brick_quant_error(b);
+        float f[3];
+        const float v = brick_value(b, base, p, f);
         const float inner = inner_distance(p, base, 8.0f);
         // (2) inside the brick (a surface point beyond its faces is further than they are); (3) in
         // the 3×3×3 bricks around it: the interpolant is continuous but for jumps of ≤ 2 e_max
@@ -949,54 +964,27 @@ private:
         // leaves the box (inner) and then has at least M to go.
         const float via_lipschitz = std::max(std::min(v / from_bits(x.lip_bits), inner),
                                              std::min((v - jump_) * from_bits(x.inv_l_bits), inner + from_bits(x.reach_bits)));
-        const float via_d_max = v - e - e_max_;
-        if (!(via_d_max > via_lipschitz)) return via_lipschitz;
-        return std::max(via_d_max - corner_spread(f[0], f[1], f[2]), via_lipschitz);
+        return with_sample_bound(b, v, f, via_lipschitz);
     }
 
-    /// The same with the a-priori gradient bound √3 (1 + 2e) (1-Lipschitz samples): the plain
-    /// sphere-tracing baseline, kept as it was so its query counts stay comparable.
+    /// The same with the a-priori gradient bound √3 (1 + 2e) (1-Lipschitz samples) and bounds
+    /// (1), (2) only: the plain sphere-tracing baseline, kept as it was so its query counts stay
+    /// comparable.
     float brick_clearance_apriori(int b, const float base[3], const float p[3]) const {
-        return brick_clearance(b, base, p, kSqrt3 * (1 + 2 * s_.brick_quant_error(b)));
-    }
-
-    /// Lower bound on the distance from p (in stored brick b, sample (0,0,0) at base) to the
-    /// rendered surface, with gradient bound lip of the brick's interpolant.
-    float brick_clearance(int b, const float base[3], const float p[3], float lip) const {
-        int l[3];
-        float f[3], c[8];
-        for (int a = 0; a < 3; ++a) {
-            const float x = std::min(std::max(p[a] - base[a], 0.0f), 8.0f);
-            l[a] = std::min(int(x), 7);
-            f[a] = x - float(l[a]);
-        }
-        s_.corners(b, l[0], l[1], l[2], c);
-        const float v = interp(c, f) - offset_;
-        const float e = s_.brick_quant_error(b);
-        // (1) 1-Lipschitz d, the interpolant within spread + e of it, the surface within E.
+        float f[3];
+        const float v = brick_value(b, base, p, f);
         // (2) Inside one brick the interpolant itself is Lipschitz with constant lip (its partial
         // derivatives are blends of edge differences); valid for a surface point in this brick
         // (the segment stays in the convex box), and one outside is further than the box face.
-        const float via_lipschitz = std::min(v / lip, inner_distance(p, base, 8.0f));
-        // (1) is at most v − e − E (spread ≥ 0): skip its square root when it cannot win.
-        const float via_d_max = v - e - e_max_;
-        if (!(via_d_max > via_lipschitz)) return via_lipschitz;
-        return std::max(via_d_max - corner_spread(f[0], f[1], f[2]), via_lipschitz);
+        const float lip = kSqrt3 * (1 + 2 * s_.brick_quant_error(b));
+        return with_sample_bound(b, v, f, std::min(v / lip, inner_distance(p, base, 8.0f)));
     }
 
-    /// Bound (1) of brick_clearance alone (valid anywhere: it rests on the 1-Lipschitz d), for
-    /// a point p in stored brick b.
+    /// Bound (1) alone, for a point p in stored brick b (an empty one: (2) needs a surface in it).
     float sample_bound(int b, const float base[3], const float p[3]) const {
-        int l[3];
-        float f[3], c[8];
-        for (int a = 0; a < 3; ++a) {
-            const float x = std::min(std::max(p[a] - base[a], 0.0f), 8.0f);
-            l[a] = std::min(int(x), 7);
-            f[a] = x - float(l[a]);
-        }
-        s_.corners(b, l[0], l[1], l[2], c);
-        const float v = interp(c, f) - offset_;
-        return v - s_.brick_quant_error(b) - e_max_ - corner_spread(f[0], f[1], f[2]);
+        float f[3];
+        const float v = brick_value(b, base, p, f);
+        return with_sample_bound(b, v, f, -kInf);
     }
 
     float interp(const float c[8], const float f[3]) const {
