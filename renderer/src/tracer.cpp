@@ -360,7 +360,8 @@ std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset,
         for (int y = 0; y < nb; ++y)
             for (int z = 0; z < nb; ++z) {
                 const size_t c = index(x, y, z);
-                if (m->brick[c] < 0 && !(m->brick[c] == -1 && m->clear[c] < 0)) continue;
+                const bool can_hit = m->brick[c] >= 0 || (m->brick[c] == -1 && m->clear[c] < 0);
+                if (!can_hit) continue;
                 for (int i = std::max(x - 1, 0); i <= std::min(x + 1, nb - 1); ++i)
                     for (int j = std::max(y - 1, 0); j <= std::min(y + 1, nb - 1); ++j)
                         for (int k = std::max(z - 1, 0); k <= std::min(z + 1, nb - 1); ++k) f[index(i, j, k)] = 0;
@@ -518,12 +519,27 @@ struct TileCounters {
     }
 };
 
+/// A float kept in an atomic word (relaxed: the entry's stamp, stored last with release,
+/// orders the entry's words).
+float load_float(const std::atomic<uint32_t>& a) {
+    const uint32_t u = a.load(std::memory_order_relaxed);
+    float v;
+    std::memcpy(&v, &u, 4);
+    return v;
+}
+void store_float(std::atomic<uint32_t>& a, float v) {
+    uint32_t u;
+    std::memcpy(&u, &v, 4);
+    a.store(u, std::memory_order_relaxed);
+}
+
 /// Per stored brick, computed on first use by whichever thread needs it (the values are pure
-/// functions of the brick's codes, its scale and the render offset, so the images do not depend
+/// functions of the bricks' codes, scales and the render offset, so the images do not depend
 /// on the thread): the Lipschitz bound of its interpolant and its surface-cell mask
-/// (Sampler::surface_cells), valid when the stamp is the table's. Two arrays, so that frustum
-/// queries (bound only) and the walk (mask) each read densely packed entries.
-struct BrickInfo {  // 8 bytes (8 bricks to a cache line): what frustum queries read
+/// (Sampler::surface_cells), and for frustum queries the neighbourhood bounds (BrickExt), each
+/// valid when its stamp is the table's. Separate arrays, so that frustum queries (BrickExt) and
+/// the walk (mask, BrickInfo) each read densely packed entries.
+struct BrickInfo {  // 8 bytes (8 bricks to a cache line): the walk's fill check
     std::atomic<uint32_t> lip_bits;
     std::atomic<uint32_t> stamp;  // the table's stamp once lip and mask are filled
 };
@@ -857,12 +873,7 @@ private:
     /// returns the bound.
     float fill(int b) const {
         const BrickInfo& e = info_[b];
-        if (__builtin_expect(e.stamp.load(std::memory_order_acquire) == stamp_, 1)) {
-            const uint32_t bits = e.lip_bits.load(std::memory_order_relaxed);
-            float lip;
-            std::memcpy(&lip, &bits, 4);
-            return lip;
-        }
+        if (__builtin_expect(e.stamp.load(std::memory_order_acquire) == stamp_, 1)) return load_float(e.lip_bits);
         return fill_now(b);
     }
     /// fill's first use of brick b (out of line: the hot callers keep only the stamp check).
@@ -872,9 +883,7 @@ private:
         s_.surface_cells(b, s_.brick_offset_voxels(b) - offset_, mask);
         for (int i = 0; i < 8; ++i) mask_[b].word[i].store(mask[i], std::memory_order_relaxed);
         const float lip = s_.brick_gradient_bound(b);
-        uint32_t bits;
-        std::memcpy(&bits, &lip, 4);
-        e.lip_bits.store(bits, std::memory_order_relaxed);
+        store_float(e.lip_bits, lip);
         e.stamp.store(stamp_, std::memory_order_release);
         return lip;
     }
@@ -910,22 +919,11 @@ private:
                         else reach = std::min(reach, std::max(clear_[ci], 0.0f));
                     }
         }
-        auto bits = [](float v) {
-            uint32_t u;
-            std::memcpy(&u, &v, 4);
-            return u;
-        };
-        x.lip_bits.store(bits(lip), std::memory_order_relaxed);
-        x.inv_l_bits.store(bits(1.0f / l_ext), std::memory_order_relaxed);
-        x.reach_bits.store(bits(reach), std::memory_order_relaxed);
+        store_float(x.lip_bits, lip);
+        store_float(x.inv_l_bits, 1.0f / l_ext);
+        store_float(x.reach_bits, reach);
         x.stamp.store(stamp_, std::memory_order_release);
         return x;
-    }
-    static float from_bits(const std::atomic<uint32_t>& a) {
-        const uint32_t u = a.load(std::memory_order_relaxed);
-        float v;
-        std::memcpy(&v, &u, 4);
-        return v;
     }
 
     /// The interpolant at p (in stored brick b, sample (0,0,0) at base) less the render offset;
@@ -962,8 +960,8 @@ private:
         // the 3×3×3 bricks around it: the interpolant is continuous but for jumps of ≤ 2 e_max
         // at ≤ 3 faces (J), Lipschitz with L_ext; a segment into a cell without a brick first
         // leaves the box (inner) and then has at least M to go.
-        const float via_lipschitz = std::max(std::min(v / from_bits(x.lip_bits), inner),
-                                             std::min((v - jump_) * from_bits(x.inv_l_bits), inner + from_bits(x.reach_bits)));
+        const float via_lipschitz = std::max(std::min(v / load_float(x.lip_bits), inner),
+                                             std::min((v - jump_) * load_float(x.inv_l_bits), inner + load_float(x.reach_bits)));
         return with_sample_bound(b, v, f, via_lipschitz);
     }
 
