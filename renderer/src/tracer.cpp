@@ -119,18 +119,25 @@ struct Crossings {
           dt(_mm_setr_ps(dt3[0], dt3[1], dt3[2], 0.0f)) {}
     __m128 yxx() const { return _mm_shuffle_ps(t, t, _MM_SHUFFLE(3, 0, 0, 1)); }
     __m128 zzy() const { return _mm_shuffle_ps(t, t, _MM_SHUFFLE(3, 1, 2, 2)); }
-    float next() const { return _mm_cvtss_f32(_mm_min_ss(_mm_min_ss(t, yxx()), zzy())); }
-    /// Steps along the chosen axis; returns it as a bit (1 x, 2 y, 4 z).
+    __m128 m;  // next()'s smallest crossing (lane 0), for step()
+    float next() {
+        m = _mm_min_ss(_mm_min_ss(t, yxx()), zzy());
+        return _mm_cvtss_f32(m);
+    }
+    /// Steps along the chosen axis (call after next()); returns it as a bit (1 x, 2 y, 4 z): of
+    /// the lanes equal to the smallest crossing, the last (x: tx < ty and tx < tz; y: ty ≤ tx
+    /// and ty < tz; z: tz ≤ tx and tz ≤ ty).
     int step() {
-        // x: tx < ty and tx < tz; y: ty ≤ tx and ty < tz; z: tz ≤ tx and tz ≤ ty
-        const __m128 a = yxx(), b = zzy();
-        const __m128 first = _mm_castsi128_ps(_mm_setr_epi32(-1, 0, 0, 0));
-        const __m128 two = _mm_castsi128_ps(_mm_setr_epi32(-1, -1, 0, 0));
-        const __m128 ca = _mm_or_ps(_mm_and_ps(first, _mm_cmplt_ps(t, a)), _mm_andnot_ps(first, _mm_cmple_ps(t, a)));
-        const __m128 cb = _mm_or_ps(_mm_and_ps(two, _mm_cmplt_ps(t, b)), _mm_andnot_ps(two, _mm_cmple_ps(t, b)));
-        const __m128 m = _mm_and_ps(ca, cb);
-        t = _mm_add_ps(t, _mm_and_ps(m, dt));
-        return _mm_movemask_ps(m);
+        const int ties = _mm_movemask_ps(_mm_cmpeq_ps(t, _mm_shuffle_ps(m, m, 0)));
+        const int bit = kLast[ties];
+        t = _mm_add_ps(t, _mm_and_ps(lane_mask(bit), dt));
+        return bit;
+    }
+    static constexpr int kLast[8] = {0, 1, 2, 2, 4, 4, 4, 4};  // highest set bit of 3 bits
+    static __m128 lane_mask(int bit) {
+        alignas(16) static const uint32_t masks[5][4] = {
+            {0, 0, 0, 0}, {~0u, 0, 0, 0}, {0, ~0u, 0, 0}, {0, 0, 0, 0}, {0, 0, ~0u, 0}};
+        return _mm_load_ps(reinterpret_cast<const float*>(masks[bit]));
     }
 #else  // the same choice in scalars (not branch-free where the compiler makes the selects branches)
     float t[3], dt[3];
@@ -1146,11 +1153,18 @@ private:
             ++steps;
             if ((mask[li >> 6].load(std::memory_order_relaxed) >> (li & 63)) & 1) {
                 ++queries;
-                float c[8];
                 const int lx = li >> 6, ly = (li >> 3) & 7, lz = li & 7;
                 const int here[3] = {bx + lx, by + ly, bz + lz};
+#if defined(__SSE2__)
+                __m128 lo, hi;  // the corners in registers
+                s_.corners_affine(b, lx, ly, lz, off, sc, lo, hi);
+                const bool found = solve_cell(o, d, here, lo, hi, t_in, t_out, hit);
+#else
+                float c[8];
                 s_.corners_affine(b, lx, ly, lz, off, sc, c);
-                if (solve_cell(o, d, here, c, t_in, t_out, hit)) {
+                const bool found = solve_cell(o, d, here, c, t_in, t_out, hit);
+#endif
+                if (found) {
                     status = kHit;
                     break;
                 }
@@ -1270,6 +1284,9 @@ private:
     /// reads (its state stays in registers); the rest out of line (solve_segment).
     bool solve_cell(const float o[3], const float d[3], const int cell[3], const float c[8], float t_in,
                     float t_out, Hit& hit) const {
+#if defined(__SSE2__)
+        return solve_cell(o, d, cell, _mm_loadu_ps(c), _mm_loadu_ps(c + 4), t_in, t_out, hit);
+#else
         CellSegment g;
         for (int a = 0; a < 3; ++a) g.x0[a] = o[a] + t_in * d[a] - float(cell[a]);
         g.len = std::max(t_out - t_in, 0.0f);
@@ -1295,16 +1312,65 @@ private:
             g.k1 = f[0][1] + z * w1 + dz * w0;
             g.k2 = f[0][2] + z * w2 + dz * w1;
             g.k3 = dz * w2;
-            // Bernstein form on [0, len]: the cubic lies in the hull of its control values, so
-            // all of them clearly positive means no root in this cell.
-            const float len = g.len, k0 = g.k0;
-            const float a1 = g.k1 * len, a2 = g.k2 * len * len, a3 = g.k3 * len * len * len;
-            const float b1 = k0 + a1 * (1.0f / 3), b2 = k0 + (2 * a1 + a2) * (1.0f / 3), b3 = k0 + a1 + a2 + a3;
-            const float tol = kBernsteinTol * (1 + std::fabs(k0) + std::fabs(a1) + std::fabs(a2) + std::fabs(a3));
-            if (std::min(std::min(k0, b1), std::min(b2, b3)) > tol) return false;
+            const float len = g.len;
+            if (no_root(g.k0, g.k1 * len, g.k2 * len * len, g.k3 * len * len * len)) return false;
         }
         return solve_segment(o, d, cell, c, g, t_in, hit);
+#endif
     }
+
+    /// Bernstein form on [0, len] of the cubic k0 + a1 u + a2 u² + a3 u³ (u = s / len): the cubic
+    /// lies in the hull of its control values, so all of them clearly positive means no root.
+    static bool no_root(float k0, float a1, float a2, float a3) {
+        const float b1 = k0 + a1 * (1.0f / 3), b2 = k0 + (2 * a1 + a2) * (1.0f / 3), b3 = k0 + a1 + a2 + a3;
+        const float tol = kBernsteinTol * (1 + std::fabs(k0) + std::fabs(a1) + std::fabs(a2) + std::fabs(a3));
+        return std::min(std::min(k0, b1), std::min(b2, b3)) > tol;
+    }
+
+#if defined(__SSE2__)
+    /// solve_cell with the corners in two registers (Sampler::corners_affine): the same nested
+    /// lerps four lanes at a time, lane j of an edge vector the x-edge (y, z) = (j >> 1, j & 1).
+    /// The operations and their order are the scalar form's, so the coefficients are the same
+    /// floats (but for the sign of a zero, where a lane adds a product with 0).
+    bool solve_cell(const float o[3], const float d[3], const int cell[3], __m128 lo, __m128 hi, float t_in,
+                    float t_out, Hit& hit) const {
+        CellSegment g;
+        for (int a = 0; a < 3; ++a) g.x0[a] = o[a] + t_in * d[a] - float(cell[a]);
+        g.len = std::max(t_out - t_in, 0.0f);
+        if (opt_.interpolation == Interpolation::Trilinear) {
+            const __m128 zero = _mm_setzero_ps(), dy = _mm_set1_ps(d[1]);
+            const __m128 delta = _mm_sub_ps(hi, lo);
+            const __m128 ea = _mm_add_ps(lo, _mm_mul_ps(delta, _mm_set1_ps(g.x0[0])));  // edges: ea + eb s
+            const __m128 eb = _mm_mul_ps(delta, _mm_set1_ps(d[0]));
+            const __m128 e0 = _mm_movelh_ps(ea, eb);               // (ea, eb) of the y = 0 edges, z = 0, 1
+            const __m128 gab = _mm_sub_ps(_mm_movehl_ps(eb, ea), e0);  // (ga, gb): y = 1 edges less y = 0
+            // faces z = 0, 1: (f00, f10, f01, f11) and (f02, f12, 0, 0)
+            const __m128 f01 = _mm_add_ps(_mm_add_ps(e0, _mm_mul_ps(_mm_set1_ps(g.x0[1]), gab)),
+                                          _mm_mul_ps(dy, _mm_movelh_ps(zero, gab)));
+            const __m128 f2 = _mm_mul_ps(dy, _mm_movehl_ps(zero, gab));
+            const __m128 p = _mm_shuffle_ps(f01, f2, _MM_SHUFFLE(2, 0, 2, 0));  // face z = 0: (f0, f1, f2, 0)
+            const __m128 q = _mm_shuffle_ps(f01, f2, _MM_SHUFFLE(3, 1, 3, 1));  // face z = 1
+            const __m128 w = _mm_sub_ps(q, p);
+            const __m128 w_up = _mm_castsi128_ps(_mm_slli_si128(_mm_castps_si128(w), 4));  // (0, w0, w1, w2)
+            const __m128 k = _mm_add_ps(_mm_add_ps(p, _mm_mul_ps(_mm_set1_ps(g.x0[2]), w)), _mm_mul_ps(_mm_set1_ps(d[2]), w_up));
+            // (k0, k1 len, k2 len len, k3 len len len), the products in the scalar form's order
+            const __m128 len1 = _mm_move_ss(_mm_set1_ps(g.len), _mm_set1_ps(1.0f));  // (1, len, len, len)
+            const __m128 ones = _mm_set1_ps(1.0f);
+            __m128 a = _mm_mul_ps(k, len1);
+            a = _mm_mul_ps(a, _mm_shuffle_ps(ones, len1, _MM_SHUFFLE(1, 1, 0, 0)));  // (1, 1, len, len)
+            a = _mm_mul_ps(a, _mm_shuffle_ps(ones, len1, _MM_SHUFFLE(1, 0, 0, 0)));  // (1, 1, 1, len)
+            alignas(16) float kk[4], aa[4];
+            _mm_store_ps(kk, k);
+            _mm_store_ps(aa, a);
+            g.k0 = kk[0], g.k1 = kk[1], g.k2 = kk[2], g.k3 = kk[3];
+            if (no_root(aa[0], aa[1], aa[2], aa[3])) return false;
+        }
+        alignas(16) float c[8];
+        _mm_store_ps(c, lo);
+        _mm_store_ps(c + 4, hi);
+        return solve_segment(o, d, cell, c, g, t_in, hit);
+    }
+#endif
 
     /// solve_cell past the Bernstein test: the first sign change of the interpolant on the
     /// segment, bracketed exactly between breakpoints where it is monotonic (trilinear: the

@@ -44,12 +44,16 @@ inline float trilinear(const float c[8], float x, float y, float z) {
     return c0 + (c1 - c0) * z;
 }
 
-/// Analytic gradient of the trilinear interpolant (per voxel).
+/// Analytic gradient of the trilinear interpolant (per voxel): along each axis the bilinear
+/// blend, over the other two coordinates, of the cell's four edge differences on that axis.
 inline void trilinear_gradient(const float c[8], float x, float y, float z, float g[3]) {
-    const float ix = 1 - x, iy = 1 - y, iz = 1 - z;
-    g[0] = iy * iz * (c[4] - c[0]) + iy * z * (c[5] - c[1]) + y * iz * (c[6] - c[2]) + y * z * (c[7] - c[3]);
-    g[1] = ix * iz * (c[2] - c[0]) + ix * z * (c[3] - c[1]) + x * iz * (c[6] - c[4]) + x * z * (c[7] - c[5]);
-    g[2] = ix * iy * (c[1] - c[0]) + ix * y * (c[3] - c[2]) + x * iy * (c[5] - c[4]) + x * y * (c[7] - c[6]);
+    auto bilerp = [](float e00, float e01, float e10, float e11, float u, float v) {
+        const float a = e00 + (e10 - e00) * u, b = e01 + (e11 - e01) * u;
+        return a + (b - a) * v;
+    };
+    g[0] = bilerp(c[4] - c[0], c[5] - c[1], c[6] - c[2], c[7] - c[3], y, z);  // x-edges over (y, z)
+    g[1] = bilerp(c[2] - c[0], c[3] - c[1], c[6] - c[4], c[7] - c[5], x, z);  // y-edges over (x, z)
+    g[2] = bilerp(c[1] - c[0], c[3] - c[2], c[5] - c[4], c[7] - c[6], x, y);  // z-edges over (x, y)
 }
 
 /// Kuhn split: the tetrahedron of (x, y, z) is chosen by the order of the coordinates. Its
@@ -163,30 +167,52 @@ public:
     /// Corner codes of cell (lx, ly, lz) of brick b mapped by off + sc · code (the caller caches
     /// the brick's off / sc, e.g. with the render offset already subtracted).
     void corners_affine(int b, int lx, int ly, int lz, float off, float sc, float c[8]) const {
+#if defined(__SSE2__)
+        __m128 lo, hi;
+        corners_affine(b, lx, ly, lz, off, sc, lo, hi);
+        _mm_storeu_ps(c, lo);
+        _mm_storeu_ps(c + 4, hi);
+#else
         const int64_t base = ((int64_t(b) * 9 + lx) * 9 + ly) * 9 + lz;
         static constexpr int kOff[8] = {0, 1, 9, 10, 81, 82, 90, 91};
         if (g_.bits == 8) {
             const uint8_t* q = static_cast<const uint8_t*>(g_.brick_data) + base;
-#if defined(__SSE2__)
-            // the four x-pairs of codes in one 64-bit word, widened to 2 × 4 lanes (the same
-            // values as the loop below: exact integers, one multiply and one add each)
-            uint16_t pair[4];
-            for (int i = 0; i < 4; ++i) std::memcpy(&pair[i], q + kOff[2 * i], 2);
-            uint64_t word;
-            std::memcpy(&word, pair, 8);
-            const __m128i zero = _mm_setzero_si128();
-            const __m128i w16 = _mm_unpacklo_epi8(_mm_cvtsi64_si128(int64_t(word)), zero);
-            const __m128 vsc = _mm_set1_ps(sc), voff = _mm_set1_ps(off);
-            _mm_storeu_ps(c, _mm_add_ps(voff, _mm_mul_ps(vsc, _mm_cvtepi32_ps(_mm_unpacklo_epi16(w16, zero)))));
-            _mm_storeu_ps(c + 4, _mm_add_ps(voff, _mm_mul_ps(vsc, _mm_cvtepi32_ps(_mm_unpackhi_epi16(w16, zero)))));
-#else
             for (int i = 0; i < 8; ++i) c[i] = off + sc * float(q[kOff[i]]);
-#endif
         } else {
             const uint16_t* q = static_cast<const uint16_t*>(g_.brick_data) + base;
             for (int i = 0; i < 8; ++i) c[i] = off + sc * float(q[kOff[i]]);
         }
+#endif
     }
+
+#if defined(__SSE2__)
+    /// The same in two registers: lo the x = 0 corners, hi the x = 1 corners, lanes (y, z) = 00,
+    /// 01, 10, 11 (c[0..3] and c[4..7]). The four x-pairs of codes are adjacent in memory: one
+    /// 16- or 32-bit load each, widened to 2 × 4 lanes (exact integers, one multiply and one add
+    /// each, as in the scalar form).
+    void corners_affine(int b, int lx, int ly, int lz, float off, float sc, __m128& lo, __m128& hi) const {
+        const int64_t base = ((int64_t(b) * 9 + lx) * 9 + ly) * 9 + lz;
+        static constexpr int kPair[4] = {0, 9, 81, 90};
+        const __m128i zero = _mm_setzero_si128();
+        __m128i w32;  // codes as 8 uint16 lanes: c0 … c7
+        if (g_.bits == 8) {
+            const uint8_t* q = static_cast<const uint8_t*>(g_.brick_data) + base;
+            uint16_t pair[4];
+            for (int i = 0; i < 4; ++i) std::memcpy(&pair[i], q + kPair[i], 2);
+            uint64_t word;
+            std::memcpy(&word, pair, 8);
+            w32 = _mm_unpacklo_epi8(_mm_cvtsi64_si128(int64_t(word)), zero);
+        } else {
+            const uint16_t* q = static_cast<const uint16_t*>(g_.brick_data) + base;
+            uint32_t pair[4];
+            for (int i = 0; i < 4; ++i) std::memcpy(&pair[i], q + kPair[i], 4);
+            w32 = _mm_loadu_si128(reinterpret_cast<const __m128i*>(pair));
+        }
+        const __m128 vsc = _mm_set1_ps(sc), voff = _mm_set1_ps(off);
+        lo = _mm_add_ps(voff, _mm_mul_ps(vsc, _mm_cvtepi32_ps(_mm_unpacklo_epi16(w32, zero))));
+        hi = _mm_add_ps(voff, _mm_mul_ps(vsc, _mm_cvtepi32_ps(_mm_unpackhi_epi16(w32, zero))));
+    }
+#endif
 
     /// Lipschitz constant of brick b's interpolant over the whole closed brick box, voxel units:
     /// each partial derivative ∂I/∂x_a of either interpolant (trilinear: a convex blend of the
