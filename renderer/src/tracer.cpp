@@ -820,20 +820,50 @@ private:
     }
 
     // ---- conservative clearance (radius of a ball free of the rendered surface) ---------
-    /// Cell of voxel point p, clamped into [0, N).
+#if defined(__SSE2__)
+    static __m128 load3(const float p[3]) { return _mm_setr_ps(p[0], p[1], p[2], 0.0f); }
+#endif
+
+    /// Cell of voxel point p, clamped into [0, N) (clamped_cell per axis).
     void cell_of(const float p[3], int cell[3]) const {
+#if defined(__SSE2__)
+        const __m128 x = _mm_min_ps(_mm_max_ps(load3(p), _mm_setzero_ps()), _mm_set1_ps(float(nb_ * 8 - 1)));  // NaN → 0
+        alignas(16) int32_t c[4];
+        _mm_store_si128(reinterpret_cast<__m128i*>(c), _mm_cvttps_epi32(x));
+        cell[0] = c[0], cell[1] = c[1], cell[2] = c[2];
+#else
         for (int a = 0; a < 3; ++a) cell[a] = clamped_cell(p[a], nb_ * 8 - 1);
+#endif
     }
 
+    /// Distance from p to the faces of box [lo, lo + size]³ (0 outside it).
     static float inner_distance(const float p[3], const float lo[3], float size) {
+#if defined(__SSE2__)
+        const __m128 P = load3(p), L = load3(lo);
+        const __m128 m = _mm_min_ps(_mm_sub_ps(P, L), _mm_sub_ps(_mm_add_ps(L, _mm_set1_ps(size)), P));
+        const __m128 m3 = _mm_min_ss(_mm_min_ss(m, _mm_shuffle_ps(m, m, 1)), _mm_shuffle_ps(m, m, 2));
+        return std::max(_mm_cvtss_f32(m3), 0.0f);
+#else
         float inner = kInf;
         for (int a = 0; a < 3; ++a) inner = std::min(inner, std::min(p[a] - lo[a], lo[a] + size - p[a]));
         return std::max(inner, 0.0f);
+#endif
+    }
+
+    /// Whether p is in the closed domain box [0, N]³.
+    bool in_domain(const float p[3]) const {
+#if defined(__SSE2__)
+        const __m128 P = load3(p);
+        const __m128 in = _mm_and_ps(_mm_cmpge_ps(P, _mm_setzero_ps()), _mm_cmple_ps(P, _mm_set1_ps(n_)));
+        return (_mm_movemask_ps(in) & 7) == 7;
+#else
+        return p[0] >= 0 && p[0] <= n_ && p[1] >= 0 && p[1] <= n_ && p[2] >= 0 && p[2] <= n_;
+#endif
     }
 
     float ball(const float p[3]) const {
         // In the closed domain box (most queries): the projection below would be p itself.
-        if (p[0] >= 0 && p[0] <= n_ && p[1] >= 0 && p[1] <= n_ && p[2] >= 0 && p[2] <= n_) return inside_ball(p);
+        if (in_domain(p)) return inside_ball(p);
         float out = 0;
         float pc[3];  // p projected onto the domain box
         for (int a = 0; a < 3; ++a) {
@@ -1571,7 +1601,7 @@ private:
         float p[3];
         for (int a = 0; a < 3; ++a) p[a] = m.oc[a] + t * m.dc[a];
         m.t = t;
-        if (!(p[0] >= 0 && p[0] <= n_ && p[1] >= 0 && p[1] <= n_ && p[2] >= 0 && p[2] <= n_)) {
+        if (!in_domain(p)) {
             float t_box = kInf;
             for (int i = 0; i < 8; ++i) {
                 const float corner[3] = {(i & 4) ? n_ : 0.0f, (i & 2) ? n_ : 0.0f, (i & 1) ? n_ : 0.0f};
