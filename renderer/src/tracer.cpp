@@ -119,25 +119,18 @@ struct Crossings {
           dt(_mm_setr_ps(dt3[0], dt3[1], dt3[2], 0.0f)) {}
     __m128 yxx() const { return _mm_shuffle_ps(t, t, _MM_SHUFFLE(3, 0, 0, 1)); }
     __m128 zzy() const { return _mm_shuffle_ps(t, t, _MM_SHUFFLE(3, 1, 2, 2)); }
-    __m128 m;  // next()'s smallest crossing (lane 0), for step()
-    float next() {
-        m = _mm_min_ss(_mm_min_ss(t, yxx()), zzy());
-        return _mm_cvtss_f32(m);
-    }
-    /// Steps along the chosen axis (call after next()); returns it as a bit (1 x, 2 y, 4 z): of
-    /// the lanes equal to the smallest crossing, the last (x: tx < ty and tx < tz; y: ty ≤ tx
-    /// and ty < tz; z: tz ≤ tx and tz ≤ ty).
+    float next() const { return _mm_cvtss_f32(_mm_min_ss(_mm_min_ss(t, yxx()), zzy())); }
+    /// Steps along the chosen axis; returns it as a bit (1 x, 2 y, 4 z).
     int step() {
-        const int ties = _mm_movemask_ps(_mm_cmpeq_ps(t, _mm_shuffle_ps(m, m, 0)));
-        const int bit = kLast[ties];
-        t = _mm_add_ps(t, _mm_and_ps(lane_mask(bit), dt));
-        return bit;
-    }
-    static constexpr int kLast[8] = {0, 1, 2, 2, 4, 4, 4, 4};  // highest set bit of 3 bits
-    static __m128 lane_mask(int bit) {
-        alignas(16) static const uint32_t masks[5][4] = {
-            {0, 0, 0, 0}, {~0u, 0, 0, 0}, {0, ~0u, 0, 0}, {0, 0, 0, 0}, {0, 0, ~0u, 0}};
-        return _mm_load_ps(reinterpret_cast<const float*>(masks[bit]));
+        // x: tx < ty and tx < tz; y: ty ≤ tx and ty < tz; z: tz ≤ tx and tz ≤ ty
+        const __m128 a = yxx(), b = zzy();
+        const __m128 first = _mm_castsi128_ps(_mm_setr_epi32(-1, 0, 0, 0));
+        const __m128 two = _mm_castsi128_ps(_mm_setr_epi32(-1, -1, 0, 0));
+        const __m128 ca = _mm_or_ps(_mm_and_ps(first, _mm_cmplt_ps(t, a)), _mm_andnot_ps(first, _mm_cmple_ps(t, a)));
+        const __m128 cb = _mm_or_ps(_mm_and_ps(two, _mm_cmplt_ps(t, b)), _mm_andnot_ps(two, _mm_cmple_ps(t, b)));
+        const __m128 m = _mm_and_ps(ca, cb);
+        t = _mm_add_ps(t, _mm_and_ps(m, dt));
+        return _mm_movemask_ps(m);
     }
 #else  // the same choice in scalars (not branch-free where the compiler makes the selects branches)
     float t[3], dt[3];
@@ -824,16 +817,10 @@ private:
     static __m128 load3(const float p[3]) { return _mm_setr_ps(p[0], p[1], p[2], 0.0f); }
 #endif
 
-    /// Cell of voxel point p, clamped into [0, N) (clamped_cell per axis).
+    /// Cell of voxel point p, clamped into [0, N). (Scalar: its result starts the next loads; a
+    /// four-lane form adds shuffles, a store and reloads to that chain.)
     void cell_of(const float p[3], int cell[3]) const {
-#if defined(__SSE2__)
-        const __m128 x = _mm_min_ps(_mm_max_ps(load3(p), _mm_setzero_ps()), _mm_set1_ps(float(nb_ * 8 - 1)));  // NaN → 0
-        alignas(16) int32_t c[4];
-        _mm_store_si128(reinterpret_cast<__m128i*>(c), _mm_cvttps_epi32(x));
-        cell[0] = c[0], cell[1] = c[1], cell[2] = c[2];
-#else
         for (int a = 0; a < 3; ++a) cell[a] = clamped_cell(p[a], nb_ * 8 - 1);
-#endif
     }
 
     /// Distance from p to the faces of box [lo, lo + size]³ (0 outside it).
