@@ -388,7 +388,9 @@ def _decode_node_children(path: Path, tensors: dict[str, np.ndarray]) -> dict[st
     if absolute.size and absolute.max() >= np.iinfo(np.int32).max:
         raise GridFormatError(path, "node_first_brick holds an impossible index")
     out = {k: v for k, v in tensors.items() if k not in ("node_child_rel", "node_first_brick")}
-    out["node_child"] = absolute.astype(np.int32)
+    node_child = absolute.astype(np.int32)
+    node_child.flags.writeable = False  # like the mmap'd tensors: the Grid's arrays never change
+    out["node_child"] = node_child
     return out
 
 

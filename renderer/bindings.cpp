@@ -94,8 +94,9 @@ struct BorrowedGrid {
 /// Builds a GridView (docs/FORMAT.md) from a dict of numpy arrays keyed by tensor name
 /// (tile_child, tile_value, node_child, node_value, brick_data, brick_offset, brick_scale;
 /// node_coord is not needed). `bits` follows brick_data's dtype (uint8 → 8, uint16 → 16).
+/// validate: run GridView::validate here (render does its own, once per TraceCache).
 BorrowedGrid grid_view_from_arrays(const nb::dict& tensors, int resolution, double voxel_size,
-                                   const std::array<double, 3>& origin) {
+                                   const std::array<double, 3>& origin, bool validate = true) {
     if (resolution <= 0 || resolution % sdfbake::kBrickCells != 0)
         throw nb::value_error(("resolution must be a positive multiple of 8, got " +
                                std::to_string(resolution)).c_str());
@@ -135,8 +136,9 @@ BorrowedGrid grid_view_from_arrays(const nb::dict& tensors, int resolution, doub
     v.brick_offset = static_cast<const float*>(brick_offset.data());
     v.brick_scale = static_cast<const float*>(brick_scale.data());
     g.arrays = {tile_child, tile_value, node_child, node_value, brick_data, brick_offset, brick_scale};
-    const std::string problem = v.validate();
-    if (!problem.empty()) throw nb::value_error(("grid tensors: " + problem).c_str());
+    if (validate)
+        if (const std::string problem = v.validate(); !problem.empty())
+            throw nb::value_error(("grid tensors: " + problem).c_str());
     return g;
 }
 
@@ -196,9 +198,9 @@ sdfbake::Interpolation parse_interpolation(const std::string& s) {
 
 void add_tracer_bindings(nb::module_& m) {
     nb::class_<sdfbake::TraceCache>(m, "TraceCache",
-                                    "Per-brick tracer tables kept across renders of one grid whose brick arrays\n"
-                                    "(brick_data, brick_offset, brick_scale) never change while it lives, e.g. a\n"
-                                    "grid memory-mapped read-only. Pass it as render(..., cache=).")
+                                    "Per-brick tracer tables (and the grid's validation) kept across renders of one\n"
+                                    "grid whose arrays never change while it lives, e.g. a grid memory-mapped\n"
+                                    "read-only. Pass it as render(..., cache=).")
         .def(nb::init<>());
 
     m.def(
@@ -208,7 +210,7 @@ void add_tracer_bindings(nb::module_& m) {
            int width, int height, bool orthographic, double ortho_height, const std::string& mode,
            const std::string& interpolation, int threads, double offset, bool ao, int tile_size,
            double over_relaxation, sdfbake::TraceCache* cache) {
-            BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
+            BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin, /*validate=*/false);
             if (bits != 0 && bits != g.view.bits)
                 throw nb::value_error(("bits=" + std::to_string(bits) + " but brick_data holds " +
                                        std::to_string(g.view.bits) + "-bit samples").c_str());
@@ -259,7 +261,7 @@ void add_tracer_bindings(nb::module_& m) {
         "interpolation 'trilinear' | 'tetrahedral',\n"
         "threads 0 = all cores, offset (world) renders d - offset = 0, ao = ambient occlusion,\n"
         "over_relaxation: frustum steps query this many safe steps ahead (1: plain; docs/TRACING.md),\n"
-        "cache: a TraceCache for a grid whose brick arrays never change (tables kept across renders).\n"
+        "cache: a TraceCache for a grid whose arrays never change (tables and validation kept across renders).\n"
         "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
         "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries, cell_steps,\n"

@@ -31,14 +31,15 @@ _CACHES: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
 
 
 def _trace_cache(grid: Any) -> Any:
-    """The tracer's per-grid tables (``_core.TraceCache``) for a loader :class:`Grid`, whose brick
-    tensors are views of a read-only memory map and so cannot change while it lives; ``None``
-    (tables rebuilt per render) for any other grid-like object."""
+    """The tracer's per-grid tables and validation (``_core.TraceCache``) for a loader
+    :class:`Grid`, whose tensors are views of a read-only memory map and so cannot change while
+    it lives; ``None`` (tables rebuilt and arrays checked per render) for any other grid-like
+    object, or a Grid with a writeable tensor."""
     from sdfbake.pipeline.grid import Grid
 
     if not isinstance(grid, Grid):
         return None
-    if any(grid.tensors[k].flags.writeable for k in ("brick_data", "brick_offset", "brick_scale")):
+    if any(getattr(t, "flags", None) is None or t.flags.writeable for t in grid.tensors.values()):
         return None
     cache = _CACHES.get(grid)
     if cache is None:

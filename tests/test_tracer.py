@@ -379,6 +379,23 @@ def test_binding_errors(sphere_grid):
         _core.render(corrupt, g.resolution, g.voxel_size, g.origin, eye=(0, 0, 3), target=(0, 0, 0))
 
 
+def test_trace_cache_validates_every_grid_it_is_handed(sphere_grid):
+    """A TraceCache checks a grid's arrays once (they cannot change while it lives) and again
+    whenever it is handed other arrays or another origin: a corrupt grid after a good one is
+    refused, and the good one renders again after it."""
+    g, cache = sphere_grid, _core.TraceCache()
+    kw = dict(eye=(0, 0, 3), target=(0, 0, 0), width=32, height=32, cache=cache)
+    first = _core.render(g.tensors, g.resolution, g.voxel_size, g.origin, **kw)
+    assert first["mask"].any()
+    corrupt = dict(g.tensors, node_child=np.full_like(g.tensors["node_child"], 10**6))
+    with pytest.raises(ValueError, match="node_child"):
+        _core.render(corrupt, g.resolution, g.voxel_size, g.origin, **kw)
+    with pytest.raises(ValueError, match="origin"):
+        _core.render(g.tensors, g.resolution, g.voxel_size, (math.nan, 0.0, 0.0), **kw)
+    again = _core.render(g.tensors, g.resolution, g.voxel_size, g.origin, **kw)
+    assert again["depth"].tobytes() == first["depth"].tobytes()
+
+
 def bake_mesh(V: np.ndarray, F: np.ndarray, n: int, bits: int = 8) -> SimpleNamespace:
     """Bake a mesh with libigl's signed distance (fast winding-number sign) through ``bake``.
 

@@ -99,6 +99,11 @@ def test_loader_grids_get_a_cache_and_others_do_not(tmp_path, grid):
     cache = tt._trace_cache(loaded)
     assert cache is not None and tt._trace_cache(loaded) is cache
     assert tt._trace_cache(grid) is None  # the tests' SimpleNamespace grids
+    for name in loaded.tensors:  # every tensor of a loader grid is read-only, decoded ones too
+        assert not loaded.tensors[name].flags.writeable, name
+    edited = load_grid(path)
+    edited.tensors["tile_value"] = np.array(edited.tensors["tile_value"])  # a writeable copy
+    assert tt._trace_cache(edited) is None
     lo, hi = stored_bounds(loaded)
     cam = turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 2, 20.0, 35.0, 64)[1]
     first, second = tt.render(loaded, cam), tt.render(loaded, cam)

@@ -254,6 +254,7 @@ struct BrickMap {
     std::vector<float> tile_clear; // (T, T, T) far tiles: the same on the tile box; −1: not far
     std::vector<int32_t> brick_cell; // (n_bricks) the cell holding each stored brick; −1: none,
                                      //   −2: more than one
+    float boundary = 0;              // clearance of every point of the domain's boundary
 };
 
 /// A brick map entry's stored brick (empty or not), −1 where there is none.
@@ -396,6 +397,21 @@ std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset,
                             lo = std::min(lo, m->clear[index(8 * tx + i, 8 * ty + j, 8 * tz + k)]);
                 m->tile_clear[tile] = lo < 0 ? -1.0f : lo;
             }
+    // the boundary's clearance: the minimum over the boundary cells
+    float best = kInf;
+    for (int face = 0; face < 6 && best > 0; ++face) {
+        const int axis = face / 2, side = face % 2;
+        for (int i = 0; i < nb && best > 0; ++i)
+            for (int j = 0; j < nb && best > 0; ++j) {
+                int bc[3];
+                bc[axis] = side ? nb - 1 : 0;
+                bc[(axis + 1) % 3] = i;
+                bc[(axis + 2) % 3] = j;
+                const size_t c = index(bc[0], bc[1], bc[2]);
+                best = std::min(best, m->brick[c] >= 0 ? 0.0f : std::max(m->clear[c], 0.0f));
+            }
+    }
+    m->boundary = best;
     return m;
 }
 
@@ -591,22 +607,41 @@ struct TraceCacheState {
     const float *brick_offset = nullptr, *brick_scale = nullptr;
     const void *tile_child = nullptr, *tile_value = nullptr, *node_child = nullptr, *node_value = nullptr;
     int n_bricks = -1, n_nodes = -1, bits = 0, resolution = 0, tiles = 0;
-    double voxel_size = 0;
+    double voxel_size = 0, origin[3] = {0, 0, 0};
     std::vector<std::shared_ptr<BrickTable>> tables;  // most recent last, a few offsets
+    bool valid = false;                               // the grid passed GridView::validate
+
+    /// Starts over (no tables, not validated) when g is not the grid these are for.
+    void adopt(const GridView& g) {
+        if (brick_data == g.brick_data && brick_offset == g.brick_offset && brick_scale == g.brick_scale &&
+            tile_child == g.tile_child && tile_value == g.tile_value && node_child == g.node_child &&
+            node_value == g.node_value && n_bricks == g.n_bricks && n_nodes == g.n_nodes && bits == g.bits &&
+            resolution == g.resolution && tiles == g.tiles && voxel_size == g.voxel_size &&
+            std::memcmp(origin, g.origin, sizeof origin) == 0)
+            return;
+        tables.clear();
+        valid = false;
+        brick_data = g.brick_data, brick_offset = g.brick_offset, brick_scale = g.brick_scale;
+        tile_child = g.tile_child, tile_value = g.tile_value, node_child = g.node_child, node_value = g.node_value;
+        n_bricks = g.n_bricks, n_nodes = g.n_nodes, bits = g.bits, resolution = g.resolution, tiles = g.tiles;
+        voxel_size = g.voxel_size;
+        std::memcpy(origin, g.origin, sizeof origin);
+    }
+
+    /// GridView::validate of grid g, run once: its arrays do not change while the cache lives.
+    std::string validate(const GridView& g) {
+        std::lock_guard<std::mutex> lock(mutex);
+        adopt(g);
+        if (valid) return {};
+        std::string err = g.validate();
+        valid = err.empty();
+        return err;
+    }
 
     /// The tables (and brick map) of grid g at this offset; e_max: E of docs/TRACING.md.
     std::shared_ptr<BrickTable> table(const GridView& g, float offset, float e_max) {
         std::lock_guard<std::mutex> lock(mutex);
-        if (brick_data != g.brick_data || brick_offset != g.brick_offset || brick_scale != g.brick_scale ||
-            tile_child != g.tile_child || tile_value != g.tile_value || node_child != g.node_child ||
-            node_value != g.node_value || n_bricks != g.n_bricks || n_nodes != g.n_nodes || bits != g.bits ||
-            resolution != g.resolution || tiles != g.tiles || voxel_size != g.voxel_size) {
-            tables.clear();
-            brick_data = g.brick_data, brick_offset = g.brick_offset, brick_scale = g.brick_scale;
-            tile_child = g.tile_child, tile_value = g.tile_value, node_child = g.node_child, node_value = g.node_value;
-            n_bricks = g.n_bricks, n_nodes = g.n_nodes, bits = g.bits, resolution = g.resolution, tiles = g.tiles;
-            voxel_size = g.voxel_size;
-        }
+        adopt(g);
         for (size_t i = 0; i < tables.size(); ++i)
             if (tables[i]->offset == offset) {
                 auto t = tables[i];
@@ -651,7 +686,7 @@ public:
         map_ = cache ? table_->map : cached_brick_map(g, offset_, e_max_);
         nb_ = map_->nb;
         brick_ = map_->brick.data(), clear_ = map_->clear.data(), tile_clear_ = map_->tile_clear.data();
-        boundary_clearance_ = compute_boundary_clearance();
+        boundary_clearance_ = map_->boundary;
         mask_ = table_->mask, info_ = table_->info, ext_ = table_->ext, stamp_ = table_->stamp;
         jump_ = 6 * s_.max_quant_error();
         brick_bytes_ = 729 * size_t(g.bits / 8);
@@ -1012,24 +1047,6 @@ private:
     float interp(const float c[8], const float f[3]) const {
         return opt_.interpolation == Interpolation::Trilinear ? trilinear(c, f[0], f[1], f[2])
                                                               : tetrahedral(c, f[0], f[1], f[2]);
-    }
-
-    /// Clearance of every point of the domain's boundary: the minimum over boundary cells.
-    float compute_boundary_clearance() const {
-        float best = kInf;
-        for (int face = 0; face < 6 && best > 0; ++face) {
-            const int axis = face / 2, side = face % 2;
-            for (int i = 0; i < nb_ && best > 0; ++i)
-                for (int j = 0; j < nb_ && best > 0; ++j) {
-                    int bc[3];
-                    bc[axis] = side ? nb_ - 1 : 0;
-                    bc[(axis + 1) % 3] = i;
-                    bc[(axis + 2) % 3] = j;
-                    const size_t ci = cell_index(bc[0], bc[1], bc[2]);
-                    best = std::min(best, brick_[ci] >= 0 ? 0.0f : std::max(clear_[ci], 0.0f));
-                }
-        }
-        return best;
     }
 
     // ---- per-pixel tracing ----------------------------------------------------------------
@@ -1793,7 +1810,8 @@ void flush(const Staging& t, RenderImages& img) {
 
 std::string render(const GridView& grid, const Camera& cam, const RenderOptions& opt, RenderImages& img,
                    RenderStats& stats, TraceCache* cache) {
-    if (std::string err = grid.validate(); !err.empty()) return "invalid grid: " + err;
+    if (std::string err = cache ? cache->state().validate(grid) : grid.validate(); !err.empty())
+        return "invalid grid: " + err;
     if (cam.width <= 0 || cam.height <= 0) return "image size must be positive";
     if (cam.orthographic ? !(cam.ortho_height > 0) : !(cam.fov_deg > 0 && cam.fov_deg < 180))
         return cam.orthographic ? "ortho_height must be positive" : "fov must be in (0, 180) degrees";

@@ -124,11 +124,12 @@ struct RenderImages {
 
 struct TraceCacheState;
 
-/// Per-brick tables (surface-cell masks, Lipschitz bounds) kept across renders of one grid
-/// whose brick arrays cannot change — the Python loader's grids, memory-mapped read-only —
-/// the way a ray caster keeps its BVH: a turntable computes each brick's tables once, not once
-/// per frame. The cache remembers the brick arrays it was filled for (addresses, counts, bits,
-/// voxel size) and starts over when handed other ones. Thread-safe; renders may share it.
+/// Per-brick tables (surface-cell masks, Lipschitz bounds, the brick map) and the grid's
+/// validation (GridView::validate) kept across renders of one grid whose arrays cannot change —
+/// the Python loader's grids, memory-mapped read-only — the way a ray caster keeps its BVH: a
+/// turntable computes each brick's tables and checks the arrays once, not once per frame. The
+/// cache remembers the arrays it was filled for (addresses, counts, bits, voxel size, origin)
+/// and starts over when handed other ones. Thread-safe; renders may share it.
 class TraceCache {
 public:
     TraceCache();
@@ -143,8 +144,8 @@ private:
 
 /// Renders the grid. Returns an empty string on success, else what is wrong (the view is
 /// validated first). Thread-count independent: the output is bitwise the same for any threads
-/// and with or without a cache. `cache` (optional): only for grids whose brick_data,
-/// brick_offset and brick_scale stay unchanged while the cache lives.
+/// and with or without a cache. `cache` (optional): only for grids whose arrays stay unchanged
+/// while the cache lives.
 std::string render(const GridView& grid, const Camera& camera, const RenderOptions& options,
                    RenderImages& images, RenderStats& stats, TraceCache* cache = nullptr);
 
