@@ -1066,7 +1066,7 @@ private:
             const int bx = cell[0] >> 3, by = cell[1] >> 3, bz = cell[2] >> 3;
             const size_t ci = cell_index(bx, by, bz);
             if (const int b = brick_[ci]; b >= 0) {
-                const int status = walk(o, d, inv, t, t1, b, queries, tc, hit);
+                const int status = walk(o, d, inv, t, t1, b, cell, queries, tc, hit);
                 if (status != kResume) return hit;
                 continue;
             }
@@ -1134,12 +1134,12 @@ private:
     static constexpr int kHit = 0, kMiss = 1, kResume = 2;
 
     /// 3D DDA state of the ray at t: its cell, the steps and the crossing parameters.
+    /// cell_given: cell already holds the cell of o + t d (clamped_cell of the same floats).
     void dda_init(const float o[3], const float d[3], const float inv3[3], float t, int cell[3], int stepc[3],
-                  float tmax[3], float tdelta[3]) const {
+                  float tmax[3], float tdelta[3], bool cell_given = false) const {
         const int N = g_.resolution;
         for (int a = 0; a < 3; ++a) {
-            const float p = o[a] + t * d[a];
-            cell[a] = clamped_cell(p, N - 1);
+            if (!cell_given) cell[a] = clamped_cell(o[a] + t * d[a], N - 1);
             const float inv = inv3[a];
             if (d[a] > 1e-12f) {
                 stepc[a] = 1, tdelta[a] = inv, tmax[a] = (float(cell[a] + 1) - o[a]) * inv;
@@ -1156,13 +1156,14 @@ private:
     /// mask has its bit; every other cell has all corners > 0, so no root, and is crossed with a
     /// bit test. Returns kHit (hit filled), kMiss (left the domain) or kResume (entered a brick
     /// cell without stored samples; t is just inside it).
-    /// b_first: the stored brick holding the ray's point at t (the caller looked it up).
-    int walk(const float o[3], const float d[3], const float inv[3], float& t, float t_end, int b_first, uint32_t& queries,
-             TileCounters& tc, Hit& hit) const {
+    /// b_first: the stored brick holding the ray's point at t, whose cell is cell_first (the
+    /// caller looked them up).
+    int walk(const float o[3], const float d[3], const float inv[3], float& t, float t_end, int b_first,
+             const int cell_first[3], uint32_t& queries, TileCounters& tc, Hit& hit) const {
         const int N = g_.resolution;
-        int cell[3], stepc[3];
+        int cell[3] = {cell_first[0], cell_first[1], cell_first[2]}, stepc[3];
         float tmax[3], tdelta[3];
-        dda_init(o, d, inv, t, cell, stepc, tmax, tdelta);
+        dda_init(o, d, inv, t, cell, stepc, tmax, tdelta, /*cell_given=*/true);
         // Inside a brick the cell is its local index li = 64 lx + 8 ly + lz (the mask's bit), and
         // the cells left along each axis (this one included) are the bytes of `left`: the brick
         // is left when one of them runs out. An axis the ray does not move along keeps 0x7f.
