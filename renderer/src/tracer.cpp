@@ -560,7 +560,7 @@ struct BrickInfo {  // 8 bytes (8 bricks to a cache line): the walk's fill check
     std::atomic<uint32_t> stamp;  // the table's stamp once lip and mask are filled
 };
 struct BrickExt {  // 16 bytes: what frustum queries read (brick_clearance)
-    std::atomic<uint32_t> lip_bits;    // L_b, as in BrickInfo
+    std::atomic<uint32_t> inv_lip_bits;  // 1 / L_b (L_b as in BrickInfo; a product is shorter than a division)
     std::atomic<uint32_t> inv_l_bits;  // 1 / L_ext: L_ext the largest L_b of b and its stored neighbours
     std::atomic<uint32_t> reach_bits;  // M: the least clearance of its neighbours without a brick (≤ 8)
     std::atomic<uint32_t> stamp;       // the table's stamp once the three are filled
@@ -978,7 +978,7 @@ private:
                         else reach = std::min(reach, std::max(clear_[ci], 0.0f));
                     }
         }
-        store_float(x.lip_bits, lip);
+        store_float(x.inv_lip_bits, 1.0f / lip);
         store_float(x.inv_l_bits, 1.0f / l_ext);
         store_float(x.reach_bits, reach);
         x.stamp.store(stamp_, std::memory_order_release);
@@ -986,15 +986,31 @@ private:
     }
 
     /// The interpolant at p (in stored brick b, sample (0,0,0) at base) less the render offset;
-    /// f: p's position in its cell.
+    /// f: p's position in its cell. Trilinear with SSE2: the eight corner weights first (they
+    /// wait only on p, not on the brick's bytes), then one dot product with the corners — a
+    /// shorter chain after the corner loads than three rounds of lerps (frustum queries wait on
+    /// it). The same interpolant as trilinear() up to float rounding.
     float brick_value(int b, const float base[3], const float p[3], float f[3]) const {
         int l[3];
-        float c[8];
         for (int a = 0; a < 3; ++a) {
             const float x = std::min(std::max(p[a] - base[a], 0.0f), 8.0f);
             l[a] = std::min(int(x), 7);
             f[a] = x - float(l[a]);
         }
+#if defined(__SSE2__)
+        if (opt_.interpolation == Interpolation::Trilinear) {
+            const float x = f[0], y = f[1], z = f[2];
+            // lanes (y, z) = 00, 01, 10, 11 as in Sampler::corners_affine
+            const __m128 wyz = _mm_mul_ps(_mm_setr_ps(1 - y, 1 - y, y, y), _mm_setr_ps(1 - z, z, 1 - z, z));
+            const __m128 w1 = _mm_mul_ps(wyz, _mm_set1_ps(x)), w0 = _mm_mul_ps(wyz, _mm_set1_ps(1 - x));
+            __m128 lo, hi;
+            s_.corners_affine(b, l[0], l[1], l[2], s_.brick_offset_voxels(b), s_.brick_scale_voxels(b), lo, hi);
+            const __m128 v = _mm_add_ps(_mm_mul_ps(lo, w0), _mm_mul_ps(hi, w1));
+            const __m128 v2 = _mm_add_ps(v, _mm_movehl_ps(v, v));
+            return _mm_cvtss_f32(_mm_add_ss(v2, _mm_shuffle_ps(v2, v2, 1))) - offset_;
+        }
+#endif
+        float c[8];
         s_.corners(b, l[0], l[1], l[2], c);
         return interp(c, f) - offset_;
     }
@@ -1019,7 +1035,7 @@ private:
         // the 3×3×3 bricks around it: the interpolant is continuous but for jumps of ≤ 2 e_max
         // at ≤ 3 faces (J), Lipschitz with L_ext; a segment into a cell without a brick first
         // leaves the box (inner) and then has at least M to go.
-        const float via_lipschitz = std::max(std::min(v / load_float(x.lip_bits), inner),
+        const float via_lipschitz = std::max(std::min(v * load_float(x.inv_lip_bits), inner),
                                              std::min((v - jump_) * load_float(x.inv_l_bits), inner + load_float(x.reach_bits)));
         return with_sample_bound(b, v, f, via_lipschitz);
     }

@@ -173,7 +173,7 @@ public:
         _mm_storeu_ps(c, lo);
         _mm_storeu_ps(c + 4, hi);
 #else
-        const int64_t base = ((int64_t(b) * 9 + lx) * 9 + ly) * 9 + lz;
+        const int64_t base = int64_t(b) * 729 + ((lx * 9 + ly) * 9 + lz);  // the brick's part apart: it waits on b
         static constexpr int kOff[8] = {0, 1, 9, 10, 81, 82, 90, 91};
         if (g_.bits == 8) {
             const uint8_t* q = static_cast<const uint8_t*>(g_.brick_data) + base;
@@ -191,7 +191,7 @@ public:
     /// 16- or 32-bit load each, widened to 2 × 4 lanes (exact integers, one multiply and one add
     /// each, as in the scalar form).
     void corners_affine(int b, int lx, int ly, int lz, float off, float sc, __m128& lo, __m128& hi) const {
-        const int64_t base = ((int64_t(b) * 9 + lx) * 9 + ly) * 9 + lz;
+        const int64_t base = int64_t(b) * 729 + ((lx * 9 + ly) * 9 + lz);  // the brick's part apart: it waits on b
         static constexpr int kPair[4] = {0, 9, 81, 90};
         const __m128i zero = _mm_setzero_si128();
         __m128i w32;  // codes as 8 uint16 lanes: c0 … c7
