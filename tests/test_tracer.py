@@ -361,6 +361,37 @@ def test_frustum_cone_bounds_the_pixel_rays(orthographic):
             assert (tj >= t - 1e-9).all()  # pixel rays start at the parent's t safely
 
 
+def test_cone_slope_bound_holds_every_ray_within_delta():
+    """The size-only cone slope of perspective frustums (cone_slope_bound) bounds the angle to the
+    centre ray of every camera-frame ray within delta of it, by brute force over random centres
+    and offsets (rims and insides of the disc), and is nearly tight for offsets across the
+    centre ray."""
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    for _ in range(300):
+        ca, cb = rng.uniform(-1.5, 1.5, 2)
+        delta = float(10 ** rng.uniform(-5, -0.3))
+        bound = _core.cone_slope_bound(ca, cb, delta)
+        c = np.array([1.0, ca, cb])
+        if delta >= 0.5 * np.linalg.norm(c):
+            assert bound == -1.0
+            continue
+        phi = rng.uniform(0, 2 * np.pi, 64)
+        r = delta * np.concatenate([np.ones(32), np.sqrt(rng.uniform(0, 1, 32))])
+        v = c + np.stack([np.zeros(64), r * np.cos(phi), r * np.sin(phi)], axis=1)
+        tan = np.linalg.norm(np.cross(v, c), axis=1) / (v @ c)
+        assert (tan <= bound).all()
+        worst = max(worst, float(tan.max() / bound))
+        # the offset across c (perpendicular to it and to the view axis) is the widest
+        across = np.cross(c, [1.0, 0.0, 0.0])
+        e = delta * across / np.linalg.norm(across) if np.linalg.norm(across) > 0 else np.array([0, delta, 0])
+        w = c + e
+        tight = np.linalg.norm(np.cross(w, c)) / (w @ c)
+        assert tight <= bound <= tight * np.linalg.norm(c) / (np.linalg.norm(c) - delta) * (1 + 1e-9)
+    assert worst > 0.5  # random offsets come close to the bound too
+    assert _core.cone_slope_bound(0.0, 0.0, 0.6) == -1.0
+
+
 def test_binding_errors(sphere_grid):
     g = sphere_grid
     bad = dict(g.tensors, brick_scale=g.tensors["brick_scale"].astype(np.float64))

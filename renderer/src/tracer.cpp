@@ -753,18 +753,17 @@ private:
     }
 
     /// The bounding cone (cone_of) of pixels [x0, x1) × [y0, y1) in voxel units: one double
-    /// centre ray, and the corner pixels' angles to it from their image-plane coordinates
-    /// (perspective) or their float origins (orthographic). The image-plane footprint of a cone
-    /// around the centre ray is an ellipse (convex), so the corner rays bound every pixel ray in
-    /// between; the bounds are rounded up by more than the float pixel rays' error.
+    /// centre ray, and a bound on the pixel rays' angles to it — perspective: from the frustum's
+    /// size alone (cone_slope_bound), or for very wide frustums from the corner pixels'
+    /// image-plane coordinates; orthographic: from the corner pixels' float origins. The
+    /// image-plane footprint of a cone around the centre ray is an ellipse (convex), so the
+    /// corner rays bound every pixel ray in between; the bounds are rounded up by more than the
+    /// float pixel rays' error.
     void voxel_cone(int x0, int y0, int x1, int y1, float oc[3], float dc[3], float& a0, float& k) const {
         if (!cam_.orthographic) {
-            // Every centre ray starts at the eye. tan of the angle between a corner pixel's ray
-            // and the centre ray, in the camera's orthonormal frame where a ray is (1, a, b) =
-            // fwd + a right + b up: |v × c| / (v · c) with v × c = (a b0 − b a0, b − b0, a0 − a)
-            // — well conditioned for tiny angles, no 3-D rays. No division but the direction's
-            // and the largest tan²'s (n / d² compared by cross-multiplying, d > 0): the set-up
-            // runs once per frustum.
+            // Every centre ray starts at the eye; in the camera's orthonormal frame a ray is
+            // (1, a, b) = fwd + a right + b up. Every pixel centre of the rectangle is within its
+            // half-diagonal δ of the centre (ca, cb) in (a, b): cone_slope_bound, one division.
             const double sx = rg_.k * rg_.aspect * (2.0 / cam_.width), sy = rg_.k * (2.0 / cam_.height);
             auto ra = [&](double xs) { return sx * xs - rg_.k * rg_.aspect; };
             auto rb = [&](double ys) { return rg_.k - sy * ys; };
@@ -773,6 +772,15 @@ private:
             for (int a = 0; a < 3; ++a) v[a] = rg_.fwd[a] + ca * rg_.right[a] + cb * rg_.up[a];
             const double inv = 1.0 / std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
             for (int a = 0; a < 3; ++a) oc[a] = eye_v_[a], dc[a] = float(v[a] * inv);
+            a0 = 0;
+            const double da = 0.5 * sx * (x1 - x0 - 1), db = 0.5 * sy * (y1 - y0 - 1);
+            if (const double bound = cone_slope_bound(ca, cb, std::sqrt(da * da + db * db)); bound >= 0) {
+                k = float(bound * (1 + 1e-5) + 3e-7);  // + the float pixel rays' error (a few 1e-8)
+                return;
+            }
+            // A frustum as wide as the view: tan of the angle between a corner pixel's ray and
+            // the centre ray, |v × c| / (v · c) with v × c = (a b0 − b a0, b − b0, a0 − a) — well
+            // conditioned for tiny angles, no 3-D rays; the largest tan² by cross-multiplying.
             double num = 0, den = 1;
             for (double xs : {x0 + 0.5, x1 - 0.5})
                 for (double ys : {y0 + 0.5, y1 - 0.5}) {
@@ -782,7 +790,6 @@ private:
                     const double n = c0 * c0 + c1 * c1 + c2 * c2, d = dot * dot;
                     if (n * den > num * d) num = n, den = d;
                 }
-            a0 = 0;
             k = float(std::sqrt(num / den) * (1 + 1e-5) + 3e-7);  // + the float pixel rays' error (a few 1e-8)
             return;
         }
@@ -1607,7 +1614,7 @@ private:
         float t, tq;                // proven empty up to t; the next query point
         Ball last;                  // the last ball that reached back to t (passed to children)
         int steps;
-        enum { kGoing, kStopped, kMissed } state;
+        enum { kGoing, kStopped, kMissed } state = kStopped;  // (set by march_begin)
     };
 
     /// Frustum [x0, x1) × [y0, y1) from t; where the parent's free ball holds its centre point

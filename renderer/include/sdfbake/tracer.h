@@ -7,6 +7,7 @@
 #pragma once
 
 #include <algorithm>
+#include <cmath>
 #include <cstddef>
 #include <cstdint>
 #include <cstdlib>
@@ -160,6 +161,17 @@ inline float frustum_step(float R, float a, float k, float t) { return (R - (a +
 /// most s along the centre ray and ρ(t − s) ≤ ρ(t) across it). Over-relaxed steps use it to
 /// check that a long step left no gap behind.
 inline float frustum_back_cover(float R, float a, float k, float t) { return R - (a + k * t); }
+
+/// A bound on the cone slope of a perspective frustum, from its size alone: in the camera's
+/// orthonormal frame a ray is (1, a, b); every ray (1, a, b) with |(a, b) − (ca, cb)| ≤ δ makes
+/// an angle with c = (1, ca, cb) whose tangent is at most δ / (|c| − δ). (With v = c + e,
+/// e = (0, Δa, Δb), |e| ≤ δ: |v × c| = |e × c| ≤ δ |c| and v · c ≥ |c|² − δ |c|.) Nearly tight:
+/// within a factor |c| / (|c| − δ) of the largest tangent for e across c. Negative (no bound)
+/// unless δ < |c| / 2.
+inline double cone_slope_bound(double ca, double cb, double delta) {
+    const double c = std::sqrt(1 + ca * ca + cb * cb);
+    return delta < 0.5 * c ? delta / (c - delta) : -1.0;
+}
 
 /// The bounding cone of the pixel-centre rays of pixels [x0, x1) × [y0, y1), world units:
 /// centre ray origin + t dir (unit), cross-section radius a + k t at centre parameter t.
