@@ -569,6 +569,29 @@ def test_brick_gradient_bound_is_a_lipschitz_bound(which, sphere_grid, box_grid,
     assert float(np.median(lp)) < 1.5
 
 
+@pytest.mark.parametrize("tile", [5, 16, 24])
+def test_missed_pixels_are_background_in_every_image(sphere_grid, tile):
+    """Every missed pixel — in whole tiles that miss (written from one background row), in
+    partly missed tiles and after per-pixel misses — is written in every image, even in output
+    blocks re-used from a render that hit everywhere: background colour, depth inf, normal 0,
+    mask 0 (and no queries where no ray meets the grid)."""
+    near = Camera((0.0, 0.0, 0.9), (0.0, 0.0, 0.0), width=101, height=67, fov_deg=40.0)
+    far = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), width=101, height=67, fov_deg=40.0)
+    aside = Camera((0.0, 0.0, 3.0), (5.0, 0.0, 0.0), width=101, height=67, fov_deg=40.0)
+    colour = np.array([0.12, 0.12, 0.14], np.float32)
+    for mode in ("frustum", "pixel"):
+        assert render(sphere_grid, near, mode=mode, tile_size=tile)["mask"].all()
+        for cam in (far, aside, far):
+            out = render(sphere_grid, cam, mode=mode, tile_size=tile)
+            missed = out["mask"] == 0
+            assert missed.sum() > 0.5 * missed.size
+            assert (out["rgb"][missed] == colour).all()
+            assert np.isinf(out["depth"][missed]).all() and (out["normal"][missed] == 0).all()
+            hit = ~missed
+            assert np.isfinite(out["depth"][hit]).all() and (np.abs(out["rgb"][hit] - colour).max(axis=-1) > 0).all()
+        assert render(sphere_grid, aside, mode=mode, tile_size=tile)["queries"].sum() == 0
+
+
 @pytest.mark.parametrize("orthographic", [False, True])
 def test_frustum_matches_pixel_odd_sizes_and_tiles(sphere_grid, orthographic):
     """Frustum cones are built from the float pixel rays (odd, non-square images, tiles that do

@@ -95,6 +95,7 @@ void image_free(void* p) {
 namespace {
 
 constexpr float kInf = std::numeric_limits<float>::infinity();
+constexpr float kBackground[3] = {0.12f, 0.12f, 0.14f};  // missed pixels' colour
 constexpr float kSqrtHalf3 = 0.8660254f;  // √3 / 2: max of corner_spread
 constexpr float kSqrt3 = 1.7320508f;
 constexpr float kSwitch = 0.5f;           // voxels: sphere mode goes cell by cell below this clearance
@@ -507,10 +508,32 @@ struct Staging {
     std::vector<float> rgb, depth, normal;
     std::vector<uint8_t> mask;
     std::vector<uint32_t> queries;
+    bool missed = false;  // the whole tile missed: flush copies the background row, not the rows
     void begin(int bx0, int by0, int bx1, int by1) {
         x0 = bx0, y0 = by0, w = bx1 - bx0, h = by1 - by0;
+        missed = false;
         const size_t n = size_t(w) * h;
         if (depth.size() < n) rgb.resize(3 * n), depth.resize(n), normal.resize(3 * n), mask.resize(n), queries.resize(n);
+    }
+    /// One row of missed pixels (w wide), filled when the width changes.
+    struct Row {
+        int w = 0;
+        std::vector<float> rgb, depth, normal;
+        std::vector<uint8_t> mask;
+        std::vector<uint32_t> queries;
+    } bg;
+    const Row& background_row(const float colour[3]) {
+        if (bg.w != w) {
+            bg.w = w;
+            bg.depth.assign(w, std::numeric_limits<float>::infinity());
+            bg.normal.assign(3 * size_t(w), 0.0f);
+            bg.mask.assign(w, 0);
+            bg.queries.assign(w, 0);
+            bg.rgb.resize(3 * size_t(w));
+            for (int i = 0; i < w; ++i)
+                for (int a = 0; a < 3; ++a) bg.rgb[3 * size_t(i) + a] = colour[a];
+        }
+        return bg;
     }
     size_t at(int px, int py) const { return size_t(py - y0) * w + (px - x0); }
     /// n missed pixels from index i: no depth (inf), mask 0, normal 0, background colour.
@@ -1756,15 +1779,18 @@ private:
     void miss(int x0, int y0, int x1, int y1, TileCounters& tc) const {
         const size_t w = size_t(x1 - x0);
         Staging& img = *tc.out;
+        tc.histogram[0] += w * size_t(y1 - y0);
+        if (x0 == img.x0 && y0 == img.y0 && int(w) == img.w && y1 - y0 == img.h) {
+            img.missed = true;  // the whole tile: flush writes the background row to every row
+            return;
+        }
         for (int y = y0; y < y1; ++y) {
             const size_t i = img.at(x0, y);
             std::memset(img.queries.data() + i, 0, w * sizeof(uint32_t));
             img.background(i, w, kBackground);
         }
-        tc.histogram[0] += w * size_t(y1 - y0);
     }
 
-    static constexpr float kBackground[3] = {0.12f, 0.12f, 0.14f};
     static constexpr float kAlbedo[3] = {0.85f, 0.80f, 0.72f};
 
     Sampler s_;
@@ -1795,7 +1821,6 @@ private:
     size_t brick_bytes_ = 0;             // one brick's samples
 };
 
-constexpr float Tracer::kBackground[3];
 constexpr float Tracer::kAlbedo[3];
 
 }  // namespace
@@ -1819,8 +1844,20 @@ void stream_fence() {
     _mm_sfence();
 #endif
 }
-void flush(const Staging& t, RenderImages& img) {
+void flush(Staging& t, RenderImages& img, const float background[3]) {
     const size_t w = size_t(t.w);
+    if (t.missed) {
+        const Staging::Row& bg = t.background_row(background);
+        for (int r = 0; r < t.h; ++r) {
+            const size_t dst = size_t(t.y0 + r) * img.width + t.x0;
+            copy_out(img.depth.data() + dst, bg.depth.data(), w * sizeof(float));
+            copy_out(img.queries.data() + dst, bg.queries.data(), w * sizeof(uint32_t));
+            copy_out(img.rgb.data() + 3 * dst, bg.rgb.data(), 3 * w * sizeof(float));
+            copy_out(img.normal.data() + 3 * dst, bg.normal.data(), 3 * w * sizeof(float));
+            std::memset(img.mask.data() + dst, 0, w);
+        }
+        return;
+    }
     for (int r = 0; r < t.h; ++r) {
         const size_t src = size_t(r) * w, dst = size_t(t.y0 + r) * img.width + t.x0;
         copy_out(img.depth.data() + dst, t.depth.data() + src, w * sizeof(float));
@@ -1866,7 +1903,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
             const int x0 = tx * ts, y0 = ty * ts, x1 = std::min(x0 + ts, cam.width), y1 = std::min(y0 + ts, cam.height);
             out.begin(x0, y0, x1, y1);
             tracer.render_tile(x0, y0, x1, y1, tc);
-            flush(out, img);
+            flush(out, img, kBackground);
         }
         stream_fence();  // this thread's streaming stores are visible before the render returns
     };
