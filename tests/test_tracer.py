@@ -392,6 +392,35 @@ def test_cone_slope_bound_holds_every_ray_within_delta():
     assert _core.cone_slope_bound(0.0, 0.0, 0.6) == -1.0
 
 
+def test_child_frustums_start_where_the_parent_proof_covers_their_pixels():
+    """A pixel ray's point at child parameter s is at parent parameter s cos α_p / cos α_c: for a
+    pixel nearer the parent's centre ray than the child's, beyond t at s = t. Children start at
+    frustum_child_start(t, k), before every such point (brute force over random quadtree
+    children: every child pixel ray point with child parameter ≥ the start, or else parent
+    parameter ≤ t); starting at t itself would leave a sliver unproven."""
+    rng = np.random.default_rng(11)
+    cam = Camera((0.4, 1.0, 3.0), (0.0, 0.1, 0.0), width=160, height=120, fov_deg=60.0)
+    o, d = cam.rays()
+    args = (cam.eye, cam.target, cam.up, cam.fov_deg, cam.width, cam.height, False, 1.0)
+    gap_at_t = 0.0
+    for _ in range(60):
+        w = int(2 ** rng.integers(1, 6))
+        x0, y0 = int(rng.integers(0, cam.width - w)), int(rng.integers(0, cam.height - w))
+        xm, ym = x0 + w // 2, y0 + w // 2
+        _, cp, _, _ = _core.frustum_cone(*args, x0, y0, x0 + w, y0 + w)
+        for cx0, cy0 in ((x0, y0), (xm, y0), (x0, ym), (xm, ym)):
+            _, cc, _, k = _core.frustum_cone(*args, cx0, cy0, cx0 + w // 2, cy0 + w // 2)
+            rd = d[cy0:cy0 + w // 2, cx0:cx0 + w // 2].reshape(-1, 3)
+            ratio = (rd @ np.asarray(cc)) / (rd @ np.asarray(cp))  # child / parent parameter
+            for t in (1.0, 50.0, 900.0):
+                start = _core.frustum_child_start(t, k)
+                assert start < t
+                # the point at child parameter `start` is at parent parameter start / ratio ≤ t
+                assert (start / ratio <= t).all()
+                gap_at_t = max(gap_at_t, float((t / ratio - t).max()) / t)
+    assert gap_at_t > 1e-6  # starting children at t would not be covered
+
+
 def test_binding_errors(sphere_grid):
     g = sphere_grid
     bad = dict(g.tensors, brick_scale=g.tensors["brick_scale"].astype(np.float64))

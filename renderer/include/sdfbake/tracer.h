@@ -162,6 +162,14 @@ inline float frustum_step(float R, float a, float k, float t) { return (R - (a +
 /// check that a long step left no gap behind.
 inline float frustum_back_cover(float R, float a, float k, float t) { return R - (a + k * t); }
 
+/// Where a perspective child frustum (cone slope k) starts when its parent proved its own
+/// frustum free up to centre parameter t. A pixel ray at angles α_c, α_p to the child's and the
+/// parent's centre rays is at parent parameter s cos α_p / cos α_c where it is at child
+/// parameter s — beyond t for s = t when α_c > α_p (a pixel near the parent's centre). From
+/// t (1 − k² / 2) ≤ t cos α_c ≤ t cos α_c / cos α_p on, no part of its pixel rays lies between
+/// the parent's proof and the child's (2e-7 t more for float rounding).
+inline float frustum_child_start(float t, float k) { return t - t * (0.5f * k * k + 2e-7f); }
+
 /// A bound on the cone slope of a perspective frustum, from its size alone: in the camera's
 /// orthonormal frame a ray is (1, a, b); every ray (1, a, b) with |(a, b) − (ca, cb)| ≤ δ makes
 /// an angle with c = (1, ca, cb) whose tangent is at most δ / (|c| − δ). (With v = c + e,
