@@ -1646,13 +1646,13 @@ private:
         ++tc.frustums;
         m.x0 = x0, m.y0 = y0, m.x1 = x1, m.y1 = y1;
         voxel_cone(x0, y0, x1, y1, m.oc, m.dc, m.a0, m.k);
-        // No domain point (so no surface) projects on the centre ray before the nearest box
-        // corner's projection: a linear function over the box is smallest at a vertex. (Where
-        // the centre point at t is in the box, that projection is at most t: children inside.)
         // Perspective: a little before the parent's t, so that every pixel ray's part before the
         // child's proof lies in the parent's (frustum_child_start); orthographic centre rays
         // are parallel, with origins in one plane normal to them: the same parameters.
         if (!cam_.orthographic) t = frustum_child_start(t, m.k);
+        // No domain point (so no surface) projects on the centre ray before the nearest box
+        // corner's projection: a linear function over the box is smallest at a vertex. (Where
+        // the centre point at t is in the box, that projection is at most t: children inside.)
         float p[3];
         for (int a = 0; a < 3; ++a) p[a] = m.oc[a] + t * m.dc[a];
         m.t = t;
