@@ -499,43 +499,14 @@ struct Hit {
     float n[3] = {0, 0, 0};  // voxel-space gradient direction (unnormalised)
 };
 
-/// One thread's copy of the tile it renders: the tracer writes pixels here (in L1), and the
-/// finished tile goes to the images row by row, with streaming stores where the rows are
-/// aligned — output that is not read again then neither evicts the grid's bricks from the
-/// caches nor has its lines read before they are written.
-struct Staging {
-    int x0 = 0, y0 = 0, w = 0, h = 0;
+/// The five images of some pixels (a staging tile, or one background row).
+struct Pixels {
     std::vector<float> rgb, depth, normal;
     std::vector<uint8_t> mask;
     std::vector<uint32_t> queries;
-    bool missed = false;  // the whole tile missed: flush copies the background row, not the rows
-    void begin(int bx0, int by0, int bx1, int by1) {
-        x0 = bx0, y0 = by0, w = bx1 - bx0, h = by1 - by0;
-        missed = false;
-        const size_t n = size_t(w) * h;
+    void reserve(size_t n) {
         if (depth.size() < n) rgb.resize(3 * n), depth.resize(n), normal.resize(3 * n), mask.resize(n), queries.resize(n);
     }
-    /// One row of missed pixels (w wide), filled when the width changes.
-    struct Row {
-        int w = 0;
-        std::vector<float> rgb, depth, normal;
-        std::vector<uint8_t> mask;
-        std::vector<uint32_t> queries;
-    } bg;
-    const Row& background_row(const float colour[3]) {
-        if (bg.w != w) {
-            bg.w = w;
-            bg.depth.assign(w, std::numeric_limits<float>::infinity());
-            bg.normal.assign(3 * size_t(w), 0.0f);
-            bg.mask.assign(w, 0);
-            bg.queries.assign(w, 0);
-            bg.rgb.resize(3 * size_t(w));
-            for (int i = 0; i < w; ++i)
-                for (int a = 0; a < 3; ++a) bg.rgb[3 * size_t(i) + a] = colour[a];
-        }
-        return bg;
-    }
-    size_t at(int px, int py) const { return size_t(py - y0) * w + (px - x0); }
     /// n missed pixels from index i: no depth (inf), mask 0, normal 0, background colour.
     void background(size_t i, size_t n, const float colour[3]) {
         std::fill_n(depth.data() + i, n, std::numeric_limits<float>::infinity());
@@ -544,6 +515,35 @@ struct Staging {
         for (float* c = rgb.data() + 3 * i; c != rgb.data() + 3 * (i + n); c += 3)
             c[0] = colour[0], c[1] = colour[1], c[2] = colour[2];
     }
+};
+
+/// One thread's copy of the tile it renders: the tracer writes pixels here (in L1), and the
+/// finished tile goes to the images row by row, with streaming stores where the rows are
+/// aligned — output that is not read again then neither evicts the grid's bricks from the
+/// caches nor has its lines read before they are written.
+struct Staging : Pixels {
+    int x0 = 0, y0 = 0, w = 0, h = 0;
+    bool missed = false;  // the whole tile missed: flush copies background_row to every row
+    void begin(int bx0, int by0, int bx1, int by1) {
+        x0 = bx0, y0 = by0, w = bx1 - bx0, h = by1 - by0;
+        missed = false;
+        reserve(size_t(w) * h);
+    }
+    size_t at(int px, int py) const { return size_t(py - y0) * w + (px - x0); }
+    /// One row of w missed pixels (no queries), filled when the width changes.
+    const Pixels& background_row(const float colour[3]) {
+        if (bg_w != w) {
+            bg_w = w;
+            bg.reserve(size_t(w));
+            bg.background(0, size_t(w), colour);
+            std::fill_n(bg.queries.data(), w, 0u);
+        }
+        return bg;
+    }
+
+private:
+    Pixels bg;
+    int bg_w = -1;
 };
 
 /// Counters of one thread (integer sums: the totals do not depend on the thread count).
@@ -1850,25 +1850,16 @@ void stream_fence() {
 }
 void flush(Staging& t, RenderImages& img, const float background[3]) {
     const size_t w = size_t(t.w);
-    if (t.missed) {
-        const Staging::Row& bg = t.background_row(background);
-        for (int r = 0; r < t.h; ++r) {
-            const size_t dst = size_t(t.y0 + r) * img.width + t.x0;
-            copy_out(img.depth.data() + dst, bg.depth.data(), w * sizeof(float));
-            copy_out(img.queries.data() + dst, bg.queries.data(), w * sizeof(uint32_t));
-            copy_out(img.rgb.data() + 3 * dst, bg.rgb.data(), 3 * w * sizeof(float));
-            copy_out(img.normal.data() + 3 * dst, bg.normal.data(), 3 * w * sizeof(float));
-            std::memset(img.mask.data() + dst, 0, w);
-        }
-        return;
-    }
+    // a tile that missed whole: every row from the background row (source stride 0)
+    const Pixels& src_px = t.missed ? t.background_row(background) : t;
+    const size_t stride = t.missed ? 0 : w;
     for (int r = 0; r < t.h; ++r) {
-        const size_t src = size_t(r) * w, dst = size_t(t.y0 + r) * img.width + t.x0;
-        copy_out(img.depth.data() + dst, t.depth.data() + src, w * sizeof(float));
-        copy_out(img.queries.data() + dst, t.queries.data() + src, w * sizeof(uint32_t));
-        copy_out(img.rgb.data() + 3 * dst, t.rgb.data() + 3 * src, 3 * w * sizeof(float));
-        copy_out(img.normal.data() + 3 * dst, t.normal.data() + 3 * src, 3 * w * sizeof(float));
-        std::memcpy(img.mask.data() + dst, t.mask.data() + src, w);
+        const size_t src = size_t(r) * stride, dst = size_t(t.y0 + r) * img.width + t.x0;
+        copy_out(img.depth.data() + dst, src_px.depth.data() + src, w * sizeof(float));
+        copy_out(img.queries.data() + dst, src_px.queries.data() + src, w * sizeof(uint32_t));
+        copy_out(img.rgb.data() + 3 * dst, src_px.rgb.data() + 3 * src, 3 * w * sizeof(float));
+        copy_out(img.normal.data() + 3 * dst, src_px.normal.data() + 3 * src, 3 * w * sizeof(float));
+        std::memcpy(img.mask.data() + dst, src_px.mask.data() + src, w);
     }
 }
 }  // namespace
