@@ -361,9 +361,10 @@ void add_tracer_bindings(nb::module_& m) {
     m.def("frustum_child_start", &sdfbake::frustum_child_start, "t"_a, "k"_a,
           "Centre parameter t - t (k^2 / 2 + 2e-7) where a perspective child frustum of cone slope\n"
           "k starts when its parent proved its frustum free up to t (docs/TRACING.md).");
-    m.def("cone_slope_bound", &sdfbake::cone_slope_bound, "ca"_a, "cb"_a, "delta"_a,
-          "Bound delta / (|c| - delta) on tan of the angle between the camera-frame ray c = (1, ca, cb)\n"
-          "and any ray (1, a, b) within delta of (ca, cb); -1 unless delta < |c| / 2 (docs/TRACING.md).");
+    m.def("cone_slope_bound", &sdfbake::cone_slope_bound, "c_len"_a, "delta"_a,
+          "Bound delta / (|c| - delta), c_len = |c|, on tan of the angle between the camera-frame ray\n"
+          "c = (1, ca, cb) and any ray (1, a, b) within delta of (ca, cb); -1 unless delta < |c| / 2\n"
+          "(docs/TRACING.md).");
 
     m.def(
         "frustum_cone",

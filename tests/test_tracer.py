@@ -371,8 +371,8 @@ def test_cone_slope_bound_holds_every_ray_within_delta():
     for _ in range(300):
         ca, cb = rng.uniform(-1.5, 1.5, 2)
         delta = float(10 ** rng.uniform(-5, -0.3))
-        bound = _core.cone_slope_bound(ca, cb, delta)
         c = np.array([1.0, ca, cb])
+        bound = _core.cone_slope_bound(float(np.linalg.norm(c)), delta)
         if delta >= 0.5 * np.linalg.norm(c):
             assert bound == -1.0
             continue
@@ -389,7 +389,7 @@ def test_cone_slope_bound_holds_every_ray_within_delta():
         tight = np.linalg.norm(np.cross(w, c)) / (w @ c)
         assert tight <= bound <= tight * np.linalg.norm(c) / (np.linalg.norm(c) - delta) * (1 + 1e-9)
     assert worst > 0.5  # random offsets come close to the bound too
-    assert _core.cone_slope_bound(0.0, 0.0, 0.6) == -1.0
+    assert _core.cone_slope_bound(1.0, 0.6) == -1.0
 
 
 def test_child_frustums_start_where_the_parent_proof_covers_their_pixels():

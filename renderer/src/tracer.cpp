@@ -793,11 +793,13 @@ private:
             const double ca = ra(0.5 * (x0 + x1)), cb = rb(0.5 * (y0 + y1));
             double v[3];
             for (int a = 0; a < 3; ++a) v[a] = rg_.fwd[a] + ca * rg_.right[a] + cb * rg_.up[a];
-            const double inv = 1.0 / std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+            const double len = std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);  // |(1, ca, cb)|
+            const double inv = 1.0 / len;
             for (int a = 0; a < 3; ++a) oc[a] = eye_v_[a], dc[a] = float(v[a] * inv);
             a0 = 0;
             const double da = 0.5 * sx * (x1 - x0 - 1), db = 0.5 * sy * (y1 - y0 - 1);
-            if (const double bound = cone_slope_bound(ca, cb, std::sqrt(da * da + db * db)); bound >= 0) {
+            // len is |c| to ~1e-16 relative, far inside the 1e-5 rounding-up below
+            if (const double bound = cone_slope_bound(len, std::sqrt(da * da + db * db)); bound >= 0) {
                 k = float(bound * (1 + 1e-5) + 3e-7);  // + the float pixel rays' error (a few 1e-8)
                 return;
             }

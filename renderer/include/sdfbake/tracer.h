@@ -7,7 +7,6 @@
 #pragma once
 
 #include <algorithm>
-#include <cmath>
 #include <cstddef>
 #include <cstdint>
 #include <cstdlib>
@@ -174,11 +173,11 @@ inline float frustum_child_start(float t, float k) { return t - t * (0.5f * k * 
 /// orthonormal frame a ray is (1, a, b); every ray (1, a, b) with |(a, b) − (ca, cb)| ≤ δ makes
 /// an angle with c = (1, ca, cb) whose tangent is at most δ / (|c| − δ). (With v = c + e,
 /// e = (0, Δa, Δb), |e| ≤ δ: |v × c| = |e × c| ≤ δ |c| and v · c ≥ |c|² − δ |c|.) Nearly tight:
-/// within a factor |c| / (|c| − δ) of the largest tangent for e across c. Negative (no bound)
-/// unless δ < |c| / 2.
-inline double cone_slope_bound(double ca, double cb, double delta) {
-    const double c = std::sqrt(1 + ca * ca + cb * cb);
-    return delta < 0.5 * c ? delta / (c - delta) : -1.0;
+/// within a factor |c| / (|c| − δ) of the largest tangent for e across c. Takes c_len = |c| (the
+/// caller has it: the centre ray's length before normalising). Negative (no bound) unless
+/// δ < |c| / 2.
+inline double cone_slope_bound(double c_len, double delta) {
+    return delta < 0.5 * c_len ? delta / (c_len - delta) : -1.0;
 }
 
 /// The bounding cone of the pixel-centre rays of pixels [x0, x1) × [y0, y1), world units:
