@@ -9,7 +9,9 @@ from argument checks to returned arrays, "wall" = the tracer's own clock), Mrays
 turntable, and Embree's ray cast of the repaired mesh for the same camera rays (scene.run only,
 without numpy's ray generation; one thread, and two threads on two halves of the rays, since
 embreex releases the GIL). Embree and the tracer are timed in alternating rounds, so a slow
-spell of the machine hits both. OpenBLAS is held to one thread (its idle workers would share
+spell of the machine hits both, and each round starts with a probe of the core's clock
+(clock_probe.py): every case reports the clock of its best rounds beside its rays/s, and rays per
+clock cycle, which does not move with the machine's speed. OpenBLAS is held to one thread (its idle workers would share
 the cores).
 
 Modes: "frustum" (recursive frustum tracing, per-pixel below), "pixel" (per-pixel tracing with
@@ -165,6 +167,23 @@ class Best:
         del r
 
 
+def clock_at_best(clocks: list, times: list[float]) -> float | None:
+    """The probed clock (GHz) of the round in which `times` was best (None: no probe)."""
+    return clocks[int(np.argmin(times))] if times and clocks and clocks[0] is not None else None
+
+
+def clock_range(clocks: list) -> dict | None:
+    """Least, median and greatest probed clock over a case's rounds (None: no probe)."""
+    if not clocks or clocks[0] is None:
+        return None
+    c = np.array(clocks)
+    return {"min": float(c.min()), "median": float(np.median(c)), "max": float(c.max())}
+
+
+def _ghz(x: float | None) -> str:
+    return f"{x:.2f}" if x else "–"
+
+
 def _table(header: list[str], body: list[list]) -> list[str]:
     """A markdown table, preceded by a blank line."""
     return ["", "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
@@ -188,15 +207,21 @@ def markdown(results: dict) -> str:
                 body.append([grid, image, mode, th, f"{s['frustum_queries_per_pixel']:.2f}",
                              f"{s['pixel_queries_per_pixel']:.2f}", f"{s['total_queries_per_pixel']:.2f}",
                              f"{s['cell_steps_per_pixel']:.2f}", f"{1e3 * s['call_s']:.1f} ({1e3 * s['wall_s']:.1f})",
-                             f"{s['mrays_per_s_per_core']:.2f}", f"{sphere_q / s['total_queries_per_pixel']:.2f}×",
+                             f"{s['mrays_per_s_per_core']:.2f}", _ghz(s.get("clock_ghz_at_best")),
+                             _ghz(s.get("mrays_per_gcycle_per_core")), f"{sphere_q / s['total_queries_per_pixel']:.2f}×",
                              f"{emb / s['call_s']:.2f}×" if emb else "–", median_ratio(c, mode, th)])
         e = c["embree"]
         for th, sec in e["seconds_by_threads"].items():
             body.append([grid, image, "Embree (mesh)", th, "–", "–", "–", "–",
                          f"{1e3 * sec:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen)",
-                         f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f}", "–", "1.00×", "1.00×"])
+                         f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f}",
+                         *((_ghz(e.get("clock_ghz_at_best")),
+                            _ghz(c["size"] ** 2 / sec / 1e6 / e["clock_ghz_at_best"]) if e.get("clock_ghz_at_best") else "–")
+                           if th == "1" else ("–", "–")),
+                         "–", "1.00×", "1.00×"])
     rows = _table(["grid", "image", "mode", "threads", "frustum q/px", "pixel q/px", "total q/px", "cell steps/px",
-                   "call ms (wall)", "Mrays/s/core", "vs sphere (queries)", "vs Embree, same threads (best ÷ best)",
+                   "call ms (wall)", "Mrays/s/core", "clock GHz (best round)", "M rays per G cycles, per core",
+                   "vs sphere (queries)", "vs Embree, same threads (best ÷ best)",
                    "vs Embree (median of per-round ratios)"],
                   body)[1:]
     rows += _table(["grid", "mode", "frames", "size", "seconds (wall, all cores)", "trace seconds", "pixel q/px",
@@ -214,6 +239,11 @@ def markdown(results: dict) -> str:
         rows += _table(["grid", "image", "tile size", "total q/px", "call ms (1 thread)"],
                        [[f"{t['resolution']}³", f"{t['size']}²", t["tile_size"], f"{t['total_queries_per_pixel']:.2f}",
                          f"{1e3 * t['call_s']:.1f}"] for t in results["tile_sizes"]])
+    clocks = [(c, c["clock_ghz"]) for c in results["cases"] if c.get("clock_ghz")]
+    if clocks:
+        rows += ["", "The core's clock over each case's rounds (clock_probe.py, GHz; least / median / greatest): " +
+                 "; ".join(f"{c['resolution']}³ {c['size']}² {k['min']:.2f} / {k['median']:.2f} / {k['max']:.2f}"
+                           for c, k in clocks) + "."]
     return "\n".join(rows) + "\n"
 
 
@@ -228,9 +258,12 @@ def main() -> int:
     ap.add_argument("--out", default=str(HERE / "results" / "render.json"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from clock_probe import ClockProbe
+
     from sdfbake.pipeline.atomic import write_json
     from sdfbake.renderer.turntable import render
 
+    probe = ClockProbe()
     V, F, M = repaired_bunny()
     results = {"cpu_count": os.cpu_count(), "repeats": args.repeats, "cases": [], "turntables": [],
                "tile_sizes": [], "over_relaxation": []}
@@ -245,7 +278,9 @@ def main() -> int:
                     runs[("tile", ts)] = Best(grid, cam, mode="frustum", threads=1, tile_size=ts)
                 for om in (1.0, 1.3, 1.6):
                     runs[("omega", om)] = Best(grid, cam, mode="frustum", threads=1, over_relaxation=om)
+            clocks = []  # the core's clock at the start of each round (GHz; None: no probe)
             for _ in range(args.repeats):  # alternating rounds: Embree, then every configuration
+                clocks.append(probe.ghz())
                 anchor.time()
                 for r in runs.values():
                     r.time()
@@ -253,13 +288,18 @@ def main() -> int:
                     "embree": {"seconds": anchor.best[1], "mrays_per_s": size * size / anchor.best[1] / 1e6,
                                "seconds_by_threads": {str(k): v for k, v in anchor.best.items()},
                                "raygen_seconds": anchor.raygen_seconds,
-                               "timed": "scene.run only, float32 rays; 2 threads: two halves of the rays"}}
+                               "timed": "scene.run only, float32 rays; 2 threads: two halves of the rays",
+                               "clock_ghz_at_best": clock_at_best(clocks, anchor.rounds[1])},
+                    "clock_ghz": clock_range(clocks)}
             for mode in MODES:
                 case["modes"][mode] = {}
                 for th in args.threads:
                     r = runs[(mode, th)]
                     s = {k: v for k, v in r.stats.items() if k != "histogram"}
                     s["mrays_per_s_per_core"] = size * size / s["call_s"] / 1e6 / th
+                    s["clock_ghz_at_best"] = clock_at_best(clocks, r.calls)
+                    s["mrays_per_gcycle_per_core"] = (s["mrays_per_s_per_core"] / s["clock_ghz_at_best"]
+                                                      if s["clock_ghz_at_best"] else None)
                     both = (r.mask == 1) & anchor.hit
                     s["mask_agreement_vs_embree"] = float(((r.mask == 1) == anchor.hit).mean())
                     s["depth_p99_voxels_vs_embree"] = float(

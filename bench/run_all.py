@@ -65,7 +65,15 @@ def targets_table() -> list[str]:
         ok_big = all(c["query_reduction_vs_sphere"] >= 4 for c in big)
         rows.append(f"| 3 | total queries ≥ 4× fewer than per-pixel (plain sphere) tracing | {red} "
                     f"| {_verdict(ok) if ok or not ok_big else 'met at 1024², **not at 512²**'} |")
-        rays = ", ".join(f"{c['modes']['frustum']['1']['mrays_per_s_per_core']:.2f} ({c['resolution']}³)"
+        def per_cycle(c: dict) -> str:
+            """The clock of the best round, and the clock 10 M rays/s needs at its rate per cycle."""
+            f = c["modes"]["frustum"]["1"]
+            if not f.get("mrays_per_gcycle_per_core"):
+                return ""
+            return (f", at {f['clock_ghz_at_best']:.2f} GHz: {f['mrays_per_gcycle_per_core']:.2f} M rays per G cycles,"
+                    f" 10 M rays/s from {10 / f['mrays_per_gcycle_per_core']:.2f} GHz")
+
+        rays = ", ".join(f"{c['modes']['frustum']['1']['mrays_per_s_per_core']:.2f} ({c['resolution']}³{per_cycle(c)})"
                          for c in big)
         rays += " (Embree on the same machine and rays: " + ", ".join(
             f"{c['embree']['mrays_per_s']:.2f}" for c in big) + "; the rate moves with the machine)"
