@@ -4,7 +4,8 @@ Per resolution, in a fresh child process (so peak memory is the bake's own): wal
 sdf and tile, peak RSS of the child and its workers, bricks, bytes of the grid file per dense
 voxel, per stored-brick voxel and per band voxel (|d| ≤ band). Side by side in the same run:
 OpenVDB's meshToLevelSet through our extension at the same voxel size and band, and dense
-libigl at 128³. Results: bench/results/bake.json and bench/results/bake.md.
+libigl at 128³. The core's clock is probed before and after each bake (clock_probe.py: this
+VM's cores do not keep one speed). Results: bench/results/bake.json and bench/results/bake.md.
 
     .venv/bin/python bench/bench_bake.py [--resolutions 128 256 512]
 """
@@ -133,6 +134,11 @@ def dense_libigl(V: np.ndarray, F: np.ndarray, resolution: int, workers: int) ->
     return {"seconds": time.perf_counter() - t0, "queries": int(len(pts))}
 
 
+def clocks(c: dict) -> str:
+    """'before / after' GHz, or – where there is no probe."""
+    return " / ".join(f"{c[k]:.2f}" if c[k] else "–" for k in ("before", "after"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--resolutions", type=int, nargs="+", default=[128, 256, 512])
@@ -144,11 +150,17 @@ def main() -> None:
         child(a.child, a.workers, Path(a.out))
         return
     RESULTS.mkdir(parents=True, exist_ok=True)
+    sys.path.insert(0, str(HERE))
+    from clock_probe import ClockProbe
+
+    probe = ClockProbe()
     V, F, t_repair = canonical_bunny()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in a.resolutions:
+            before = probe.ghz()
             res, peak_mb = run_child(["--child", str(n), "--workers", str(a.workers), "--out", tmp])
+            res["clock_ghz"] = {"before": before, "after": probe.ghz()}
             res["peak_rss_mb"] = peak_mb
             res["openvdb_meshToLevelSet"] = openvdb_peer(V, F, n, 3.0)
             rows.append(res)
@@ -170,15 +182,15 @@ def main() -> None:
     lines = [
         f"Bunny ({len(F)} faces), {a.workers} worker processes, 8-bit, band ±3 voxels.",
         "",
-        "| N | sdf s | tile s | sdf+tile s | peak RSS MB | bricks | B/dense voxel | B/stored-brick voxel | B/band voxel | OpenVDB meshToLevelSet s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| N | sdf s | tile s | sdf+tile s | peak RSS MB | bricks | B/dense voxel | B/stored-brick voxel | B/band voxel | OpenVDB meshToLevelSet s | clock GHz (before / after) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['resolution']} | {r['sdf_s']:.2f} | {r['tile_s']:.2f} | {r['sdf_tile_s']:.2f} | "
             f"{r['peak_rss_mb']:.0f} | {r['bricks']} | {r['bytes_per_dense_voxel']:.4f} | "
             f"{r['bytes_per_brick_voxel']:.3f} | {r['bytes_per_band_voxel']:.3f} | "
-            f"{r['openvdb_meshToLevelSet']['seconds']:.2f} |")
+            f"{r['openvdb_meshToLevelSet']['seconds']:.2f} | {clocks(r['clock_ghz'])} |")
     lines += ["", f"Dense libigl at 128³ ({dense['queries']} queries): {dense['seconds']:.2f} s "
               f"(sparse: {by_n.get(128, {}).get('sdf_s', float('nan')):.2f} s)."]
     if growth:
