@@ -150,8 +150,7 @@ def main() -> None:
         child(a.child, a.workers, Path(a.out))
         return
     RESULTS.mkdir(parents=True, exist_ok=True)
-    sys.path.insert(0, str(HERE))
-    from clock_probe import ClockProbe
+    from clock_probe import ClockProbe  # bench/ is the script's folder, so on sys.path
 
     probe = ClockProbe()
     V, F, t_repair = canonical_bunny()

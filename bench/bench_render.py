@@ -10,9 +10,9 @@ turntable, and Embree's ray cast of the repaired mesh for the same camera rays (
 without numpy's ray generation; one thread, and two threads on two halves of the rays, since
 embreex releases the GIL). Embree and the tracer are timed in alternating rounds, so a slow
 spell of the machine hits both, and each round starts with a probe of the core's clock
-(clock_probe.py): every case reports the clock of its best rounds beside its rays/s, and rays per
-clock cycle, which does not move with the machine's speed. OpenBLAS is held to one thread (its idle workers would share
-the cores).
+(clock_probe.py, on the main thread's core): every configuration reports the clock of its best
+round beside its rays/s, and rays per clock cycle, which does not move with the machine's
+speed. OpenBLAS is held to one thread (its idle workers would share the cores).
 
 Modes: "frustum" (recursive frustum tracing, per-pixel below), "pixel" (per-pixel tracing with
 region-exit jumps and the brick map), "sphere" (plain per-pixel sphere tracing: steps of the
