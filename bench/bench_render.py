@@ -212,13 +212,11 @@ def markdown(results: dict) -> str:
                              f"{emb / s['call_s']:.2f}×" if emb else "–", median_ratio(c, mode, th)])
         e = c["embree"]
         for th, sec in e["seconds_by_threads"].items():
+            rate = c["size"] ** 2 / sec / 1e6 / int(th)
+            clock = e.get("clock_ghz_at_best") if th == "1" else None  # probed for 1 thread's rounds
             body.append([grid, image, "Embree (mesh)", th, "–", "–", "–", "–",
                          f"{1e3 * sec:.1f} (+{1e3 * e['raygen_seconds']:.0f} numpy ray gen)",
-                         f"{c['size'] ** 2 / sec / 1e6 / int(th):.2f}",
-                         *((_ghz(e.get("clock_ghz_at_best")),
-                            _ghz(c["size"] ** 2 / sec / 1e6 / e["clock_ghz_at_best"]) if e.get("clock_ghz_at_best") else "–")
-                           if th == "1" else ("–", "–")),
-                         "–", "1.00×", "1.00×"])
+                         f"{rate:.2f}", _ghz(clock), _ghz(rate / clock if clock else None), "–", "1.00×", "1.00×"])
     rows = _table(["grid", "image", "mode", "threads", "frustum q/px", "pixel q/px", "total q/px", "cell steps/px",
                    "call ms (wall)", "Mrays/s/core", "clock GHz (best round)", "M rays per G cycles, per core",
                    "vs sphere (queries)", "vs Embree, same threads (best ÷ best)",

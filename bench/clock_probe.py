@@ -63,8 +63,8 @@ class ClockProbe:
             tmp.replace(lib)
         fn = ctypes.CDLL(str(lib)).sdfbake_add_chain
         fn.argtypes, fn.restype = [ctypes.c_uint64], ctypes.c_uint64
-        if fn(1000) != 4000:  # the chain must count: otherwise the compiler changed it
-            log.warning("clock probe: the add chain does not count (%d); clocks are not reported", fn(1000))
+        if (count := fn(1000)) != 4000:  # the chain must count: otherwise the compiler changed it
+            log.warning("clock probe: the add chain does not count (%d); clocks are not reported", count)
             return
         fn(self.iterations // 10)  # warm-up: the page, the branch predictor
         self._fn = fn
