@@ -1,11 +1,11 @@
 """The core's clock right now, measured: a chain of dependent integer adds (one per cycle on any
 out-of-order core), compiled once with the system C compiler and timed for ~20 ms.
 
-The machines we benchmark on are virtual, and their cores do not keep one speed: within a
-minute the probe reads anywhere from ~1.7 to ~2.3 GHz on the 2-core VM of BENCHMARKS.md. A
-frame time means little without the clock it ran at, so bench_render.py probes before every
-round and reports each case's clock beside its rays/s (and rays per clock cycle, which does not
-move with it).
+The machines we benchmark on are virtual, and their cores do not keep one speed: over the
+rounds of one render case the probe read anywhere from 1.20 to 2.36 GHz on the 2-core VM of
+BENCHMARKS.md. A time means little without the clock it ran at, so bench_render.py probes
+before every round and reports each configuration's clock beside its rays/s (and rays per
+clock cycle, which does not move with it), and bench_bake.py probes before and after each bake.
 
     from clock_probe import ClockProbe
     probe = ClockProbe()      # None-safe: probe.ghz() returns None where no compiler is found
