@@ -22,7 +22,11 @@ add_library(sdfbake_core STATIC
   renderer/src/grid.cpp
   renderer/src/vdb_io.cpp
   renderer/src/tracer.cpp
+  renderer/src/bake.cpp
+  renderer/src/winding.cpp
 )
+# The bake's AVX2 and portable kernels must round alike (bit-identical grids on either path).
+set_source_files_properties(renderer/src/bake.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off;-Wno-psabi")
 target_include_directories(sdfbake_core PUBLIC renderer/include)
 target_link_libraries(sdfbake_core PUBLIC OpenVDB::openvdb TBB::tbb)
 target_compile_options(sdfbake_core PRIVATE -O3 -fno-math-errno -Wall -Wextra)

@@ -13,6 +13,7 @@
 #include <type_traits>
 #include <vector>
 
+#include "sdfbake/bake.h"
 #include "sdfbake/grid.h"
 #include "sdfbake/tracer.h"
 #include "sdfbake/vdb_io.h"
@@ -385,8 +386,73 @@ void add_tracer_bindings(nb::module_& m) {
 
 }  // namespace
 
+// ---- Bake (helpers) -----------------------------------------------------------------
+namespace {
+
+void add_bake_bindings(nb::module_& m) {
+    m.def(
+        "bake_sdf",
+        [](nb::handle V_obj, nb::handle F_obj, int resolution, double band_voxels, double far_min_step_voxels,
+           int threads, const std::string& simd) {
+            AnyArray V = require_array<double>(V_obj, "V", {-1, 3});
+            AnyArray F = require_array<int64_t>(F_obj, "F", {-1, 3});
+            sdfbake::BakeParams p;
+            p.resolution = resolution, p.band_voxels = band_voxels, p.far_min_step_voxels = far_min_step_voxels;
+            p.threads = threads;
+            if (simd == "auto") p.simd = -1;
+            else if (simd == "portable") p.simd = 0;
+            else if (simd == "avx2") p.simd = 1;
+            else throw nb::value_error(("simd must be 'auto', 'portable' or 'avx2', got '" + simd + "'").c_str());
+            sdfbake::BakeResult r;
+            {
+                nb::gil_scoped_release release;
+                try {
+                    r = sdfbake::bake_sdf(static_cast<const double*>(V.data()), int64_t(V.shape(0)),
+                                          static_cast<const int64_t*>(F.data()), int64_t(F.shape(0)), p);
+                } catch (const std::invalid_argument& e) {
+                    nb::gil_scoped_acquire acquire;
+                    throw nb::value_error(e.what());
+                }
+            }
+            const size_t t = size_t(r.tiles), nodes = r.node_coord.size() / 3, bricks = r.brick_coord.size() / 3;
+            nb::dict d;
+            d["tile_child"] = to_numpy(std::move(r.tile_child), {t, t, t});
+            d["tile_value"] = to_numpy(std::move(r.tile_value), {t, t, t});
+            d["node_coord"] = to_numpy(std::move(r.node_coord), {nodes, 3});
+            d["node_child"] = to_numpy(std::move(r.node_child), {nodes, 8, 8, 8});
+            d["node_value"] = to_numpy(std::move(r.node_value), {nodes, 8, 8, 8});
+            d["brick_coord"] = to_numpy(std::move(r.brick_coord), {bricks, 3});
+            d["brick_values"] = to_numpy(std::move(r.brick_values), {bricks, 9, 9, 9});
+            const sdfbake::BakeStats& st = r.stats;
+            nb::dict s;
+            s["seconds_prepare"] = st.seconds_prepare, s["seconds_bin"] = st.seconds_bin;
+            s["seconds_distance"] = st.seconds_distance, s["seconds_sign"] = st.seconds_sign;
+            s["seconds_far"] = st.seconds_far;
+            s["candidate_pairs"] = st.candidate_pairs, s["bricks_candidate"] = st.bricks_candidate;
+            s["bricks_active"] = st.bricks_active, s["corner_queries"] = st.corner_queries;
+            s["bricks_sign_fallback"] = st.bricks_sign_fallback, s["sample_queries"] = st.sample_queries;
+            s["far_queries"] = st.far_queries, s["boundary_edges"] = st.boundary_edges;
+            s["tiles_far"] = st.tiles_far, s["tiles_node"] = st.tiles_node, s["bricks_far"] = st.bricks_far;
+            s["clamp_voxels"] = st.clamp_voxels, s["threads"] = st.threads, s["simd"] = st.simd;
+            d["stats"] = s;
+            return d;
+        },
+        "V"_a, "F"_a, "resolution"_a, "band_voxels"_a = 3.0, "far_min_step_voxels"_a = 8.0, "threads"_a = 0,
+        "simd"_a = "auto",
+        "Exact narrow-band signed distances of a mesh on the sparse grid (docs/BAKE.md).\n"
+        "V  #V by 3 float64 canonical positions (the unit cube), F  #F by 3 int64 indices.\n"
+        "Returns a dict of SparseSdf arrays (canonical units) and 'stats' (seconds, counts).\n"
+        "threads 0 = all cores; simd 'auto' | 'portable' | 'avx2' (the same bits either way).");
+    m.def("bake_has_avx2", &sdfbake::bake_has_avx2, "Whether the bake's AVX2 kernel runs on this CPU.");
+    m.def("bake_clamp_voxels", &sdfbake::bake_clamp_voxels, "band_voxels"_a,
+          "Stored samples are exact up to this many voxels from the surface, a bound beyond.");
+}
+
+}  // namespace
+
 NB_MODULE(_core, m) {
-    m.doc() = "sdfbake C++ core: grid sampling, OpenVDB I/O, frustum sphere tracer";
+    m.doc() = "sdfbake C++ core: exact bake, grid sampling, OpenVDB I/O, frustum sphere tracer";
+    add_bake_bindings(m);
 
     // ---- OpenVDB ----------------------------------------------------------------------
     m.def("openvdb_version", &sdfbake::openvdb_version, "OpenVDB library version string.");

@@ -4,6 +4,7 @@
 /// All marching happens in voxel units (t and distances / voxel_size); the images get world
 /// units. The rendered surface is the zero set of (interpolant − offset) inside stored bricks.
 #include "sdfbake/tracer.h"
+#include "sdfbake/edt.h"
 
 #include <tbb/blocked_range.h>
 #include <tbb/enumerable_thread_specific.h>
@@ -261,38 +262,6 @@ struct BrickMap {
 /// A brick map entry's stored brick (empty or not), −1 where there is none.
 inline int stored_brick(int32_t entry) { return entry <= -2 ? -2 - entry : entry; }
 
-/// Lower envelope of parabolas (q − p)² + f[p]: out[q] = min_p of it (Felzenszwalb–Huttenlocher).
-/// v, z: scratch of n and n + 1 entries.
-void distance_transform_1d(const double* f, int n, double* out, int* v, double* z) {
-    int k = 0;
-    v[0] = 0;
-    z[0] = -kInf;
-    z[1] = kInf;
-    for (int q = 1; q < n; ++q) {
-        double s;
-        for (;;) {
-            const int p = v[k];
-            s = ((f[q] + double(q) * q) - (f[p] + double(p) * p)) / (2.0 * (q - p));
-            if (s > z[k] || k == 0) break;
-            --k;
-        }
-        if (s <= z[k]) {  // k == 0 and the new parabola is lower everywhere
-            v[0] = q;
-            z[1] = kInf;
-            continue;
-        }
-        ++k;
-        v[k] = q;
-        z[k] = s;
-        z[k + 1] = kInf;
-    }
-    k = 0;
-    for (int q = 0; q < n; ++q) {
-        while (z[k + 1] < q) ++k;
-        const double dq = q - v[k];
-        out[q] = dq * dq + f[v[k]];
-    }
-}
 
 /// offset, e_max: voxel units (the render offset, and E of docs/TRACING.md).
 std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset, float e_max) {
@@ -352,37 +321,10 @@ std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset,
         m->clear[c] = float(std::max(bound, 0.0));
     }
     // Distance from each cell's box to the nearest box that can hold a hit (a stored brick that is
-    // not empty, or a far cell inside the solid), in cells: the Euclidean distance transform
-    // (separable) of that mask dilated by one cell — along an axis the gap between boxes i and j
-    // is max(|i − j| − 1, 0), the distance from i to the dilated j. Integer-valued doubles
-    // (exact); `big` exceeds every real squared distance.
-    const double big = 3.0 * (nb + 2) * (nb + 2);
-    std::vector<double> f(cells, big);
-    for (int x = 0; x < nb; ++x)
-        for (int y = 0; y < nb; ++y)
-            for (int z = 0; z < nb; ++z) {
-                const size_t c = index(x, y, z);
-                const bool can_hit = m->brick[c] >= 0 || (m->brick[c] == -1 && m->clear[c] < 0);
-                if (!can_hit) continue;
-                for (int i = std::max(x - 1, 0); i <= std::min(x + 1, nb - 1); ++i)
-                    for (int j = std::max(y - 1, 0); j <= std::min(y + 1, nb - 1); ++j)
-                        for (int k = std::max(z - 1, 0); k <= std::min(z + 1, nb - 1); ++k) f[index(i, j, k)] = 0;
-            }
-    std::vector<double> line(nb), out(nb), zz(nb + 1);
-    std::vector<int> v(nb);
-    const size_t stride[3] = {size_t(nb) * nb, size_t(nb), 1};
-    for (int axis = 2; axis >= 0; --axis) {
-        const int u = (axis + 1) % 3, w = (axis + 2) % 3;
-        for (int a = 0; a < nb; ++a)
-            for (int b = 0; b < nb; ++b) {
-                const size_t base = a * stride[u] + b * stride[w];
-                bool any = false;
-                for (int q = 0; q < nb; ++q) any |= (line[q] = f[base + q * stride[axis]]) < big;
-                if (!any) continue;  // nothing to spread along this line
-                distance_transform_1d(line.data(), nb, out.data(), v.data(), zz.data());
-                for (int q = 0; q < nb; ++q) f[base + q * stride[axis]] = out[q];
-            }
-    }
+    // not empty, or a far cell inside the solid), in cells (edt.h: exact, integer-valued).
+    std::vector<uint8_t> can_hit(cells);
+    for (size_t c = 0; c < cells; ++c) can_hit[c] = m->brick[c] >= 0 || (m->brick[c] == -1 && m->clear[c] < 0);
+    const std::vector<double> f = squared_box_gaps(can_hit, nb);
     for (size_t c = 0; c < cells; ++c)
         if (m->brick[c] < 0 && m->clear[c] >= 0)
             m->clear[c] = std::max(m->clear[c], float(kBrickCells * std::sqrt(f[c]) * (1 - 1e-6)));

@@ -1,0 +1,647 @@
+/// @file bake.cpp
+/// @brief bake_sdf (bake.h): binning, the 8-lane distance kernel, winding-number signs, far field.
+#include "sdfbake/bake.h"
+
+#include "sdfbake/edt.h"
+#include "sdfbake/winding.h"
+
+#include <tbb/blocked_range.h>
+#include <tbb/enumerable_thread_specific.h>
+#include <tbb/parallel_for.h>
+#include <tbb/parallel_sort.h>
+#include <tbb/task_arena.h>
+
+#include <algorithm>
+#include <array>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <stdexcept>
+#include <thread>
+
+namespace sdfbake {
+namespace {
+
+constexpr int kB = 8;            // cells per brick edge
+constexpr int kS = 9;            // samples per brick edge
+constexpr int kSamples = 729;    // samples per brick
+constexpr int kVectors = 92;     // 8-lane vectors covering a brick's samples (flat order)
+constexpr int kTile = 8;         // bricks per tile edge
+constexpr double kHalfDiag = 0.8660254037844386;  // √3 / 2: a cell's centre-to-corner
+constexpr int kFixBits = 18;     // crossing tests: vertices snapped to 2^-18 voxel
+constexpr double kFix = double(1 << kFixBits);
+
+using Clock = std::chrono::steady_clock;
+double since(Clock::time_point t0) { return std::chrono::duration<double>(Clock::now() - t0).count(); }
+
+// ---- the 8-lane point–triangle kernel ---------------------------------------------------------
+// GCC vector extensions: one source, compiled for AVX2 and for the baseline ISA. Contraction
+// into FMA is off for this file (CMakeLists.txt), so both paths round alike: the same bits.
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+
+struct LaneTable {
+    alignas(32) float x[kVectors][8], y[kVectors][8], z[kVectors][8];
+    LaneTable() {
+        for (int v = 0; v < kVectors; ++v)
+            for (int l = 0; l < 8; ++l) {
+                const int f = std::min(v * 8 + l, kSamples - 1);  // padding repeats the last sample
+                x[v][l] = float(f / 81), y[v][l] = float((f / 9) % 9), z[v][l] = float(f % 9);
+            }
+    }
+};
+const LaneTable kLanes;
+
+/// One candidate face in brick-local voxel coordinates, with the sample box it can reach.
+struct LocalTri {
+    float a[3], b[3], c[3];
+    int lo[3], hi[3];  // the samples within `clamp` of the face's box
+};
+
+#define SDF_ALWAYS_INLINE __attribute__((always_inline)) inline
+
+SDF_ALWAYS_INLINE v8f splat(float s) { return v8f{s, s, s, s, s, s, s, s}; }
+SDF_ALWAYS_INLINE v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
+SDF_ALWAYS_INLINE v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
+
+/// best2[f] = min(clamp², squared distance from sample f to the nearest of `tris`); a face only
+/// visits the vectors that hold samples within `clamp` of its box (rows of its lo/hi range).
+template <int Isa>
+SDF_ALWAYS_INLINE void distance_kernel(const LocalTri* tris, int n, float clamp, float* best2) {
+    v8f best[kVectors];
+    for (int v = 0; v < kVectors; ++v) best[v] = splat(clamp * clamp);
+    const v8f zero = splat(0.0f), one = splat(1.0f);
+    for (int t = 0; t < n; ++t) {
+        const LocalTri& T = tris[t];
+        float e0[3], e1[3], e2[3], ac[3], nrm[3], m0[3], m1[3], m2[3];
+        for (int k = 0; k < 3; ++k)
+            e0[k] = T.b[k] - T.a[k], e1[k] = T.c[k] - T.b[k], e2[k] = T.a[k] - T.c[k], ac[k] = T.c[k] - T.a[k];
+        auto cross = [](const float* u, const float* w, float* o) {
+            o[0] = u[1] * w[2] - u[2] * w[1], o[1] = u[2] * w[0] - u[0] * w[2], o[2] = u[0] * w[1] - u[1] * w[0];
+        };
+        cross(e0, ac, nrm);
+        cross(nrm, e0, m0), cross(nrm, e1, m1), cross(nrm, e2, m2);  // point into the face
+        const float nn = nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2];
+        auto inv = [](float s) { return s > 0 ? 1.0f / s : 0.0f; };  // zero-length edge: its vertex
+        const float ie0 = inv(e0[0] * e0[0] + e0[1] * e0[1] + e0[2] * e0[2]);
+        const float ie1 = inv(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]);
+        const float ie2 = inv(e2[0] * e2[0] + e2[1] * e2[1] + e2[2] * e2[2]);
+        const float inn = inv(nn);
+        const int32_t ok = nn > 0 ? -1 : 0;  // a degenerate face is its edges
+        const v8i okv = v8i{ok, ok, ok, ok, ok, ok, ok, ok};
+        int last = -1;
+        for (int x = T.lo[0]; x <= T.hi[0]; ++x)
+            for (int y = T.lo[1]; y <= T.hi[1]; ++y) {
+                const int row = (x * kS + y) * kS;
+                const int v0 = std::max((row + T.lo[2]) >> 3, last + 1), v1 = (row + T.hi[2]) >> 3;
+                for (int v = v0; v <= v1; ++v) {
+                    const v8f px = *reinterpret_cast<const v8f*>(kLanes.x[v]);
+                    const v8f py = *reinterpret_cast<const v8f*>(kLanes.y[v]);
+                    const v8f pz = *reinterpret_cast<const v8f*>(kLanes.z[v]);
+                    const v8f ax = px - T.a[0], ay = py - T.a[1], az = pz - T.a[2];
+                    const v8f bx = px - T.b[0], by = py - T.b[1], bz = pz - T.b[2];
+                    const v8f cx = px - T.c[0], cy = py - T.c[1], cz = pz - T.c[2];
+                    v8f s = vmin(vmax((ax * e0[0] + ay * e0[1] + az * e0[2]) * ie0, zero), one);
+                    v8f qx = ax - s * e0[0], qy = ay - s * e0[1], qz = az - s * e0[2];
+                    v8f d = qx * qx + qy * qy + qz * qz;
+                    s = vmin(vmax((bx * e1[0] + by * e1[1] + bz * e1[2]) * ie1, zero), one);
+                    qx = bx - s * e1[0], qy = by - s * e1[1], qz = bz - s * e1[2];
+                    d = vmin(d, qx * qx + qy * qy + qz * qz);
+                    s = vmin(vmax((cx * e2[0] + cy * e2[1] + cz * e2[2]) * ie2, zero), one);
+                    qx = cx - s * e2[0], qy = cy - s * e2[1], qz = cz - s * e2[2];
+                    d = vmin(d, qx * qx + qy * qy + qz * qz);
+                    const v8i inside = (ax * m0[0] + ay * m0[1] + az * m0[2] >= zero) &
+                                       (bx * m1[0] + by * m1[1] + bz * m1[2] >= zero) &
+                                       (cx * m2[0] + cy * m2[1] + cz * m2[2] >= zero) & okv;
+                    const v8f pd = ax * nrm[0] + ay * nrm[1] + az * nrm[2];
+                    d = inside ? pd * pd * inn : d;
+                    best[v] = vmin(best[v], d);
+                }
+                last = std::max(last, v1);
+            }
+    }
+    for (int v = 0; v < kVectors; ++v)
+        for (int l = 0; l < 8 && v * 8 + l < kSamples; ++l) best2[v * 8 + l] = best[v][l];
+}
+
+void distances_portable(const LocalTri* tris, int n, float clamp, float* best2) {
+    distance_kernel<0>(tris, n, clamp, best2);
+}
+
+__attribute__((target("avx2"))) void distances_avx2(const LocalTri* tris, int n, float clamp, float* best2) {
+    distance_kernel<1>(tris, n, clamp, best2);
+}
+
+// ---- exact crossing counts along lattice lines (signs) ----------------------------------------
+using i128 = __int128;
+
+/// A face snapped to the fixed-point lattice, brick-local (units 2^-kFixBits voxel).
+struct FixTri {
+    int64_t v[3][3];
+};
+
+/// Owner of a point exactly on the directed edge a → b of a counter-clockwise triangle: the
+/// triangle the point moves into under the perturbation (+1, +ε). Antisymmetric, so a point on
+/// a shared edge or vertex belongs to exactly one face of a fan (the rasterization tie rule).
+inline bool owns(int64_t au, int64_t av, int64_t bu, int64_t bv) { return bv < av || (bv == av && bu > au); }
+
+/// Adds each face's jumps of the winding number along the lines parallel to `axis` through
+/// the lattice points (u, v) with u in [0, nu), v in [0, nv) (u = axis + 1, v = axis + 2, cyclic):
+/// jump[(u * nv + v) * 9 + k] += change of w from sample k − 1 to sample k (k = 1 … 8).
+void line_jumps(const std::vector<FixTri>& tris, int axis, int nu, int nv, int* jump) {
+    const int au = (axis + 1) % 3, av = (axis + 2) % 3;
+    const int64_t one = int64_t(1) << kFixBits;
+    for (const FixTri& t : tris) {
+        int64_t pu[3], pv[3], pa[3];
+        for (int k = 0; k < 3; ++k) pu[k] = t.v[k][au], pv[k] = t.v[k][av], pa[k] = t.v[k][axis];
+        const i128 area = i128(pu[1] - pu[0]) * (pv[2] - pv[0]) - i128(pu[2] - pu[0]) * (pv[1] - pv[0]);
+        if (area == 0) continue;  // parallel to the lines: no crossing under the perturbation
+        // moving along +axis through a face whose normal has a positive axis component leaves
+        // its back (inside): w drops by one
+        const int delta = area > 0 ? -1 : 1;
+        if (area < 0) std::swap(pu[1], pu[2]), std::swap(pv[1], pv[2]), std::swap(pa[1], pa[2]);
+        const int64_t umin = std::min({pu[0], pu[1], pu[2]}), umax = std::max({pu[0], pu[1], pu[2]});
+        const int64_t vmin_ = std::min({pv[0], pv[1], pv[2]}), vmax_ = std::max({pv[0], pv[1], pv[2]});
+        auto ceil_div = [one](int64_t a) { return a >= 0 ? (a + one - 1) / one : -((-a) / one); };
+        auto floor_div = [one](int64_t a) { return a >= 0 ? a / one : -((-a + one - 1) / one); };
+        const int64_t u0 = std::max<int64_t>(ceil_div(umin), 0), u1 = std::min<int64_t>(floor_div(umax), nu - 1);
+        const int64_t v0 = std::max<int64_t>(ceil_div(vmin_), 0), v1 = std::min<int64_t>(floor_div(vmax_), nv - 1);
+        for (int64_t u = u0; u <= u1; ++u)
+            for (int64_t v = v0; v <= v1; ++v) {
+                const int64_t qu = u * one, qv = v * one;
+                i128 e[3];  // e[k]: edge opposite vertex k, so e[k] / Σ e is k's barycentric weight
+                bool in = true;
+                for (int k = 0; k < 3 && in; ++k) {
+                    const int i = (k + 1) % 3, j = (k + 2) % 3;
+                    e[k] = i128(pu[j] - pu[i]) * (qv - pv[i]) - i128(pv[j] - pv[i]) * (qu - pu[i]);
+                    in = e[k] > 0 || (e[k] == 0 && owns(pu[i], pv[i], pu[j], pv[j]));
+                }
+                if (!in) continue;
+                const double sum = double(e[0] + e[1] + e[2]);
+                const double hit = (double(e[0]) * double(pa[0]) + double(e[1]) * double(pa[1]) +
+                                    double(e[2]) * double(pa[2])) / (sum * double(one));
+                if (!(hit > 0) || hit > kB) continue;  // outside (0, 8]: not between two samples
+                const int k = std::max(1, int(std::ceil(hit)));
+                jump[(u * nv + v) * kS + k] += delta;
+            }
+    }
+}
+
+/// Winding number at every sample from w0 at sample (0, 0, 0) plus the jumps along x at
+/// (y, z) = (0, 0), along y at z = 0, along z everywhere. w[(x * 9 + y) * 9 + z].
+void walk_winding(const std::vector<FixTri>& tris, double w0, double* w) {
+    int jx[kS] = {}, jy[kS * kS] = {}, jz[kS * kS * kS] = {};
+    line_jumps(tris, 0, 1, 1, jx);    // x-lines: (u, v) = (y, z) = (0, 0)
+    line_jumps(tris, 1, 1, kS, jy);   // y-lines: (u, v) = (z, x), z = 0
+    line_jumps(tris, 2, kS, kS, jz);  // z-lines: (u, v) = (x, y)
+    for (int x = 0; x < kS; ++x) {
+        const double wx = x == 0 ? w0 : w[((x - 1) * kS) * kS] + jx[x];
+        w[(x * kS) * kS] = wx;
+        for (int y = 1; y < kS; ++y) w[(x * kS + y) * kS] = w[(x * kS + y - 1) * kS] + jy[x * kS + y];
+        for (int y = 0; y < kS; ++y)
+            for (int z = 1; z < kS; ++z) w[(x * kS + y) * kS + z] = w[(x * kS + y) * kS + z - 1] + jz[(x * kS + y) * kS + z];
+    }
+}
+
+// ---- small helpers -----------------------------------------------------------------------------
+float round_toward_zero(double v) {
+    float f = float(v);
+    if (std::fabs(double(f)) > std::fabs(v)) f = std::nextafter(f, 0.0f);
+    return f;
+}
+
+struct EdgeKey {
+    int64_t a, b;
+    bool operator<(const EdgeKey& o) const { return a < o.a || (a == o.a && b < o.b); }
+    bool operator==(const EdgeKey& o) const { return a == o.a && b == o.b; }
+};
+
+/// Per face: does it have an edge whose two orientations are not used equally often (vertices
+/// welded by exact position)? Those are holes, open sheets, flipped patches' rims.
+std::vector<uint8_t> boundary_faces(const double* V, int64_t nv, const int64_t* F, int64_t nf, int64_t& edges) {
+    std::vector<int64_t> order(static_cast<size_t>(nv));
+    for (int64_t i = 0; i < nv; ++i) order[size_t(i)] = i;
+    auto less = [V](int64_t a, int64_t b) {
+        for (int k = 0; k < 3; ++k)
+            if (V[3 * a + k] != V[3 * b + k]) return V[3 * a + k] < V[3 * b + k];
+        return a < b;
+    };
+    std::sort(order.begin(), order.end(), less);
+    std::vector<int64_t> weld(static_cast<size_t>(nv));
+    for (size_t i = 0; i < order.size(); ++i) {
+        const int64_t v = order[i];
+        const bool same = i > 0 && V[3 * v] == V[3 * order[i - 1]] && V[3 * v + 1] == V[3 * order[i - 1] + 1] &&
+                          V[3 * v + 2] == V[3 * order[i - 1] + 2];
+        weld[size_t(v)] = same ? weld[size_t(order[i - 1])] : v;
+    }
+    struct Use {
+        EdgeKey key;
+        int sign;
+        int64_t face;
+    };
+    std::vector<Use> uses;
+    uses.reserve(size_t(3 * nf));
+    for (int64_t f = 0; f < nf; ++f)
+        for (int k = 0; k < 3; ++k) {
+            const int64_t a = weld[size_t(F[3 * f + k])], b = weld[size_t(F[3 * f + (k + 1) % 3])];
+            if (a == b) continue;  // a collapsed edge bounds nothing
+            uses.push_back(a < b ? Use{{a, b}, 1, f} : Use{{b, a}, -1, f});
+        }
+    tbb::parallel_sort(uses.begin(), uses.end(), [](const Use& p, const Use& q) {
+        return p.key < q.key || (p.key == q.key && p.face < q.face);
+    });
+    std::vector<uint8_t> flag(size_t(nf), 0);
+    edges = 0;
+    for (size_t i = 0; i < uses.size();) {
+        size_t j = i;
+        int balance = 0;
+        while (j < uses.size() && uses[j].key == uses[i].key) balance += uses[j++].sign;
+        if (balance != 0) {
+            ++edges;
+            for (size_t k = i; k < j; ++k) flag[size_t(uses[k].face)] = 1;
+        }
+        i = j;
+    }
+    return flag;
+}
+
+}  // namespace
+
+bool bake_has_avx2() { return __builtin_cpu_supports("avx2"); }
+
+BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, const BakeParams& params) {
+    const int N = params.resolution;
+    if (N <= 0 || N % kB != 0 || N > 8192)
+        throw std::invalid_argument("resolution must be a positive multiple of 8 (≤ 8192), got " + std::to_string(N));
+    if (!(params.band_voxels > 0) || !std::isfinite(params.band_voxels))
+        throw std::invalid_argument("band_voxels must be > 0");
+    if (nf <= 0) throw std::invalid_argument("the mesh has no faces");
+    for (int64_t i = 0; i < 3 * nf; ++i)
+        if (F[i] < 0 || F[i] >= nv)
+            throw std::invalid_argument("face " + std::to_string(i / 3) + " has vertex index " +
+                                        std::to_string(F[i]) + " outside [0, " + std::to_string(nv) + ")");
+    for (int64_t i = 0; i < 3 * nv; ++i)
+        if (!std::isfinite(V[i]) || std::fabs(V[i]) > 4.0)
+            throw std::invalid_argument("vertex " + std::to_string(i / 3) +
+                                        " is not finite or far outside the canonical unit cube");
+    const bool avx2 = params.simd < 0 ? bake_has_avx2() : params.simd == 1;
+    if (avx2 && !bake_has_avx2()) throw std::invalid_argument("simd: this CPU has no AVX2");
+    const int threads = params.threads > 0 ? params.threads : int(std::max(1u, std::thread::hardware_concurrency()));
+    tbb::task_arena arena(threads);
+
+    BakeResult out;
+    BakeStats& st = out.stats;
+    st.threads = threads;
+    st.simd = avx2 ? "avx2" : "portable";
+    const int B = N / kB, T = (B + kTile - 1) / kTile;
+    out.tiles = T;
+    const double band = params.band_voxels;
+    const double clamp = bake_clamp_voxels(band);
+    st.clamp_voxels = clamp;
+    const double far_step = std::max(band, params.far_min_step_voxels);
+    const size_t nbricks = size_t(B) * B * B;
+    auto brick_index = [B](int64_t x, int64_t y, int64_t z) { return (size_t(x) * B + size_t(y)) * B + size_t(z); };
+
+    arena.execute([&] {
+        // ==== prepare: voxel-unit positions, fixed-point copies, boundary faces, winding tree ====
+        auto t0 = Clock::now();
+        std::vector<double> Vv(size_t(3 * nv));
+        std::vector<int64_t> Vfix(size_t(3 * nv));
+        for (int64_t i = 0; i < 3 * nv; ++i) {
+            Vv[size_t(i)] = V[i] * N;
+            Vfix[size_t(i)] = int64_t(std::llround(Vv[size_t(i)] * kFix));
+        }
+        const std::vector<uint8_t> open_face = boundary_faces(V, nv, F, nf, st.boundary_edges);
+        const WindingTree tree(Vv.data(), F, nf);
+        st.seconds_prepare = since(t0);
+
+        // ==== bin: (brick, face) pairs for faces within `clamp` of the brick's box ====
+        t0 = Clock::now();
+        tbb::enumerable_thread_specific<std::vector<uint64_t>> local_pairs;
+        tbb::parallel_for(tbb::blocked_range<int64_t>(0, nf, 1024), [&](const tbb::blocked_range<int64_t>& r) {
+            auto& pairs = local_pairs.local();
+            for (int64_t f = r.begin(); f < r.end(); ++f) {
+                const double* p[3] = {&Vv[size_t(3 * F[3 * f])], &Vv[size_t(3 * F[3 * f + 1])], &Vv[size_t(3 * F[3 * f + 2])]};
+                int lo[3], hi[3];
+                for (int ax = 0; ax < 3; ++ax) {
+                    const double mn = std::min({p[0][ax], p[1][ax], p[2][ax]}) - clamp;
+                    const double mx = std::max({p[0][ax], p[1][ax], p[2][ax]}) + clamp;
+                    lo[ax] = std::max(0, int(std::ceil((mn - kB) / kB)));  // brick b spans [8b, 8b + 8]
+                    hi[ax] = std::min(B - 1, int(std::floor(mx / kB)));
+                }
+                const double e1[3] = {p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]};
+                const double e2[3] = {p[2][0] - p[0][0], p[2][1] - p[0][1], p[2][2] - p[0][2]};
+                double n[3] = {e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]};
+                const double len = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+                const bool plane_test = len > 0;
+                if (plane_test)
+                    for (double& c : n) c /= len;
+                const double reach = 0.5 * kB * (std::fabs(n[0]) + std::fabs(n[1]) + std::fabs(n[2]));
+                for (int x = lo[0]; x <= hi[0]; ++x)
+                    for (int y = lo[1]; y <= hi[1]; ++y)
+                        for (int z = lo[2]; z <= hi[2]; ++z) {
+                            if (plane_test) {  // the brick box's distance to the face's plane
+                                const double c[3] = {kB * (x + 0.5) - p[0][0], kB * (y + 0.5) - p[0][1], kB * (z + 0.5) - p[0][2]};
+                                if (std::fabs(c[0] * n[0] + c[1] * n[1] + c[2] * n[2]) - reach > clamp * (1 + 1e-9)) continue;
+                            }
+                            pairs.push_back(uint64_t(brick_index(x, y, z)) << 32 | uint64_t(f));
+                        }
+            }
+        });
+        std::vector<uint64_t> pairs;
+        size_t total = 0;
+        for (const auto& v : local_pairs) total += v.size();
+        pairs.reserve(total);
+        for (auto& v : local_pairs) pairs.insert(pairs.end(), v.begin(), v.end()), std::vector<uint64_t>().swap(v);
+        tbb::parallel_sort(pairs.begin(), pairs.end());
+        st.candidate_pairs = int64_t(pairs.size());
+        std::vector<size_t> cand_start;  // candidate brick c: pairs [cand_start[c], cand_start[c + 1])
+        std::vector<uint32_t> cand_brick;
+        for (size_t i = 0; i < pairs.size(); ++i)
+            if (i == 0 || (pairs[i] >> 32) != (pairs[i - 1] >> 32)) {
+                cand_start.push_back(i);
+                cand_brick.push_back(uint32_t(pairs[i] >> 32));
+            }
+        cand_start.push_back(pairs.size());
+        const size_t nc = cand_brick.size();
+        st.bricks_candidate = int64_t(nc);
+        auto coord_of = [B](uint32_t idx, int c[3]) {
+            c[2] = int(idx % uint32_t(B)), c[1] = int((idx / uint32_t(B)) % uint32_t(B)), c[0] = int(idx / (uint32_t(B) * B));
+        };
+        st.seconds_bin = since(t0);
+
+        // ==== distances: every sample of every candidate brick ====
+        t0 = Clock::now();
+        std::vector<float> dist(nc * kSamples);  // unsigned, voxels, ≤ clamp
+        tbb::enumerable_thread_specific<std::vector<LocalTri>> local_tris;
+        const auto kernel = avx2 ? distances_avx2 : distances_portable;
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, nc, 4), [&](const tbb::blocked_range<size_t>& r) {
+            auto& tris = local_tris.local();
+            for (size_t c = r.begin(); c < r.end(); ++c) {
+                int bc[3];
+                coord_of(cand_brick[c], bc);
+                const double o[3] = {double(kB * bc[0]), double(kB * bc[1]), double(kB * bc[2])};
+                tris.clear();
+                for (size_t i = cand_start[c]; i < cand_start[c + 1]; ++i) {
+                    const int64_t f = int64_t(pairs[i] & 0xffffffffu);
+                    LocalTri t;
+                    float* dst[3] = {t.a, t.b, t.c};
+                    for (int k = 0; k < 3; ++k)
+                        for (int ax = 0; ax < 3; ++ax) dst[k][ax] = float(Vv[size_t(3 * F[3 * f + k] + ax)] - o[ax]);
+                    bool empty = false;
+                    for (int ax = 0; ax < 3; ++ax) {
+                        t.lo[ax] = std::max(0, int(std::ceil(std::min({t.a[ax], t.b[ax], t.c[ax]}) - float(clamp))));
+                        t.hi[ax] = std::min(kB, int(std::floor(std::max({t.a[ax], t.b[ax], t.c[ax]}) + float(clamp))));
+                        empty |= t.lo[ax] > t.hi[ax];
+                    }
+                    if (!empty) tris.push_back(t);
+                }
+                float* d = &dist[c * kSamples];
+                kernel(tris.data(), int(tris.size()), float(clamp), d);
+                for (int s = 0; s < kSamples; ++s) d[s] = std::sqrt(d[s]);
+            }
+        });
+        // a brick is stored when one of its points may be within the band: every point is within
+        // √3/2 voxel of a sample, and d is 1-Lipschitz
+        std::vector<float> cand_min(nc);
+        std::vector<uint8_t> active(nc);
+        for (size_t c = 0; c < nc; ++c) {
+            const float* d = &dist[c * kSamples];
+            cand_min[c] = *std::min_element(d, d + kSamples);
+            active[c] = double(cand_min[c]) - kHalfDiag <= band;
+        }
+        st.seconds_distance = since(t0);
+
+        // ==== signs: winding number at corners, crossings inside, per sample where unsure ====
+        t0 = Clock::now();
+        std::vector<size_t> act;  // candidate indices of the stored bricks, in brick-index order
+        for (size_t c = 0; c < nc; ++c)
+            if (active[c]) act.push_back(c);
+        st.bricks_active = int64_t(act.size());
+        // unique corners of stored bricks on the (B + 1)³ corner lattice
+        const uint64_t B1 = uint64_t(B) + 1;
+        std::vector<uint64_t> corners;
+        corners.reserve(act.size() * 8);
+        for (size_t c : act) {
+            int bc[3];
+            coord_of(cand_brick[c], bc);
+            for (int k = 0; k < 8; ++k)
+                corners.push_back(((uint64_t(bc[0] + (k >> 2 & 1)) * B1) + uint64_t(bc[1] + (k >> 1 & 1))) * B1 +
+                                  uint64_t(bc[2] + (k & 1)));
+        }
+        tbb::parallel_sort(corners.begin(), corners.end());
+        corners.erase(std::unique(corners.begin(), corners.end()), corners.end());
+        std::vector<double> corner_w(corners.size());
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, corners.size(), 64), [&](const tbb::blocked_range<size_t>& r) {
+            for (size_t i = r.begin(); i < r.end(); ++i) {
+                const uint64_t k = corners[i];
+                const double p[3] = {double(kB * (k / (B1 * B1))), double(kB * ((k / B1) % B1)), double(kB * (k % B1))};
+                corner_w[i] = tree.winding(p);
+            }
+        });
+        st.corner_queries = int64_t(corners.size());
+        auto corner_winding = [&](const int bc[3], int k) {
+            const uint64_t key = ((uint64_t(bc[0] + (k >> 2 & 1)) * B1) + uint64_t(bc[1] + (k >> 1 & 1))) * B1 + uint64_t(bc[2] + (k & 1));
+            return corner_w[size_t(std::lower_bound(corners.begin(), corners.end(), key) - corners.begin())];
+        };
+        // a sample's side where the tree's answer is close to ½: a finer opening angle
+        auto sample_inside = [&](const double p[3]) {
+            double w = tree.winding(p);
+            if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, 8.0);
+            return w > 0.5;
+        };
+        out.brick_values.resize(act.size() * kSamples);
+        std::vector<uint8_t> fallback(act.size());
+        std::vector<int64_t> fallback_queries(act.size());
+        tbb::enumerable_thread_specific<std::vector<FixTri>> local_fix;
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, act.size(), 2), [&](const tbb::blocked_range<size_t>& r) {
+            auto& fix = local_fix.local();
+            double w[kSamples];
+            for (size_t ai = r.begin(); ai < r.end(); ++ai) {
+                const size_t c = act[ai];
+                int bc[3];
+                coord_of(cand_brick[c], bc);
+                const float* d = &dist[c * kSamples];
+                bool open = false;
+                fix.clear();
+                const int64_t o[3] = {int64_t(kB * bc[0]) << kFixBits, int64_t(kB * bc[1]) << kFixBits, int64_t(kB * bc[2]) << kFixBits};
+                for (size_t i = cand_start[c]; i < cand_start[c + 1]; ++i) {
+                    const int64_t f = int64_t(pairs[i] & 0xffffffffu);
+                    open |= open_face[size_t(f)] != 0;
+                    FixTri t;
+                    for (int k = 0; k < 3; ++k)
+                        for (int ax = 0; ax < 3; ++ax) t.v[k][ax] = Vfix[size_t(3 * F[3 * f + k] + ax)] - o[ax];
+                    fix.push_back(t);
+                }
+                bool ok = !open;
+                if (ok) {
+                    walk_winding(fix, 0.0, w);  // w − w(0, 0, 0)
+                    // anchor at the corner farthest from the surface; the others check it
+                    int far_k = 0;
+                    auto corner_sample = [](int k) { return ((k >> 2 & 1) * 8 * kS + (k >> 1 & 1) * 8) * kS + (k & 1) * 8; };
+                    for (int k = 1; k < 8; ++k)
+                        if (d[corner_sample(k)] > d[corner_sample(far_k)]) far_k = k;
+                    const double wk = corner_winding(bc, far_k);
+                    const double w0 = std::round(wk - w[corner_sample(far_k)]);
+                    ok = d[corner_sample(far_k)] > 0.01 && std::fabs(wk - w[corner_sample(far_k)] - w0) < 0.1;
+                    for (int k = 0; k < 8 && ok; ++k) {
+                        const int s = corner_sample(k);
+                        if (d[s] > 0.01) ok = std::fabs(w0 + w[s] - corner_winding(bc, k)) < 0.1;
+                    }
+                    if (ok)
+                        for (int s = 0; s < kSamples; ++s) w[s] += w0;
+                }
+                if (!ok) {
+                    fallback[ai] = 1;
+                    for (int s = 0; s < kSamples; ++s) {
+                        if (d[s] == 0) {
+                            w[s] = 0;
+                            continue;
+                        }
+                        const double p[3] = {double(kB * bc[0] + s / 81), double(kB * bc[1] + (s / 9) % 9), double(kB * bc[2] + s % 9)};
+                        w[s] = sample_inside(p) ? 1.0 : 0.0;
+                        ++fallback_queries[ai];
+                    }
+                }
+                float* outv = &out.brick_values[ai * kSamples];
+                for (int s = 0; s < kSamples; ++s) {
+                    const double v = double(d[s]) / N;
+                    outv[s] = float(w[s] > 0.5 ? -v : v);
+                }
+            }
+        });
+        for (size_t ai = 0; ai < act.size(); ++ai) {
+            st.bricks_sign_fallback += fallback[ai];
+            st.sample_queries += fallback_queries[ai];
+        }
+        st.seconds_sign = since(t0);
+
+        // ==== far field: bounds from the candidate lists and the brick-lattice gaps ====
+        t0 = Clock::now();
+        std::vector<uint8_t> mask(nbricks, 0);
+        std::vector<float> local_bound(nbricks, float(clamp));  // voxels; no face within clamp
+        for (size_t c = 0; c < nc; ++c) {
+            if (active[c]) mask[cand_brick[c]] = 1;
+            else local_bound[cand_brick[c]] = float(double(cand_min[c]) - kHalfDiag);
+        }
+        const std::vector<double> gap2 = squared_box_gaps(mask, B);
+        auto bound_of = [&](size_t b) {  // voxels; every point of the brick is at least this far
+            return std::max(double(local_bound[b]), kB * std::sqrt(gap2[b]) * (1 - 1e-7));
+        };
+        std::atomic<int64_t> far_queries{0};
+        auto centre_inside = [&](const double p[3]) {
+            far_queries.fetch_add(1, std::memory_order_relaxed);
+            double w = tree.winding(p);
+            if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, 8.0);
+            return w > 0.5;
+        };
+        const bool closed = st.boundary_edges == 0;
+        // tiles: a node when it holds a stored brick, a bound under far_step, or (open meshes) sides
+        // that differ between its bricks; else one far value
+        const size_t ntiles = size_t(T) * T * T;
+        out.tile_child.assign(ntiles, -1);
+        out.tile_value.assign(ntiles, 0.0f);
+        std::vector<uint8_t> tile_active(ntiles, 0);
+        auto tile_of = [T](size_t b, int B_) {
+            const int x = int(b / (size_t(B_) * B_)), y = int((b / size_t(B_)) % size_t(B_)), z = int(b % size_t(B_));
+            return (size_t(x / kTile) * T + size_t(y / kTile)) * T + size_t(z / kTile);
+        };
+        for (size_t c : act) tile_active[tile_of(cand_brick[c], B)] = 1;
+        std::vector<int8_t> tile_side(ntiles, 0);  // far tiles: −1 inside, +1 outside
+        std::vector<double> tile_bound(ntiles, 0);
+        std::vector<uint8_t> tile_far(ntiles, 0);
+        tbb::parallel_for(size_t(0), ntiles, [&](size_t t) {
+            if (tile_active[t]) return;
+            const int tx = int(t / (size_t(T) * T)), ty = int((t / size_t(T)) % size_t(T)), tz = int(t % size_t(T));
+            double lo = std::numeric_limits<double>::infinity();
+            for (int i = 0; i < kTile && kTile * tx + i < B; ++i)
+                for (int j = 0; j < kTile && kTile * ty + j < B; ++j)
+                    for (int k = 0; k < kTile && kTile * tz + k < B; ++k)
+                        lo = std::min(lo, bound_of(brick_index(kTile * tx + i, kTile * ty + j, kTile * tz + k)));
+            if (!(lo >= far_step && lo > band)) return;
+            const double half = 0.5 * kB * kTile;
+            const double pc[3] = {std::min(kB * kTile * tx + half, 0.5 * (kB * kTile * tx + N)),
+                                  std::min(kB * kTile * ty + half, 0.5 * (kB * kTile * ty + N)),
+                                  std::min(kB * kTile * tz + half, 0.5 * (kB * kTile * tz + N))};
+            const bool inside = centre_inside(pc);
+            if (!closed) {  // the winding number may cross ½ away from the surface (holes)
+                for (int i = 0; i < kTile && kTile * tx + i < B; ++i)
+                    for (int j = 0; j < kTile && kTile * ty + j < B; ++j)
+                        for (int k = 0; k < kTile && kTile * tz + k < B; ++k) {
+                            const double p[3] = {kB * (kTile * tx + i + 0.5), kB * (kTile * ty + j + 0.5), kB * (kTile * tz + k + 0.5)};
+                            if (centre_inside(p) != inside) return;
+                        }
+            }
+            tile_far[t] = 1;
+            tile_side[t] = inside ? -1 : 1;
+            tile_bound[t] = lo;
+        });
+        int32_t nodes = 0;
+        for (size_t t = 0; t < ntiles; ++t) {
+            if (tile_far[t]) {
+                out.tile_value[t] = round_toward_zero(tile_side[t] * tile_bound[t] / N);
+                ++st.tiles_far;
+            } else {
+                out.tile_child[t] = nodes++;
+            }
+        }
+        st.tiles_node = nodes;
+        out.node_coord.resize(size_t(nodes) * 3);
+        out.node_child.assign(size_t(nodes) * 512, -1);
+        out.node_value.assign(size_t(nodes) * 512, std::numeric_limits<float>::infinity());
+        // stored bricks in node order, then x, y, z inside the node (docs/FORMAT.md)
+        std::vector<int64_t> act_of_brick(nbricks, -1);
+        for (size_t ai = 0; ai < act.size(); ++ai) act_of_brick[cand_brick[act[ai]]] = int64_t(ai);
+        std::vector<int64_t> order;  // act index of each stored brick, in file order
+        order.reserve(act.size());
+        std::vector<size_t> far_slot, far_brick;  // far bricks of node tiles: their slot and brick
+        for (size_t t = 0; t < ntiles; ++t) {
+            const int32_t node = out.tile_child[t];
+            if (node < 0) continue;
+            const int tx = int(t / (size_t(T) * T)), ty = int((t / size_t(T)) % size_t(T)), tz = int(t % size_t(T));
+            out.node_coord[3 * size_t(node)] = tx, out.node_coord[3 * size_t(node) + 1] = ty, out.node_coord[3 * size_t(node) + 2] = tz;
+            for (int i = 0; i < kTile; ++i)
+                for (int j = 0; j < kTile; ++j)
+                    for (int k = 0; k < kTile; ++k) {
+                        const int bx = kTile * tx + i, by = kTile * ty + j, bz = kTile * tz + k;
+                        const size_t slot = size_t(node) * 512 + size_t((i * kTile + j) * kTile + k);
+                        if (bx >= B || by >= B || bz >= B) continue;  // outside the grid: +inf
+                        const size_t b = brick_index(bx, by, bz);
+                        if (act_of_brick[b] >= 0) {
+                            out.node_child[slot] = int32_t(order.size());
+                            out.node_value[slot] = 0.0f;
+                            order.push_back(act_of_brick[b]);
+                        } else {
+                            far_slot.push_back(slot);
+                            far_brick.push_back(b);
+                        }
+                    }
+        }
+        // far bricks of node tiles: their bound, their side from the winding number at the centre
+        tbb::parallel_for(size_t(0), far_brick.size(), [&](size_t i) {
+            const size_t b = far_brick[i];
+            const double p[3] = {kB * (double(b / (size_t(B) * B)) + 0.5), kB * (double((b / size_t(B)) % size_t(B)) + 0.5),
+                                 kB * (double(b % size_t(B)) + 0.5)};
+            const double v = bound_of(b) / N;
+            out.node_value[far_slot[i]] = round_toward_zero(centre_inside(p) ? -v : v);
+        });
+        st.far_queries = far_queries.load();
+        st.bricks_far = int64_t(far_brick.size());
+        // reorder the stored bricks into file order
+        std::vector<float> values(order.size() * kSamples);
+        out.brick_coord.resize(order.size() * 3);
+        tbb::parallel_for(size_t(0), order.size(), [&](size_t i) {
+            const size_t ai = size_t(order[i]);
+            std::copy_n(&out.brick_values[ai * kSamples], kSamples, &values[i * kSamples]);
+            int bc[3];
+            coord_of(cand_brick[act[ai]], bc);
+            for (int ax = 0; ax < 3; ++ax) out.brick_coord[3 * i + size_t(ax)] = bc[ax];
+        });
+        out.brick_values.swap(values);
+        st.seconds_far = since(t0);
+    });
+    return out;
+}
+
+}  // namespace sdfbake
