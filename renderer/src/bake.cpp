@@ -91,7 +91,7 @@ SDF_ALWAYS_INLINE void distance_kernel(const LocalTri* tris, int n, float clamp,
         const int32_t ok = nn > 0 ? -1 : 0;  // a degenerate face is its edges
         const v8i okv = v8i{ok, ok, ok, ok, ok, ok, ok, ok};
         int last = -1;
-        for (int x = T.lo[0]; x <= T.hi[0]; ++x)
+        for (int x = T.lo[0]; x <= T.hi[0]; ++x) {
             for (int y = T.lo[1]; y <= T.hi[1]; ++y) {
                 const int row = (x * kS + y) * kS;
                 const int v0 = std::max((row + T.lo[2]) >> 3, last + 1), v1 = (row + T.hi[2]) >> 3;
@@ -120,6 +120,7 @@ SDF_ALWAYS_INLINE void distance_kernel(const LocalTri* tris, int n, float clamp,
                 }
                 last = std::max(last, v1);
             }
+        }
     }
     for (int v = 0; v < kVectors; ++v)
         for (int l = 0; l < 8 && v * 8 + l < kSamples; ++l) best2[v * 8 + l] = best[v][l];
@@ -302,6 +303,12 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
     const double far_step = std::max(band, params.far_min_step_voxels);
     const size_t nbricks = size_t(B) * B * B;
     auto brick_index = [B](int64_t x, int64_t y, int64_t z) { return (size_t(x) * B + size_t(y)) * B + size_t(z); };
+    // Bricks are kept in file order (docs/FORMAT.md: node by node, x, y, z inside a node), so the
+    // stored ones end up in place: key = tile index · 512 + index inside the tile.
+    auto file_key = [T](int x, int y, int z) {
+        const uint32_t tile = (uint32_t(x / kTile) * uint32_t(T) + uint32_t(y / kTile)) * uint32_t(T) + uint32_t(z / kTile);
+        return tile << 9 | uint32_t(((x % kTile) * kTile + y % kTile) * kTile + z % kTile);
+    };
 
     arena.execute([&] {
         // ==== prepare: voxel-unit positions, fixed-point copies, boundary faces, winding tree ====
@@ -345,7 +352,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                                 const double c[3] = {kB * (x + 0.5) - p[0][0], kB * (y + 0.5) - p[0][1], kB * (z + 0.5) - p[0][2]};
                                 if (std::fabs(c[0] * n[0] + c[1] * n[1] + c[2] * n[2]) - reach > clamp * (1 + 1e-9)) continue;
                             }
-                            pairs.push_back(uint64_t(brick_index(x, y, z)) << 32 | uint64_t(f));
+                            pairs.push_back(uint64_t(file_key(x, y, z)) << 32 | uint64_t(f));
                         }
             }
         });
@@ -366,8 +373,16 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         cand_start.push_back(pairs.size());
         const size_t nc = cand_brick.size();
         st.bricks_candidate = int64_t(nc);
-        auto coord_of = [B](uint32_t idx, int c[3]) {
-            c[2] = int(idx % uint32_t(B)), c[1] = int((idx / uint32_t(B)) % uint32_t(B)), c[0] = int(idx / (uint32_t(B) * B));
+        auto coord_of = [T](uint32_t key, int c[3]) {
+            const uint32_t tile = key >> 9, local = key & 511u;
+            const uint32_t t[3] = {tile / (uint32_t(T) * T), (tile / uint32_t(T)) % uint32_t(T), tile % uint32_t(T)};
+            const uint32_t l[3] = {local >> 6, (local >> 3) & 7u, local & 7u};
+            for (int ax = 0; ax < 3; ++ax) c[ax] = int(kTile * t[ax] + l[ax]);
+        };
+        auto dense_of = [&](uint32_t key) {
+            int c[3];
+            coord_of(key, c);
+            return brick_index(c[0], c[1], c[2]);
         };
         st.seconds_bin = since(t0);
 
@@ -413,45 +428,111 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         }
         st.seconds_distance = since(t0);
 
-        // ==== signs: winding number at corners, crossings inside, per sample where unsure ====
+        // ==== signs: crossings inside bricks, winding numbers where they start ====
         t0 = Clock::now();
-        std::vector<size_t> act;  // candidate indices of the stored bricks, in brick-index order
+        std::vector<size_t> act;  // candidate indices of the stored bricks, in file order
         for (size_t c = 0; c < nc; ++c)
             if (active[c]) act.push_back(c);
         st.bricks_active = int64_t(act.size());
-        // unique corners of stored bricks on the (B + 1)³ corner lattice
-        const uint64_t B1 = uint64_t(B) + 1;
-        std::vector<uint64_t> corners;
-        corners.reserve(act.size() * 8);
-        for (size_t c : act) {
-            int bc[3];
-            coord_of(cand_brick[c], bc);
-            for (int k = 0; k < 8; ++k)
-                corners.push_back(((uint64_t(bc[0] + (k >> 2 & 1)) * B1) + uint64_t(bc[1] + (k >> 1 & 1))) * B1 +
-                                  uint64_t(bc[2] + (k & 1)));
-        }
-        tbb::parallel_sort(corners.begin(), corners.end());
-        corners.erase(std::unique(corners.begin(), corners.end()), corners.end());
-        std::vector<double> corner_w(corners.size());
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, corners.size(), 64), [&](const tbb::blocked_range<size_t>& r) {
-            for (size_t i = r.begin(); i < r.end(); ++i) {
-                const uint64_t k = corners[i];
-                const double p[3] = {double(kB * (k / (B1 * B1))), double(kB * ((k / B1) % B1)), double(kB * (k % B1))};
-                corner_w[i] = tree.winding(p);
+        std::vector<int32_t> act_of_brick(nbricks, -1);
+        for (size_t ai = 0; ai < act.size(); ++ai) act_of_brick[dense_of(cand_brick[act[ai]])] = int32_t(ai);
+        const bool closed = st.boundary_edges == 0;
+        auto corner_sample = [](int k) { return ((k >> 2 & 1) * 8 * kS + (k >> 1 & 1) * 8) * kS + (k & 1) * 8; };
+        // faces of a stored brick, snapped and brick-local; true if one has a boundary edge
+        auto gather = [&](size_t c, const int bc[3], std::vector<FixTri>& fix) {
+            bool open = false;
+            fix.clear();
+            const int64_t o[3] = {int64_t(kB * bc[0]) << kFixBits, int64_t(kB * bc[1]) << kFixBits, int64_t(kB * bc[2]) << kFixBits};
+            for (size_t i = cand_start[c]; i < cand_start[c + 1]; ++i) {
+                const int64_t f = int64_t(pairs[i] & 0xffffffffu);
+                open |= open_face[size_t(f)] != 0;
+                FixTri t;
+                for (int k = 0; k < 3; ++k)
+                    for (int ax = 0; ax < 3; ++ax) t.v[k][ax] = Vfix[size_t(3 * F[3 * f + k] + ax)] - o[ax];
+                fix.push_back(t);
             }
-        });
-        st.corner_queries = int64_t(corners.size());
-        auto corner_winding = [&](const int bc[3], int k) {
-            const uint64_t key = ((uint64_t(bc[0] + (k >> 2 & 1)) * B1) + uint64_t(bc[1] + (k >> 1 & 1))) * B1 + uint64_t(bc[2] + (k & 1));
-            return corner_w[size_t(std::lower_bound(corners.begin(), corners.end(), key) - corners.begin())];
+            return open;
         };
+        auto corner_point = [](const int bc[3], int k, double p[3]) {
+            for (int ax = 0; ax < 3; ++ax) p[ax] = double(kB * (bc[ax] + (k >> (2 - ax) & 1)));
+        };
+        std::atomic<int64_t> corner_queries{0};
+        // w at the brick's corner farthest from the surface, rounded to the integer it must be on
+        // a closed mesh; false where that corner is on the surface or the tree is unsure
+        auto anchor = [&](const int bc[3], const float* d, const double* rel, double& offset) {
+            int far_k = 0;
+            for (int k = 1; k < 8; ++k)
+                if (d[corner_sample(k)] > d[corner_sample(far_k)]) far_k = k;
+            double p[3];
+            corner_point(bc, far_k, p);
+            corner_queries.fetch_add(1, std::memory_order_relaxed);
+            const double wk = tree.winding(p) - rel[corner_sample(far_k)];
+            offset = std::round(wk);
+            return d[corner_sample(far_k)] > 0.01 && std::fabs(wk - offset) < 0.1;
+        };
+        // Closed meshes: w is an integer that changes only across faces, so the crossings carry it
+        // from brick to brick (one tree query per connected set of stored bricks). offset[ai]:
+        // w at sample 0 of the brick; known[ai] where it was carried consistently.
+        std::vector<double> offset(act.size(), 0.0);
+        std::vector<uint8_t> known(act.size(), 0);
+        if (closed) {
+            std::vector<std::array<int16_t, 8>> corner_rel(act.size());
+            tbb::enumerable_thread_specific<std::vector<FixTri>> local_fix;
+            tbb::parallel_for(tbb::blocked_range<size_t>(0, act.size(), 4), [&](const tbb::blocked_range<size_t>& r) {
+                auto& fix = local_fix.local();
+                double w[kSamples];
+                for (size_t ai = r.begin(); ai < r.end(); ++ai) {
+                    int bc[3];
+                    coord_of(cand_brick[act[ai]], bc);
+                    gather(act[ai], bc, fix);
+                    walk_winding(fix, 0.0, w);
+                    for (int k = 0; k < 8; ++k) corner_rel[ai][size_t(k)] = int16_t(w[corner_sample(k)]);
+                }
+            });
+            std::vector<size_t> queue;
+            bool consistent = true;
+            for (size_t root = 0; root < act.size() && consistent; ++root) {
+                if (known[root]) continue;
+                int bc[3];
+                coord_of(cand_brick[act[root]], bc);
+                double rel[kSamples] = {};
+                for (int k = 0; k < 8; ++k) rel[corner_sample(k)] = corner_rel[root][size_t(k)];
+                if (!anchor(bc, &dist[act[root] * kSamples], rel, offset[root])) continue;  // left to the general path
+                known[root] = 1;
+                queue.assign(1, root);
+                for (size_t qi = 0; qi < queue.size() && consistent; ++qi) {
+                    const size_t ai = queue[qi];
+                    coord_of(cand_brick[act[ai]], bc);
+                    for (int dir = 0; dir < 6; ++dir) {
+                        const int ax = dir >> 1, step = dir & 1 ? 1 : -1;
+                        int nc3[3] = {bc[0], bc[1], bc[2]};
+                        nc3[ax] += step;
+                        if (nc3[ax] < 0 || nc3[ax] >= B) continue;
+                        const int32_t nb = act_of_brick[brick_index(nc3[0], nc3[1], nc3[2])];
+                        if (nb < 0) continue;
+                        // the shared corner: (bit ax set in the lower brick) = (corner 0 of the upper)
+                        const int bit = 1 << (2 - ax);
+                        const int k_here = step > 0 ? bit : 0, k_there = step > 0 ? 0 : bit;
+                        const double want = offset[ai] + corner_rel[ai][size_t(k_here)] - corner_rel[size_t(nb)][size_t(k_there)];
+                        if (known[size_t(nb)]) {
+                            consistent = offset[size_t(nb)] == want;
+                        } else {
+                            known[size_t(nb)] = 1;
+                            offset[size_t(nb)] = want;
+                            queue.push_back(size_t(nb));
+                        }
+                        if (!consistent) break;
+                    }
+                }
+            }
+            if (!consistent) std::fill(known.begin(), known.end(), 0);  // every brick on its own
+        }
         // a sample's side where the tree's answer is close to ½: a finer opening angle
         auto sample_inside = [&](const double p[3]) {
             double w = tree.winding(p);
             if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, 8.0);
             return w > 0.5;
         };
-        out.brick_values.resize(act.size() * kSamples);
         std::vector<uint8_t> fallback(act.size());
         std::vector<int64_t> fallback_queries(act.size());
         tbb::enumerable_thread_specific<std::vector<FixTri>> local_fix;
@@ -462,37 +543,27 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                 const size_t c = act[ai];
                 int bc[3];
                 coord_of(cand_brick[c], bc);
-                const float* d = &dist[c * kSamples];
-                bool open = false;
-                fix.clear();
-                const int64_t o[3] = {int64_t(kB * bc[0]) << kFixBits, int64_t(kB * bc[1]) << kFixBits, int64_t(kB * bc[2]) << kFixBits};
-                for (size_t i = cand_start[c]; i < cand_start[c + 1]; ++i) {
-                    const int64_t f = int64_t(pairs[i] & 0xffffffffu);
-                    open |= open_face[size_t(f)] != 0;
-                    FixTri t;
-                    for (int k = 0; k < 3; ++k)
-                        for (int ax = 0; ax < 3; ++ax) t.v[k][ax] = Vfix[size_t(3 * F[3 * f + k] + ax)] - o[ax];
-                    fix.push_back(t);
-                }
+                float d[kSamples];
+                std::copy_n(&dist[c * kSamples], kSamples, d);
+                const bool open = gather(c, bc, fix);
                 bool ok = !open;
                 if (ok) {
-                    walk_winding(fix, 0.0, w);  // w − w(0, 0, 0)
-                    // anchor at the corner farthest from the surface; the others check it
-                    int far_k = 0;
-                    auto corner_sample = [](int k) { return ((k >> 2 & 1) * 8 * kS + (k >> 1 & 1) * 8) * kS + (k & 1) * 8; };
-                    for (int k = 1; k < 8; ++k)
-                        if (d[corner_sample(k)] > d[corner_sample(far_k)]) far_k = k;
-                    const double wk = corner_winding(bc, far_k);
-                    const double w0 = std::round(wk - w[corner_sample(far_k)]);
-                    ok = d[corner_sample(far_k)] > 0.01 && std::fabs(wk - w[corner_sample(far_k)] - w0) < 0.1;
-                    for (int k = 0; k < 8 && ok; ++k) {
+                    walk_winding(fix, 0.0, w);  // w − w(sample 0)
+                    double w0 = offset[ai];
+                    ok = known[ai] || anchor(bc, d, w, w0);
+                    // without a carried offset, every corner off the surface must agree with the tree
+                    for (int k = 0; k < 8 && ok && !known[ai]; ++k) {
                         const int s = corner_sample(k);
-                        if (d[s] > 0.01) ok = std::fabs(w0 + w[s] - corner_winding(bc, k)) < 0.1;
+                        if (d[s] <= 0.01) continue;
+                        double p[3];
+                        corner_point(bc, k, p);
+                        corner_queries.fetch_add(1, std::memory_order_relaxed);
+                        ok = std::fabs(w0 + w[s] - tree.winding(p)) < 0.1;
                     }
                     if (ok)
                         for (int s = 0; s < kSamples; ++s) w[s] += w0;
                 }
-                if (!ok) {
+                if (!ok) {  // near a hole, an open sheet or a flipped patch: the tree per sample
                     fallback[ai] = 1;
                     for (int s = 0; s < kSamples; ++s) {
                         if (d[s] == 0) {
@@ -504,7 +575,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                         ++fallback_queries[ai];
                     }
                 }
-                float* outv = &out.brick_values[ai * kSamples];
+                float* outv = &dist[c * kSamples];  // signed, canonical units, in place
                 for (int s = 0; s < kSamples; ++s) {
                     const double v = double(d[s]) / N;
                     outv[s] = float(w[s] > 0.5 ? -v : v);
@@ -515,6 +586,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
             st.bricks_sign_fallback += fallback[ai];
             st.sample_queries += fallback_queries[ai];
         }
+        st.corner_queries = corner_queries.load();
         st.seconds_sign = since(t0);
 
         // ==== far field: bounds from the candidate lists and the brick-lattice gaps ====
@@ -522,8 +594,8 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         std::vector<uint8_t> mask(nbricks, 0);
         std::vector<float> local_bound(nbricks, float(clamp));  // voxels; no face within clamp
         for (size_t c = 0; c < nc; ++c) {
-            if (active[c]) mask[cand_brick[c]] = 1;
-            else local_bound[cand_brick[c]] = float(double(cand_min[c]) - kHalfDiag);
+            if (active[c]) mask[dense_of(cand_brick[c])] = 1;
+            else local_bound[dense_of(cand_brick[c])] = float(double(cand_min[c]) - kHalfDiag);
         }
         const std::vector<double> gap2 = squared_box_gaps(mask, B);
         auto bound_of = [&](size_t b) {  // voxels; every point of the brick is at least this far
@@ -536,18 +608,13 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
             if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, 8.0);
             return w > 0.5;
         };
-        const bool closed = st.boundary_edges == 0;
         // tiles: a node when it holds a stored brick, a bound under far_step, or (open meshes) sides
         // that differ between its bricks; else one far value
         const size_t ntiles = size_t(T) * T * T;
         out.tile_child.assign(ntiles, -1);
         out.tile_value.assign(ntiles, 0.0f);
         std::vector<uint8_t> tile_active(ntiles, 0);
-        auto tile_of = [T](size_t b, int B_) {
-            const int x = int(b / (size_t(B_) * B_)), y = int((b / size_t(B_)) % size_t(B_)), z = int(b % size_t(B_));
-            return (size_t(x / kTile) * T + size_t(y / kTile)) * T + size_t(z / kTile);
-        };
-        for (size_t c : act) tile_active[tile_of(cand_brick[c], B)] = 1;
+        for (size_t c : act) tile_active[cand_brick[c] >> 9] = 1;
         std::vector<int8_t> tile_side(ntiles, 0);  // far tiles: −1 inside, +1 outside
         std::vector<double> tile_bound(ntiles, 0);
         std::vector<uint8_t> tile_far(ntiles, 0);
@@ -591,10 +658,6 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         out.node_child.assign(size_t(nodes) * 512, -1);
         out.node_value.assign(size_t(nodes) * 512, std::numeric_limits<float>::infinity());
         // stored bricks in node order, then x, y, z inside the node (docs/FORMAT.md)
-        std::vector<int64_t> act_of_brick(nbricks, -1);
-        for (size_t ai = 0; ai < act.size(); ++ai) act_of_brick[cand_brick[act[ai]]] = int64_t(ai);
-        std::vector<int64_t> order;  // act index of each stored brick, in file order
-        order.reserve(act.size());
         std::vector<size_t> far_slot, far_brick;  // far bricks of node tiles: their slot and brick
         for (size_t t = 0; t < ntiles; ++t) {
             const int32_t node = out.tile_child[t];
@@ -608,37 +671,71 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                         const size_t slot = size_t(node) * 512 + size_t((i * kTile + j) * kTile + k);
                         if (bx >= B || by >= B || bz >= B) continue;  // outside the grid: +inf
                         const size_t b = brick_index(bx, by, bz);
-                        if (act_of_brick[b] >= 0) {
-                            out.node_child[slot] = int32_t(order.size());
+                        if (act_of_brick[b] >= 0) {  // stored bricks are numbered in this order
+                            out.node_child[slot] = act_of_brick[b];
                             out.node_value[slot] = 0.0f;
-                            order.push_back(act_of_brick[b]);
                         } else {
                             far_slot.push_back(slot);
                             far_brick.push_back(b);
                         }
                     }
         }
-        // far bricks of node tiles: their bound, their side from the winding number at the centre
+        // far bricks of node tiles: their bound and side. On a closed mesh w is constant on the
+        // surface-free union of far bricks, so a side spreads from the stored brick samples on a
+        // shared face (|d| > band there) through face-adjacent far bricks; the rest (and every far
+        // brick of an open mesh) take the winding number at their centre.
+        std::vector<int8_t> far_side(far_brick.size(), 0);
+        if (closed) {
+            std::vector<int32_t> far_of_brick(nbricks, -1);
+            for (size_t i = 0; i < far_brick.size(); ++i) far_of_brick[far_brick[i]] = int32_t(i);
+            std::vector<size_t> queue;
+            auto neighbour = [&](size_t b, int dir, size_t& nbidx) {
+                int c3[3] = {int(b / (size_t(B) * B)), int((b / size_t(B)) % size_t(B)), int(b % size_t(B))};
+                c3[dir >> 1] += dir & 1 ? 1 : -1;
+                if (c3[dir >> 1] < 0 || c3[dir >> 1] >= B) return false;
+                nbidx = brick_index(c3[0], c3[1], c3[2]);
+                return true;
+            };
+            for (size_t i = 0; i < far_brick.size(); ++i)
+                for (int dir = 0; dir < 6 && !far_side[i]; ++dir) {
+                    size_t nbidx;
+                    if (!neighbour(far_brick[i], dir, nbidx) || act_of_brick[nbidx] < 0) continue;
+                    int loc[3] = {4, 4, 4};
+                    loc[dir >> 1] = dir & 1 ? 0 : 8;  // the stored brick's face that touches this one
+                    const float v = dist[act[size_t(act_of_brick[nbidx])] * kSamples + size_t((loc[0] * kS + loc[1]) * kS + loc[2])];
+                    far_side[i] = v < 0 ? -1 : 1;
+                    queue.push_back(i);
+                }
+            for (size_t qi = 0; qi < queue.size(); ++qi)
+                for (int dir = 0; dir < 6; ++dir) {
+                    size_t nbidx;
+                    if (!neighbour(far_brick[queue[qi]], dir, nbidx)) continue;
+                    const int32_t j = far_of_brick[nbidx];
+                    if (j < 0 || far_side[size_t(j)]) continue;
+                    far_side[size_t(j)] = far_side[queue[qi]];
+                    queue.push_back(size_t(j));
+                }
+        }
         tbb::parallel_for(size_t(0), far_brick.size(), [&](size_t i) {
             const size_t b = far_brick[i];
             const double p[3] = {kB * (double(b / (size_t(B) * B)) + 0.5), kB * (double((b / size_t(B)) % size_t(B)) + 0.5),
                                  kB * (double(b % size_t(B)) + 0.5)};
             const double v = bound_of(b) / N;
-            out.node_value[far_slot[i]] = round_toward_zero(centre_inside(p) ? -v : v);
+            const bool inside = far_side[i] ? far_side[i] < 0 : centre_inside(p);
+            out.node_value[far_slot[i]] = round_toward_zero(inside ? -v : v);
         });
         st.far_queries = far_queries.load();
         st.bricks_far = int64_t(far_brick.size());
-        // reorder the stored bricks into file order
-        std::vector<float> values(order.size() * kSamples);
-        out.brick_coord.resize(order.size() * 3);
-        tbb::parallel_for(size_t(0), order.size(), [&](size_t i) {
-            const size_t ai = size_t(order[i]);
-            std::copy_n(&out.brick_values[ai * kSamples], kSamples, &values[i * kSamples]);
+        // the stored bricks' samples, moved forward over the candidates that were not stored
+        out.brick_coord.resize(act.size() * 3);
+        for (size_t ai = 0; ai < act.size(); ++ai) {
+            if (act[ai] != ai) std::copy_n(&dist[act[ai] * kSamples], kSamples, &dist[ai * kSamples]);
             int bc[3];
             coord_of(cand_brick[act[ai]], bc);
-            for (int ax = 0; ax < 3; ++ax) out.brick_coord[3 * i + size_t(ax)] = bc[ax];
-        });
-        out.brick_values.swap(values);
+            for (int ax = 0; ax < 3; ++ax) out.brick_coord[3 * ai + size_t(ax)] = bc[ax];
+        }
+        dist.resize(act.size() * kSamples);
+        out.brick_values = std::move(dist);
         st.seconds_far = since(t0);
     });
     return out;

@@ -9,6 +9,9 @@
 /// doubles (exact). Used by the tracer's brick map and by the bake's far-field bounds.
 #pragma once
 
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
 #include <algorithm>
 #include <cstddef>
 #include <cstdint>
@@ -65,20 +68,22 @@ inline std::vector<double> squared_box_gaps(const std::vector<uint8_t>& mask, in
                     for (int j = std::max(y - 1, 0); j <= std::min(y + 1, n - 1); ++j)
                         for (int k = std::max(z - 1, 0); k <= std::min(z + 1, n - 1); ++k) f[index(i, j, k)] = 0;
             }
-    std::vector<double> line(n), out(n), zz(n + 1);
-    std::vector<int> v(n);
     const size_t stride[3] = {size_t(n) * n, size_t(n), 1};
-    for (int axis = 2; axis >= 0; --axis) {
+    for (int axis = 2; axis >= 0; --axis) {  // lines are independent: the same result on any threads
         const int u = (axis + 1) % 3, w = (axis + 2) % 3;
-        for (int a = 0; a < n; ++a)
-            for (int b = 0; b < n; ++b) {
-                const size_t base = a * stride[u] + b * stride[w];
-                bool any = false;
-                for (int q = 0; q < n; ++q) any |= (line[q] = f[base + q * stride[axis]]) < big;
-                if (!any) continue;  // nothing to spread along this line
-                distance_transform_1d(line.data(), n, out.data(), v.data(), zz.data());
-                for (int q = 0; q < n; ++q) f[base + q * stride[axis]] = out[q];
-            }
+        tbb::parallel_for(tbb::blocked_range<int>(0, n), [&](const tbb::blocked_range<int>& r) {
+            std::vector<double> line(n), out(n), zz(n + 1);
+            std::vector<int> v(n);
+            for (int a = r.begin(); a < r.end(); ++a)
+                for (int b = 0; b < n; ++b) {
+                    const size_t base = a * stride[u] + b * stride[w];
+                    bool any = false;
+                    for (int q = 0; q < n; ++q) any |= (line[q] = f[base + q * stride[axis]]) < big;
+                    if (!any) continue;  // nothing to spread along this line
+                    distance_transform_1d(line.data(), n, out.data(), v.data(), zz.data());
+                    for (int q = 0; q < n; ++q) f[base + q * stride[axis]] = out[q];
+                }
+        });
     }
     return f;
 }
