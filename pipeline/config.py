@@ -58,6 +58,7 @@ class SdfConfig:
     resolution: int = 256
     band_voxels: float = 3.0
     far_min_step_voxels: float = 8.0
+    engine: str = "native"
     workers: int = 0
     mem_budget_mb: int = 8192
 

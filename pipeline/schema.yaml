@@ -129,8 +129,15 @@ properties:
         type: number
         minimum: 0
         default: 8.0
+      engine:
+        description: >-
+          Exact-distance engine. native = the compiled narrow-band kernel (docs/BAKE.md): exact
+          distances within band + √3 voxels, winding-number signs, threads. libigl = per-point
+          AABB queries and fast-winding-number signs in worker processes (the slow reference).
+        enum: [native, libigl]
+        default: native
       workers:
-        description: Worker processes for the exact distance queries (libigl holds the GIL); 0 = all cores.
+        description: Threads (native) or worker processes (libigl) of the sdf stage; 0 = all cores.
         type: integer
         minimum: 0
         default: 0

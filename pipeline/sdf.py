@@ -11,9 +11,15 @@ stage converts to world units, float16 node values and quantized bricks):
 - far tiles / far bricks carry a conservative signed value ``v``: ``|v| ≤ |d|`` over the whole
   region, sign of the region, ``|v| > band``.
 
-The builder (:func:`build_sparse`) only needs a *distance oracle*, so analytic shapes can be
-baked in tests; :func:`compute_sdf` supplies the mesh oracle (libigl's exact point–triangle
-distance, sign from the fast winding number), spread over worker processes.
+:func:`compute_sdf` bakes a mesh with one of two engines (``sdf.engine``):
+
+- ``native`` (default): the compiled narrow-band kernel (``_core.bake_sdf``, docs/BAKE.md):
+  exact point–triangle distances over per-brick face lists, 8 lanes at a time, clamped at
+  ``band + √3`` voxels (a lower bound beyond); signs from the generalized winding number;
+  threads, no GIL. Stored bricks: those that may hold a point within the band.
+- ``libigl``: the generic builder (:func:`build_sparse`) over the mesh oracle (libigl's exact
+  point–triangle distance, sign from the fast winding number) in worker processes. It is the
+  slow, independent reference; the builder also bakes analytic oracles in tests.
 """
 
 from __future__ import annotations
@@ -500,8 +506,12 @@ def estimate_bricks(resolution: int, area: float, band_voxels: float = 3.0) -> i
 
 
 def estimate_memory_mb(n_faces: int, resolution: int, area: float = 6.0, band_voxels: float = 3.0,
-                       workers: int = 1) -> float:
+                       workers: int = 1, engine: str = "native") -> float:
     """Peak memory of :func:`compute_sdf`, MB. ``area`` in canonical units² (6 = the cube's).
+
+    ``native``: per candidate brick its 729 float32 samples and (brick, face) pairs (8 B each,
+    ~60 a brick); per brick of the whole lattice 21 B of dense maps (far-field bounds, the
+    distance transform); per face ~300 B (winding tree, snapped copies, edge table).
 
     Per active brick: int64 keys + inverse for 729 samples, float32 output, and per unique
     sample (~1.35 per cell for a shell of 8³ bricks) its int64 coords, float64 position,
@@ -509,21 +519,25 @@ def estimate_memory_mb(n_faces: int, resolution: int, area: float = 6.0, band_vo
     trees plus the mesh (~600 B, measured ~400). Dense node arrays: 512 bricks × (4+8+8 B).
     """
     nb = estimate_bricks(resolution, area, band_voxels)
+    base = 150e6  # interpreter, numpy, libigl
+    if engine == "native":
+        lattice = (resolution // BRICK) ** 3 * 21
+        return (nb * (729 * 4 + 60 * 8) + lattice + n_faces * 300 + base) / 1e6
     per_brick = 729 * (8 + 8 + 8 + 4) + 1.35 * 512 * 100
     t = -(-resolution // (BRICK * TILE))
     nodes = t ** 3 * 512 * 20 * 2
     mesh = n_faces * 600 * (max(1, workers) + 1)
-    base = 150e6  # interpreter, numpy, libigl
     return (nb * per_brick + nodes + mesh + base) / 1e6
 
 
 def compute_sdf(V: np.ndarray, F: np.ndarray, cfg: Any, progress: Progress | None = None,
                 path: object = "<mesh>") -> SparseSdf:
-    """Stage 2: sparse exact SDF of a watertight mesh in the canonical frame.
+    """Stage 2: sparse exact SDF of a mesh in the canonical frame.
 
     ``V`` (n,3) float64 canonical positions (inside the unit cube), ``F`` (m,3) int64;
-    ``cfg`` an :class:`~sdfbake.pipeline.config.SdfConfig`. Raises :class:`BakeError` before any
-    work when the estimated peak memory exceeds ``cfg.mem_budget_mb``.
+    ``cfg`` an :class:`~sdfbake.pipeline.config.SdfConfig` (``engine`` picks the kernel).
+    Raises :class:`BakeError` before any work when the estimated peak memory exceeds
+    ``cfg.mem_budget_mb``.
     """
     V = np.ascontiguousarray(V, dtype=np.float64)
     F = np.ascontiguousarray(F, dtype=np.int64)
@@ -531,21 +545,50 @@ def compute_sdf(V: np.ndarray, F: np.ndarray, cfg: Any, progress: Progress | Non
         raise BakeError(path, "sdf", f"expected V (n,3) and F (m,3) with m > 0, got {V.shape}, {F.shape}")
     if not np.isfinite(V).all():
         raise BakeError(path, "sdf", "vertex coordinates are not finite", hint="re-run repair")
+    if F.min() < 0 or F.max() >= len(V):
+        raise BakeError(path, "sdf", f"face indices outside [0, {len(V)})", hint="re-run repair")
+    engine = getattr(cfg, "engine", "native")
+    if engine not in ("native", "libigl"):
+        raise BakeError(path, "sdf", f"unknown engine {engine!r}", hint="sdf.engine: native or libigl")
     N = int(cfg.resolution)
     workers = int(cfg.workers) or (os.cpu_count() or 1)
     area = surface_area(V, F)
-    est = estimate_memory_mb(len(F), N, area, cfg.band_voxels, workers)
+    est = estimate_memory_mb(len(F), N, area, cfg.band_voxels, workers, engine)
     if est > cfg.mem_budget_mb:
         raise BakeError(path, "sdf",
                         f"estimated {est:.0f} MB exceeds the memory budget {cfg.mem_budget_mb} MB "
                         f"at resolution {N}",
                         hint="lower sdf.resolution or raise sdf.mem_budget_mb")
-    log.info("sdf: %s: %d faces, resolution %d, %d workers, estimated %.0f MB",
-             path, len(F), N, workers, est)
+    log.info("sdf: %s: %d faces, resolution %d, %s engine, %d workers, estimated %.0f MB",
+             path, len(F), N, engine, workers, est)
     t0 = time.perf_counter()
-    with MeshOracle(V, F, workers=workers, progress=progress) as oracle:
-        sparse = build_sparse(oracle, N, cfg.band_voxels, cfg.far_min_step_voxels, progress=progress)
-    sparse.report.update(seconds=round(time.perf_counter() - t0, 3), workers=workers,
+    if engine == "native":
+        sparse = _bake_native(V, F, cfg, workers, progress, path)
+    else:
+        with MeshOracle(V, F, workers=workers, progress=progress) as oracle:
+            sparse = build_sparse(oracle, N, cfg.band_voxels, cfg.far_min_step_voxels, progress=progress)
+    sparse.report.update(seconds=round(time.perf_counter() - t0, 3), workers=workers, engine=engine,
                          estimated_mb=round(est, 1), estimated_bricks=estimate_bricks(N, area, cfg.band_voxels),
                          faces=int(len(F)))
     return sparse
+
+
+def _bake_native(V: np.ndarray, F: np.ndarray, cfg: Any, workers: int,
+                 progress: Progress | None, path: object) -> SparseSdf:
+    """The compiled kernel (GIL released) → :class:`SparseSdf`; ``report`` holds its phases."""
+    from sdfbake.renderer import _core
+
+    N = int(cfg.resolution)
+    if progress is not None:
+        progress(0, 1, "native")
+    try:
+        out = _core.bake_sdf(V, F, N, float(cfg.band_voxels), float(cfg.far_min_step_voxels), workers)
+    except ValueError as e:  # the kernel's own input checks, in words
+        raise BakeError(path, "sdf", str(e)) from None
+    stats = out.pop("stats")
+    if progress is not None:
+        progress(1, 1, "native")
+    report: dict[str, Any] = {"resolution": N, "band_voxels": float(cfg.band_voxels), **stats,
+                              "samples_stored": int(out["brick_values"].shape[0]) * 729}
+    return SparseSdf(resolution=N, voxel_size=1.0 / N, band_voxels=float(cfg.band_voxels),
+                     report=report, **out)

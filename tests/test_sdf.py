@@ -125,8 +125,19 @@ def sphere_oracle(center, radius):
     return lambda p: np.linalg.norm(p - c, axis=1) - radius
 
 
-def cfg(resolution: int, **kw) -> SdfConfig:
-    return dataclasses.replace(SdfConfig(), resolution=resolution, workers=1, **kw)
+def cfg(resolution: int, engine: str = "native", **kw) -> SdfConfig:
+    return dataclasses.replace(SdfConfig(), resolution=resolution, workers=1, engine=engine, **kw)
+
+
+ENGINES = ["native", "libigl"]
+
+
+def stored_truth(truth: np.ndarray, sdf) -> np.ndarray:
+    """What a stored sample holds for a point at unsigned distance ``truth``: the distance itself
+    (libigl), or the distance clamped at band + √3 voxels (native; a lower bound beyond)."""
+    if sdf.report.get("engine") == "native":
+        return np.minimum(truth, sdf.report["clamp_voxels"] * sdf.voxel_size)
+    return truth
 
 
 # ---- the generic builder on a closed form -------------------------------------------------------
@@ -224,17 +235,18 @@ def mesh_cases():
     yield "box", box_mesh((0.2, 0.25, 0.3), (0.8, 0.7, 0.75)), 64
 
 
+@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("name,mesh,resolution", list(mesh_cases()), ids=lambda x: x if isinstance(x, str) else "")
-def test_mesh_values_exact_and_far_field_conservative(name, mesh, resolution):
+def test_mesh_values_exact_and_far_field_conservative(name, mesh, resolution, engine):
     V, F = mesh
-    sdf = compute_sdf(V, F, cfg(resolution))
+    sdf = compute_sdf(V, F, cfg(resolution, engine))
     diag = np.linalg.norm(V.max(0) - V.min(0))
     rng = np.random.default_rng(2)
     pts, vals = stored_samples(sdf)
     pick = rng.choice(len(pts), 600, replace=False)
     truth = brute_distance(pts[pick], V, F)
     inside = convex_inside(pts[pick], V, F)
-    err = np.abs(np.abs(vals[pick]) - truth)
+    err = np.abs(np.abs(vals[pick]) - stored_truth(truth, sdf))
     assert err.max() <= 1e-6 * diag, f"{name}: max error {err.max()}"
     far_enough = truth > 1e-9
     assert np.all((vals[pick] < 0)[far_enough] == inside[far_enough])
@@ -248,16 +260,17 @@ def test_mesh_values_exact_and_far_field_conservative(name, mesh, resolution):
     assert np.all((value[far] < 0) == convex_inside(p[far], V, F))
 
 
-def test_bunny_values_exact_and_far_field_conservative():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_bunny_values_exact_and_far_field_conservative(engine):
     igl = pytest.importorskip("igl")
     V, F = bunny_unit_cube()
-    sdf = compute_sdf(V, F, cfg(128, far_min_step_voxels=4.0))
+    sdf = compute_sdf(V, F, cfg(128, engine, far_min_step_voxels=4.0))
     diag = np.linalg.norm(V.max(0) - V.min(0))
     rng = np.random.default_rng(3)
     pts, vals = stored_samples(sdf)
     pick = rng.choice(len(pts), 150, replace=False)
     truth = brute_distance(pts[pick], V, F, chunk=4)
-    assert np.abs(np.abs(vals[pick]) - truth).max() <= 1e-6 * diag
+    assert np.abs(np.abs(vals[pick]) - stored_truth(truth, sdf)).max() <= 1e-6 * diag
     inside = igl.winding_number(V, F, pts[pick]) > 0.5  # exact solid angles, the slow reference
     clear = truth > 1.0 / 128
     assert np.all((vals[pick] < 0)[clear] == inside[clear])
@@ -282,8 +295,9 @@ def test_sign_propagation_matches_per_point_winding_number():
     np.testing.assert_array_equal(fast.node_value, plain.node_value)
 
 
+@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("defect", ["hole", "flipped"])
-def test_sign_survives_holes_and_flipped_faces(defect):
+def test_sign_survives_holes_and_flipped_faces(defect, engine):
     center, radius = np.array([0.5, 0.5, 0.5]), 0.35
     # faces (edge ≈ 0.7 voxel) well below the 2-voxel margin: the winding number averages the
     # flipped ones out there (at edge ≈ 1.5 voxels, 20 % flips give w ≈ 0.48 at 2 voxels inside)
@@ -298,7 +312,7 @@ def test_sign_survives_holes_and_flipped_faces(defect):
         flip = rng.random(len(F)) < 0.2
         bad[flip] = bad[flip][:, ::-1]
     N = 64
-    sdf = compute_sdf(V, bad, cfg(N))
+    sdf = compute_sdf(V, bad, cfg(N, engine))
     # the closed polyhedron lies between the spheres of radius r and r − sagitta (< 3e-4 here),
     # so beyond 2 voxels from the sphere its side is the sphere's
     edge = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1).max()
@@ -313,12 +327,13 @@ def test_sign_survives_holes_and_flipped_faces(defect):
     np.testing.assert_array_equal((value < 0)[clear], (r < radius)[clear])
 
 
-def test_workers_do_not_change_a_bit(monkeypatch):
+@pytest.mark.parametrize("engine", ENGINES)
+def test_workers_do_not_change_a_bit(monkeypatch, engine):
     monkeypatch.setattr(sdfmod, "MIN_PARALLEL_POINTS", 1000)  # send even small queries to the pool
     monkeypatch.setattr(sdfmod, "CHUNK_POINTS", 4096)
     V, F = icosphere(3, 0.3, (0.5, 0.52, 0.47))
-    one = compute_sdf(V, F, cfg(64))
-    two = compute_sdf(V, F, dataclasses.replace(cfg(64), workers=2))
+    one = compute_sdf(V, F, cfg(64, engine))
+    two = compute_sdf(V, F, dataclasses.replace(cfg(64, engine), workers=2))
     assert two.report["workers"] == 2
     for f in dataclasses.fields(one):
         a, b = getattr(one, f.name), getattr(two, f.name)
@@ -332,6 +347,7 @@ def test_memory_budget_refuses_before_any_work(monkeypatch):
 
     monkeypatch.setattr(sdfmod, "build_sparse", boom)
     monkeypatch.setattr(sdfmod, "MeshOracle", boom)
+    monkeypatch.setattr(sdfmod, "_bake_native", boom)
     V, F = icosphere(2, 0.3, (0.5, 0.5, 0.5))
     with pytest.raises(BakeError) as info:
         compute_sdf(V, F, cfg(512, mem_budget_mb=50), path="ball.obj")
@@ -340,21 +356,38 @@ def test_memory_budget_refuses_before_any_work(monkeypatch):
     assert "resolution 512" in msg and info.value.hint
 
 
-def test_memory_estimate_grows_with_resolution_and_covers_the_bunny():
-    small, big = estimate_memory_mb(50_000, 256, area=2.0), estimate_memory_mb(50_000, 512, area=2.0)
-    assert 3.0 < big / small < 4.5
+@pytest.mark.parametrize("engine", ENGINES)
+def test_memory_estimate_grows_with_resolution_and_covers_the_bunny(engine):
+    small = estimate_memory_mb(50_000, 512, area=2.0, engine=engine)
+    big = estimate_memory_mb(50_000, 1024, area=2.0, engine=engine)
+    assert 2.0 < big / small < 4.5
     V, F = bunny_unit_cube()
-    sdf = compute_sdf(V, F, cfg(128))
+    sdf = compute_sdf(V, F, cfg(128, engine))
     assert sdf.report["estimated_bricks"] >= sdf.report["bricks_active"]
+    if engine == "native":  # candidate bricks hold the distances before the band test
+        assert sdf.report["estimated_bricks"] >= 0.8 * sdf.report["bricks_candidate"]
 
 
 def test_progress_and_report():
     seen = []
     V, F = box_mesh((0.3, 0.3, 0.3), (0.7, 0.7, 0.7))
-    sdf = compute_sdf(V, F, cfg(64), progress=lambda d, t, ph: seen.append((d, t, ph)))
+    sdf = compute_sdf(V, F, cfg(64, "libigl"), progress=lambda d, t, ph: seen.append((d, t, ph)))
     phases = {ph for _, _, ph in seen}
     assert {"tiles", "bricks", "samples"} <= phases
     assert all(0 <= d <= t for d, t, _ in seen)
     r = sdf.report
     assert r["bricks_active"] == sdf.n_bricks and r["queries"] >= r["samples_unique"] > 0
     assert r["samples_unique"] < 729 * sdf.n_bricks  # shared apron samples queried once
+
+
+def test_native_progress_and_report():
+    seen = []
+    V, F = box_mesh((0.3, 0.3, 0.3), (0.7, 0.7, 0.7))
+    sdf = compute_sdf(V, F, cfg(64), progress=lambda d, t, ph: seen.append((d, t, ph)))
+    assert seen == [(0, 1, "native"), (1, 1, "native")]
+    r = sdf.report
+    assert r["engine"] == "native" and r["bricks_active"] == sdf.n_bricks > 0
+    assert r["bricks_candidate"] >= r["bricks_active"] and r["candidate_pairs"] > 0
+    for phase in ("prepare", "bin", "distance", "sign", "far"):
+        assert r[f"seconds_{phase}"] >= 0
+    assert r["boundary_edges"] == 0 and r["bricks_sign_fallback"] == 0  # closed: crossings only
