@@ -206,6 +206,15 @@ void walk_winding(const std::vector<FixTri>& tris, double w0, double* w) {
 }
 
 // ---- small helpers -----------------------------------------------------------------------------
+/// w(p) > ½, asking the tree more exactly the closer its answer is to ½: β = 2 errs by ≲ 1e-3,
+/// β = 8 by far less, and within 0.01 of ½ every face is summed exactly.
+bool winding_inside(const WindingTree& tree, const double p[3]) {
+    double w = tree.winding(p);
+    if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, 8.0);
+    if (std::fabs(w - 0.5) < 0.01) w = tree.exact(p);
+    return w > 0.5;
+}
+
 float round_toward_zero(double v) {
     float f = float(v);
     if (std::fabs(double(f)) > std::fabs(v)) f = std::nextafter(f, 0.0f);
@@ -527,12 +536,6 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
             }
             if (!consistent) std::fill(known.begin(), known.end(), 0);  // every brick on its own
         }
-        // a sample's side where the tree's answer is close to ½: a finer opening angle
-        auto sample_inside = [&](const double p[3]) {
-            double w = tree.winding(p);
-            if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, 8.0);
-            return w > 0.5;
-        };
         std::vector<uint8_t> fallback(act.size());
         std::vector<int64_t> fallback_queries(act.size());
         tbb::enumerable_thread_specific<std::vector<FixTri>> local_fix;
@@ -571,7 +574,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                             continue;
                         }
                         const double p[3] = {double(kB * bc[0] + s / 81), double(kB * bc[1] + (s / 9) % 9), double(kB * bc[2] + s % 9)};
-                        w[s] = sample_inside(p) ? 1.0 : 0.0;
+                        w[s] = winding_inside(tree, p) ? 1.0 : 0.0;
                         ++fallback_queries[ai];
                     }
                 }
@@ -604,9 +607,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         std::atomic<int64_t> far_queries{0};
         auto centre_inside = [&](const double p[3]) {
             far_queries.fetch_add(1, std::memory_order_relaxed);
-            double w = tree.winding(p);
-            if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, 8.0);
-            return w > 0.5;
+            return winding_inside(tree, p);
         };
         // tiles: a node when it holds a stored brick, a bound under far_step, or (open meshes) sides
         // that differ between its bricks; else one far value
