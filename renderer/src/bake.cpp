@@ -26,7 +26,7 @@ namespace {
 constexpr int kB = 8;            // cells per brick edge
 constexpr int kS = 9;            // samples per brick edge
 constexpr int kSamples = 729;    // samples per brick
-constexpr int kVectors = 92;     // 8-lane vectors covering a brick's samples (flat order)
+constexpr int kGroups = 5;       // 2×2×2 lane groups per brick axis (samples 0 … 9, 9 = padding)
 constexpr int kTile = 8;         // bricks per tile edge
 constexpr double kHalfDiag = 0.8660254037844386;  // √3 / 2: a cell's centre-to-corner
 constexpr int kFixBits = 18;     // crossing tests: vertices snapped to 2^-18 voxel
@@ -41,22 +41,25 @@ double since(Clock::time_point t0) { return std::chrono::duration<double>(Clock:
 typedef float v8f __attribute__((vector_size(32)));
 typedef int32_t v8i __attribute__((vector_size(32)));
 
+/// The samples of lane group g = (gx * 5 + gy) * 5 + gz: (2 gx + dx, 2 gy + dy, 2 gz + dz) with
+/// lane (dx, dy, dz) = (l >> 2 & 1, l >> 1 & 1, l & 1). Compact groups let a face skip the
+/// groups it cannot improve (see distance_kernel).
 struct LaneTable {
-    alignas(32) float x[kVectors][8], y[kVectors][8], z[kVectors][8];
+    alignas(32) float x[125][8], y[125][8], z[125][8];
     LaneTable() {
-        for (int v = 0; v < kVectors; ++v)
-            for (int l = 0; l < 8; ++l) {
-                const int f = std::min(v * 8 + l, kSamples - 1);  // padding repeats the last sample
-                x[v][l] = float(f / 81), y[v][l] = float((f / 9) % 9), z[v][l] = float(f % 9);
-            }
+        for (int g = 0; g < 125; ++g)
+            for (int l = 0; l < 8; ++l)
+                x[g][l] = float(2 * (g / 25) + (l >> 2 & 1)), y[g][l] = float(2 * (g / 5 % 5) + (l >> 1 & 1)),
+                z[g][l] = float(2 * (g % 5) + (l & 1));
     }
 };
 const LaneTable kLanes;
 
-/// One candidate face in brick-local voxel coordinates, with the sample box it can reach.
+/// One candidate face in brick-local voxel coordinates, with the groups it can reach.
 struct LocalTri {
     float a[3], b[3], c[3];
-    int lo[3], hi[3];  // the samples within `clamp` of the face's box
+    float box_lo[3], box_hi[3];  // the face's box
+    int lo[3], hi[3];            // the lane groups within `clamp` of that box, per axis
 };
 
 #define SDF_ALWAYS_INLINE __attribute__((always_inline)) inline
@@ -65,12 +68,15 @@ SDF_ALWAYS_INLINE v8f splat(float s) { return v8f{s, s, s, s, s, s, s, s}; }
 SDF_ALWAYS_INLINE v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
 SDF_ALWAYS_INLINE v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
 
-/// best2[f] = min(clamp², squared distance from sample f to the nearest of `tris`); a face only
-/// visits the vectors that hold samples within `clamp` of its box (rows of its lo/hi range).
+/// best2[f] = min(clamp², squared distance from sample f to the nearest of `tris`). A face visits
+/// the lane groups within `clamp` of its box and skips those where the distance between the
+/// boxes is no less than the group's largest lane: it cannot lower any lane there, so the result
+/// does not depend on the order of the faces (callers sort them near to far, so most skip).
 template <int Isa>
 SDF_ALWAYS_INLINE void distance_kernel(const LocalTri* tris, int n, float clamp, float* best2) {
-    v8f best[kVectors];
-    for (int v = 0; v < kVectors; ++v) best[v] = splat(clamp * clamp);
+    v8f best[125];
+    float worst[125];  // the largest lane of best[g]
+    for (int g = 0; g < 125; ++g) best[g] = splat(clamp * clamp), worst[g] = clamp * clamp;
     const v8f zero = splat(0.0f), one = splat(1.0f);
     for (int t = 0; t < n; ++t) {
         const LocalTri& T = tris[t];
@@ -90,12 +96,17 @@ SDF_ALWAYS_INLINE void distance_kernel(const LocalTri* tris, int n, float clamp,
         const float inn = inv(nn);
         const int32_t ok = nn > 0 ? -1 : 0;  // a degenerate face is its edges
         const v8i okv = v8i{ok, ok, ok, ok, ok, ok, ok, ok};
-        int last = -1;
-        for (int x = T.lo[0]; x <= T.hi[0]; ++x) {
-            for (int y = T.lo[1]; y <= T.hi[1]; ++y) {
-                const int row = (x * kS + y) * kS;
-                const int v0 = std::max((row + T.lo[2]) >> 3, last + 1), v1 = (row + T.hi[2]) >> 3;
-                for (int v = v0; v <= v1; ++v) {
+        auto gap = [](int g, float lo, float hi) {  // group [2g, 2g + 1] to [lo, hi]
+            return std::max({lo - float(2 * g + 1), float(2 * g) - hi, 0.0f});
+        };
+        for (int gx = T.lo[0]; gx <= T.hi[0]; ++gx) {
+            const float dx = gap(gx, T.box_lo[0], T.box_hi[0]);
+            for (int gy = T.lo[1]; gy <= T.hi[1]; ++gy) {
+                const float dy = gap(gy, T.box_lo[1], T.box_hi[1]);
+                for (int gz = T.lo[2]; gz <= T.hi[2]; ++gz) {
+                    const float dz = gap(gz, T.box_lo[2], T.box_hi[2]);
+                    const int v = (gx * kGroups + gy) * kGroups + gz;
+                    if (dx * dx + dy * dy + dz * dz >= worst[v]) continue;
                     const v8f px = *reinterpret_cast<const v8f*>(kLanes.x[v]);
                     const v8f py = *reinterpret_cast<const v8f*>(kLanes.y[v]);
                     const v8f pz = *reinterpret_cast<const v8f*>(kLanes.z[v]);
@@ -116,14 +127,21 @@ SDF_ALWAYS_INLINE void distance_kernel(const LocalTri* tris, int n, float clamp,
                                        (cx * m2[0] + cy * m2[1] + cz * m2[2] >= zero) & okv;
                     const v8f pd = ax * nrm[0] + ay * nrm[1] + az * nrm[2];
                     d = inside ? pd * pd * inn : d;
-                    best[v] = vmin(best[v], d);
+                    v8f m = vmin(best[v], d);
+                    best[v] = m;
+                    m = vmax(m, __builtin_shuffle(m, v8i{4, 5, 6, 7, 0, 1, 2, 3}));
+                    m = vmax(m, __builtin_shuffle(m, v8i{2, 3, 0, 1, 6, 7, 4, 5}));
+                    m = vmax(m, __builtin_shuffle(m, v8i{1, 0, 3, 2, 5, 4, 7, 6}));
+                    worst[v] = m[0];
                 }
-                last = std::max(last, v1);
             }
         }
     }
-    for (int v = 0; v < kVectors; ++v)
-        for (int l = 0; l < 8 && v * 8 + l < kSamples; ++l) best2[v * 8 + l] = best[v][l];
+    for (int g = 0; g < 125; ++g)
+        for (int l = 0; l < 8; ++l) {
+            const int x = 2 * (g / 25) + (l >> 2 & 1), y = 2 * (g / 5 % 5) + (l >> 1 & 1), z = 2 * (g % 5) + (l & 1);
+            if (x < kS && y < kS && z < kS) best2[(x * kS + y) * kS + z] = best[g][l];
+        }
 }
 
 void distances_portable(const LocalTri* tris, int n, float clamp, float* best2) {
@@ -398,15 +416,23 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         // ==== distances: every sample of every candidate brick ====
         t0 = Clock::now();
         std::vector<float> dist(nc * kSamples);  // unsigned, voxels, ≤ clamp
-        tbb::enumerable_thread_specific<std::vector<LocalTri>> local_tris;
+        struct KernelScratch {
+            std::vector<LocalTri> tris, sorted;
+            std::vector<std::pair<float, uint32_t>> keys;
+        };
+        tbb::enumerable_thread_specific<KernelScratch> local_scratch;
         const auto kernel = avx2 ? distances_avx2 : distances_portable;
         tbb::parallel_for(tbb::blocked_range<size_t>(0, nc, 4), [&](const tbb::blocked_range<size_t>& r) {
-            auto& tris = local_tris.local();
+            KernelScratch& scratch = local_scratch.local();
+            auto& tris = scratch.tris;
+            auto& sorted = scratch.sorted;
+            auto& keys = scratch.keys;
             for (size_t c = r.begin(); c < r.end(); ++c) {
                 int bc[3];
                 coord_of(cand_brick[c], bc);
                 const double o[3] = {double(kB * bc[0]), double(kB * bc[1]), double(kB * bc[2])};
                 tris.clear();
+                keys.clear();
                 for (size_t i = cand_start[c]; i < cand_start[c + 1]; ++i) {
                     const int64_t f = int64_t(pairs[i] & 0xffffffffu);
                     LocalTri t;
@@ -414,15 +440,24 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                     for (int k = 0; k < 3; ++k)
                         for (int ax = 0; ax < 3; ++ax) dst[k][ax] = float(Vv[size_t(3 * F[3 * f + k] + ax)] - o[ax]);
                     bool empty = false;
+                    float centre_gap2 = 0;  // from the brick's centre to the face's box: the sort key
                     for (int ax = 0; ax < 3; ++ax) {
-                        t.lo[ax] = std::max(0, int(std::ceil(std::min({t.a[ax], t.b[ax], t.c[ax]}) - float(clamp))));
-                        t.hi[ax] = std::min(kB, int(std::floor(std::max({t.a[ax], t.b[ax], t.c[ax]}) + float(clamp))));
-                        empty |= t.lo[ax] > t.hi[ax];
+                        t.box_lo[ax] = std::min({t.a[ax], t.b[ax], t.c[ax]});
+                        t.box_hi[ax] = std::max({t.a[ax], t.b[ax], t.c[ax]});
+                        const int lo = std::max(0, int(std::ceil(t.box_lo[ax] - float(clamp))));
+                        const int hi = std::min(kB, int(std::floor(t.box_hi[ax] + float(clamp))));
+                        empty |= lo > hi;
+                        t.lo[ax] = lo / 2, t.hi[ax] = hi / 2;
+                        const float g = std::max({t.box_lo[ax] - 4.0f, 4.0f - t.box_hi[ax], 0.0f});
+                        centre_gap2 += g * g;
                     }
-                    if (!empty) tris.push_back(t);
+                    if (!empty) keys.push_back({centre_gap2, uint32_t(tris.size())}), tris.push_back(t);
                 }
+                std::sort(keys.begin(), keys.end());
+                sorted.clear();
+                for (const auto& k : keys) sorted.push_back(tris[k.second]);
                 float* d = &dist[c * kSamples];
-                kernel(tris.data(), int(tris.size()), float(clamp), d);
+                kernel(sorted.data(), int(sorted.size()), float(clamp), d);
                 for (int s = 0; s < kSamples; ++s) d[s] = std::sqrt(d[s]);
             }
         });
