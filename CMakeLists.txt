@@ -24,9 +24,12 @@ add_library(sdfbake_core STATIC
   renderer/src/tracer.cpp
   renderer/src/bake.cpp
   renderer/src/winding.cpp
+  renderer/src/quantize.cpp
 )
-# The bake's AVX2 and portable kernels must round alike (bit-identical grids on either path).
+# The bake's AVX2 and portable kernels must round alike (bit-identical grids on either path), and
+# quantization must round as its numpy reference does: no FMA contraction in either.
 set_source_files_properties(renderer/src/bake.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off;-Wno-psabi")
+set_source_files_properties(renderer/src/quantize.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off")
 target_include_directories(sdfbake_core PUBLIC renderer/include)
 target_link_libraries(sdfbake_core PUBLIC OpenVDB::openvdb TBB::tbb)
 target_compile_options(sdfbake_core PRIVATE -O3 -fno-math-errno -Wall -Wextra)

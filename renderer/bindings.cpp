@@ -15,6 +15,7 @@
 
 #include "sdfbake/bake.h"
 #include "sdfbake/grid.h"
+#include "sdfbake/quantize.h"
 #include "sdfbake/tracer.h"
 #include "sdfbake/vdb_io.h"
 
@@ -443,6 +444,51 @@ void add_bake_bindings(nb::module_& m) {
         "V  #V by 3 float64 canonical positions (the unit cube), F  #F by 3 int64 indices.\n"
         "Returns a dict of SparseSdf arrays (canonical units) and 'stats' (seconds, counts).\n"
         "threads 0 = all cores; simd 'auto' | 'portable' | 'avx2' (the same bits either way).");
+    m.def(
+        "quantize_bricks",
+        [](nb::handle values_obj, double multiplier, double voxel_size, int bits, int threads) {
+            AnyArray values = require_array(values_obj, "values", {nb::dtype<float>(), nb::dtype<double>()},
+                                            "float32 or float64", {-1, 729});
+            if (bits != 8 && bits != 16) throw nb::value_error("bits must be 8 or 16");
+            if (!(voxel_size > 0)) throw nb::value_error("voxel_size must be > 0");
+            const size_t nb_ = values.shape(0);
+            std::vector<float> offset(nb_), scale(nb_);
+            std::vector<uint8_t> c8(bits == 8 ? nb_ * 729 : 0);
+            std::vector<uint16_t> c16(bits == 16 ? nb_ * 729 : 0);
+            sdfbake::QuantStats st;
+            {
+                nb::gil_scoped_release release;
+                const int code_max = (1 << bits) - 1;
+                const bool f32 = values.dtype() == nb::dtype<float>();
+                const int64_t n = int64_t(nb_);
+                if (f32 && bits == 8)
+                    st = sdfbake::quantize_bricks(static_cast<const float*>(values.data()), n, multiplier, voxel_size,
+                                                  code_max, c8.data(), offset.data(), scale.data(), threads);
+                else if (f32)
+                    st = sdfbake::quantize_bricks(static_cast<const float*>(values.data()), n, multiplier, voxel_size,
+                                                  code_max, c16.data(), offset.data(), scale.data(), threads);
+                else if (bits == 8)
+                    st = sdfbake::quantize_bricks(static_cast<const double*>(values.data()), n, multiplier, voxel_size,
+                                                  code_max, c8.data(), offset.data(), scale.data(), threads);
+                else
+                    st = sdfbake::quantize_bricks(static_cast<const double*>(values.data()), n, multiplier, voxel_size,
+                                                  code_max, c16.data(), offset.data(), scale.data(), threads);
+            }
+            nb::dict s;
+            s["max_err"] = st.max_err, s["sum_sq"] = st.sum_sq, s["samples"] = st.samples;
+            s["shift_normal"] = st.shift_normal, s["shift_edge"] = st.shift_edge;
+            s["shift_edge_all"] = st.shift_edge_all, s["edges"] = st.edges, s["fixes"] = st.fixes;
+            s["sign_errors"] = st.sign_errors, s["flat"] = st.flat;
+            nb::object codes = bits == 8 ? nb::cast(to_numpy(std::move(c8), {nb_, 729}))
+                                         : nb::cast(to_numpy(std::move(c16), {nb_, 729}));
+            return nb::make_tuple(codes, to_numpy(std::move(offset), {nb_}), to_numpy(std::move(scale), {nb_}), s);
+        },
+        "values"_a, "multiplier"_a, "voxel_size"_a, "bits"_a, "threads"_a = 0,
+        "Per-brick affine quantization (the tile stage's core, quantize.h).\n"
+        "values  #B by 729 float32/float64 samples, times `multiplier` (→ world units);\n"
+        "voxel_size world units. Returns (codes #B by 729 uint8/uint16, offset #B float32,\n"
+        "scale #B float32, stats dict: max_err, sum_sq (voxels), samples, shift_normal,\n"
+        "shift_edge, shift_edge_all, edges, fixes, sign_errors, flat).");
     m.def("bake_has_avx2", &sdfbake::bake_has_avx2, "Whether the bake's AVX2 kernel runs on this CPU.");
     m.def("bake_clamp_voxels", &sdfbake::bake_clamp_voxels, "band_voxels"_a,
           "Stored samples are exact up to this many voxels from the surface, a bound beyond.");

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import quantize_reference
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -110,13 +111,36 @@ def test_surface_shift_against_slow_edge_loop(sphere64):
                 normal = max(normal, shift * abs(a1 - a0) / h)
                 if abs(a1 - a0) >= 0.5 * h:
                     edge = max(edge, shift)
-    acc = tile._ErrorAccumulator(h)
     values = exact.reshape(len(sub), -1)
-    q, off, sc, fixes = tile._quantize_bricks(values, 255)
-    acc.add(values, off, sc, q, fixes)
-    assert acc.shift_normal == pytest.approx(normal, rel=1e-12)
-    assert acc.shift_edge == pytest.approx(edge, rel=1e-12)
+    _, _, _, st = tile.quantize_bricks(values, 8, voxel_size=h)
+    assert st["shift_normal"] == pytest.approx(normal, rel=1e-12)
+    assert st["shift_edge"] == pytest.approx(edge, rel=1e-12)
     assert 0 < normal < 0.1 and 0 < edge < 0.1
+
+
+def same_as_reference(values, codes, offset, scale, st, code_max, h=1.0):
+    """The compiled quantizer equals the numpy statement of it, bit for bit (sums to rounding)."""
+    q, off, sc, fixes = quantize_reference.quantize_bricks(values.astype(np.float64), code_max)
+    np.testing.assert_array_equal(codes.astype(np.int64), q)
+    assert offset.tobytes() == off.tobytes() and scale.tobytes() == sc.tobytes()
+    acc = quantize_reference.ErrorAccumulator(h)
+    acc.add(values.astype(np.float64), off, sc, q, fixes)
+    ref = acc.stats()
+    assert st["sum_sq"] == pytest.approx(ref.pop("sum_sq"), rel=1e-9, abs=1e-300)
+    assert {k: st[k] for k in ref} == ref
+
+
+def test_compiled_quantizer_matches_the_numpy_reference(sphere64):
+    rng = np.random.default_rng(3)
+    vals = np.asarray(sphere64.brick_values).reshape(len(sphere64.brick_values), -1)
+    for bits, scale in ((8, 1.0), (16, 2.5), (8, 1e-4)):
+        codes, offset, sc, st = tile.quantize_bricks(vals, bits, scale, voxel_size=scale / 64)
+        same_as_reference(vals.astype(np.float64) * scale, codes, offset, sc, st, (1 << bits) - 1, scale / 64)
+    noisy = rng.normal(0, 0.01, (50, 729))
+    noisy[::7] = 2.0**-8  # flat bricks (a value float32 holds exactly)
+    codes, offset, sc, st = tile.quantize_bricks(noisy, 8, voxel_size=1 / 64)
+    same_as_reference(noisy, codes, offset, sc, st, 255, 1 / 64)
+    assert st["flat"] == 8 and st["sign_errors"] == 0
 
 
 @settings(max_examples=150, deadline=None)
@@ -128,7 +152,9 @@ def test_surface_shift_against_slow_edge_loop(sphere64):
 def test_quantize_bricks_keeps_signs_and_brackets(values, magnitude, code_max):
     values = values * magnitude
     values[:, :5] = [0.0, -0.0, 1e-30, -1e-30, 5e-8 * magnitude]  # values on the knife edge
-    codes, offset, scale, _ = tile._quantize_bricks(values, code_max)
+    codes, offset, scale, st = tile.quantize_bricks(values, 8 if code_max == 255 else 16)
+    same_as_reference(values, codes, offset, scale, st, code_max)
+    codes = codes.astype(np.int64)
     assert codes.min() >= 0 and codes.max() <= code_max
     deq = offset.astype(np.float64)[:, None] + scale.astype(np.float64)[:, None] * codes
     assert ((values < 0) == (deq < 0)).all()
@@ -139,8 +165,8 @@ def test_quantize_bricks_keeps_signs_and_brackets(values, magnitude, code_max):
 def test_flat_brick_has_zero_scale():
     values = np.full((2, 729), -0.25)
     values[1] = 0.125
-    codes, offset, scale, fixes = tile._quantize_bricks(values, 255)
-    assert (scale == 0).all() and (codes == 0).all() and fixes == 0
+    codes, offset, scale, st = tile.quantize_bricks(values, 8)
+    assert (scale == 0).all() and (codes == 0).all() and st["fixes"] == 0 and st["flat"] == 2
     assert offset.tolist() == [-0.25, 0.125]
 
 
