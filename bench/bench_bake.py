@@ -1,6 +1,7 @@
 """Bake benchmark: pymeshlab's bunny, cow and bone at 256³, 512³ and 1024³ on this machine's cores.
 
-Per mesh and resolution, in a fresh child process (so peak memory is the bake's own): the native
+Per mesh and resolution, in a fresh child process (so peak memory is the bake's own; the
+extension is loaded before the clock starts, as OpenVDB is for its peer): the native
 engine's sdf stage (its phases: prepare, bin, distance, sign, far) and the tile stage, peak RSS,
 bricks, ns per stored voxel per core, bytes of the grid file per stored voxel. Side by side in
 the same run, right after each bake: OpenVDB's meshToLevelSet through our extension at the same
@@ -54,6 +55,7 @@ def child(name: str, resolution: int, workers: int, out: Path) -> None:
     from sdfbake.pipeline.config import SdfConfig
     from sdfbake.pipeline.sdf import compute_sdf
     from sdfbake.pipeline.tile import tile_file
+    from sdfbake.renderer import _core  # noqa: F401  (loaded before the clock, as OpenVDB is for its peer)
 
     V, F, path = canonical(name)
     cfg = dataclasses.replace(SdfConfig(), resolution=resolution, workers=workers, mem_budget_mb=8192)

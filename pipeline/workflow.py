@@ -62,11 +62,11 @@ TYPICAL_FACES = 200_000
 TYPICAL_AREA = 2.0
 
 
-def sdf_mem_mb(resolution: int, band_voxels: float = 3.0, workers: int = 2) -> int:
+def sdf_mem_mb(resolution: int, band_voxels: float = 3.0, workers: int = 2, engine: str = "native") -> int:
     """Declared memory of an sdf/tile job (what a cluster scheduler reserves), MB."""
     from sdfbake.pipeline.sdf import estimate_memory_mb
 
-    return int(estimate_memory_mb(TYPICAL_FACES, resolution, TYPICAL_AREA, band_voxels, workers))
+    return int(estimate_memory_mb(TYPICAL_FACES, resolution, TYPICAL_AREA, band_voxels, workers, engine))
 
 
 def read_json(path: Path) -> dict[str, Any] | None:

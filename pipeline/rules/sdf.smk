@@ -1,5 +1,5 @@
 rule sdf:
-    """Stage 2: exact sparse signed distance (libigl distances, winding-number sign)."""
+    """Stage 2: exact sparse signed distance (sdf.engine: the native kernel or libigl; winding-number sign)."""
     input:
         ply=f"{P}{{name}}/repaired.ply",
         report=f"{P}{{name}}/repair.json",
@@ -16,7 +16,7 @@ rule sdf:
         "mesh"
     threads: CFG.sdf.workers or 2
     resources:
-        mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution, CFG.sdf.band_voxels, CFG.sdf.workers or 2),
+        mem_mb=wf.sdf_mem_mb(CFG.sdf.resolution, CFG.sdf.band_voxels, CFG.sdf.workers or 2, CFG.sdf.engine),
         runtime=runtime_min("sdf"),
     shell:
         stage_cmd("sdf")

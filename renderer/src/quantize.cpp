@@ -19,6 +19,13 @@ namespace {
 constexpr int kS = 9, kN = 729;
 constexpr double kConditionedSlope = 0.5;  // |Δd| ≥ h/2 along the edge: within 60° of the normal
 
+/// Round to nearest, ties to even (numpy's rint) without a libm call: adding and subtracting
+/// 1.5 · 2^52 leaves the integer part for |v| < 2^51 under the default rounding mode.
+inline double rint_even(double v) {
+    constexpr double magic = 6755399441055744.0;
+    return std::fabs(v) < 2251799813685248.0 ? (v + magic) - magic : v;
+}
+
 template <typename In, typename Code>
 void quantize_one(const In* in, double multiplier, double h, int code_max, Code* codes, float& offset_out,
                   float& scale_out, QuantStats& st) {
@@ -39,7 +46,7 @@ void quantize_one(const In* in, double multiplier, double h, int code_max, Code*
         scale = std::nextafter(scale, std::numeric_limits<float>::infinity());
     const double sc64 = scale;
     for (int s = 0; s < kN; ++s) {
-        double c = sc64 > 0 ? std::nearbyint((x[s] - off64) / sc64) : 0.0;
+        double c = sc64 > 0 ? rint_even((x[s] - off64) / sc64) : 0.0;
         c = std::min(std::max(c, 0.0), double(code_max));
         int64_t q = int64_t(c);
         for (int i = 0; i < 4; ++i) {  // a code of the wrong sign moves toward its side
@@ -61,20 +68,22 @@ void quantize_one(const In* in, double multiplier, double h, int code_max, Code*
     offset_out = offset, scale_out = scale;
     const int stride[3] = {kS * kS, kS, 1};
     for (int axis = 0; axis < 3; ++axis)
-        for (int s = 0; s < kN; ++s) {
-            const int coord = axis == 0 ? s / 81 : axis == 1 ? s / 9 % 9 : s % 9;
-            if (coord == kS - 1) continue;
-            const int t = s + stride[axis];
-            const double a0 = x[s], a1 = x[t];
-            if ((a0 < 0) == (a1 < 0)) continue;
-            const double b0 = deq[s], b1 = deq[t];
-            const double shift = std::fabs(b0 / (b0 - b1) - a0 / (a0 - a1));  // edge lengths
-            const double slope = std::fabs(a1 - a0) / h;
-            ++st.edges;
-            st.shift_edge_all = std::max(st.shift_edge_all, shift);
-            st.shift_normal = std::max(st.shift_normal, shift * slope);
-            if (slope >= kConditionedSlope) st.shift_edge = std::max(st.shift_edge, shift);
-        }
+        for (int i = 0; i < kS; ++i)
+            for (int j = 0; j < kS; ++j)
+                for (int k = 0; k < kS; ++k) {
+                    const int coord[3] = {i, j, k};
+                    if (coord[axis] == kS - 1) continue;
+                    const int s0 = (i * kS + j) * kS + k, t = s0 + stride[axis];
+                    const double a0 = x[s0], a1 = x[t];
+                    if ((a0 < 0) == (a1 < 0)) continue;
+                    const double b0 = deq[s0], b1 = deq[t];
+                    const double shift = std::fabs(b0 / (b0 - b1) - a0 / (a0 - a1));  // edge lengths
+                    const double slope = std::fabs(a1 - a0) / h;
+                    ++st.edges;
+                    st.shift_edge_all = std::max(st.shift_edge_all, shift);
+                    st.shift_normal = std::max(st.shift_normal, shift * slope);
+                    if (slope >= kConditionedSlope) st.shift_edge = std::max(st.shift_edge, shift);
+                }
 }
 
 }  // namespace
