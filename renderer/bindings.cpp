@@ -6,6 +6,7 @@
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/array.h>
 #include <nanobind/stl/string.h>
+#include <tbb/parallel_for.h>
 
 #include <array>
 #include <map>
@@ -16,6 +17,7 @@
 #include "sdfbake/bake.h"
 #include "sdfbake/grid.h"
 #include "sdfbake/quantize.h"
+#include "sdfbake/winding.h"
 #include "sdfbake/tracer.h"
 #include "sdfbake/vdb_io.h"
 
@@ -489,6 +491,33 @@ void add_bake_bindings(nb::module_& m) {
         "voxel_size world units. Returns (codes #B by 729 uint8/uint16, offset #B float32,\n"
         "scale #B float32, stats dict: max_err, sum_sq (voxels), samples, shift_normal,\n"
         "shift_edge, shift_edge_all, edges, fixes, sign_errors, flat).");
+    m.def(
+        "winding_number",
+        [](nb::handle V_obj, nb::handle F_obj, nb::handle P_obj, double beta) {
+            AnyArray V = require_array<double>(V_obj, "V", {-1, 3});
+            AnyArray F = require_array<int64_t>(F_obj, "F", {-1, 3});
+            AnyArray P = require_array<double>(P_obj, "P", {-1, 3});
+            const int64_t nv = int64_t(V.shape(0)), nf = int64_t(F.shape(0));
+            const int64_t* f = static_cast<const int64_t*>(F.data());
+            for (int64_t i = 0; i < 3 * nf; ++i)
+                if (f[i] < 0 || f[i] >= nv) throw nb::value_error("F: vertex index out of range");
+            if (!(beta > 0)) throw nb::value_error("beta must be > 0");
+            const size_t n = P.shape(0);
+            std::vector<double> w(n);
+            {
+                nb::gil_scoped_release release;
+                const sdfbake::WindingTree tree(static_cast<const double*>(V.data()), f, nf);
+                const double* p = static_cast<const double*>(P.data());
+                tbb::parallel_for(size_t(0), n, [&](size_t i) {
+                    w[i] = std::isinf(beta) ? tree.exact(p + 3 * i) : tree.winding(p + 3 * i, beta);
+                });
+            }
+            return to_numpy(std::move(w), {n});
+        },
+        "V"_a, "F"_a, "P"_a, "beta"_a = 2.0,
+        "Generalized winding number of mesh (V, F) at points P (winding.h): the bake's sign oracle.\n"
+        "V  #V by 3 float64, F  #F by 3 int64, P  #P by 3 float64 → #P float64. beta: opening\n"
+        "angle of the dipole far field (2: the bake's; inf: every face summed exactly).");
     m.def("bake_has_avx2", &sdfbake::bake_has_avx2, "Whether the bake's AVX2 kernel runs on this CPU.");
     m.def("bake_clamp_voxels", &sdfbake::bake_clamp_voxels, "band_voxels"_a,
           "Stored samples are exact up to this many voxels from the surface, a bound beyond.");

@@ -254,3 +254,22 @@ def test_far_field_is_conservative_and_signed():
 
 def test_clamp_is_band_plus_a_cell_diagonal():
     assert math.isclose(CLAMP, BAND + math.sqrt(3))
+
+
+def test_winding_tree_errors_stay_within_the_bakes_margins():
+    """The sign margins of bake.cpp assume β = 3 errs by ≤ 0.03 and β = 8 by ≤ 0.004 (each
+    margin is three times that): measured against libigl's exact winding number near the
+    bunny's surface and around a sphere's hole, where the dipole field is least accurate."""
+    from meshes import sphere_with_hole
+    from test_sdf import bunny_unit_cube
+
+    rng = np.random.default_rng(0)
+    Vb, Fb = bunny_unit_cube()
+    near = Vb[Fb[rng.integers(0, len(Fb), 1500)]].mean(axis=1) + rng.normal(0, 2 / 256, (1500, 3))
+    Vh, Fh = sphere_with_hole(4, 0.8)
+    for (V, F), P in (((Vb, Fb), np.vstack([rng.random((1000, 3)), near])),
+                      ((Vh, Fh), rng.uniform(-1.2, 1.2, (3000, 3)))):
+        exact = igl.winding_number(V, F, P)
+        assert np.abs(_core.winding_number(V, F, P, 3.0) - exact).max() <= 0.03
+        assert np.abs(_core.winding_number(V, F, P, 8.0) - exact).max() <= 0.004
+        np.testing.assert_allclose(_core.winding_number(V, F, P[:200], np.inf), exact[:200], atol=1e-12)

@@ -224,12 +224,17 @@ void walk_winding(const std::vector<FixTri>& tris, double w0, double* w) {
 }
 
 // ---- small helpers -----------------------------------------------------------------------------
-/// w(p) > ½, asking the tree more exactly the closer its answer is to ½: β = 2 errs by ≲ 1e-3,
-/// β = 8 by far less, and within 0.01 of ½ every face is summed exactly.
+/// Opening angles of the tree's queries. Against libigl's exact winding number (near the
+/// bunny's surface and around a sphere's hole, tests/test_bake.py) β = 3 errs by ≤ 0.03 and
+/// β = 8 by ≤ 0.004, so each margin below is at least three times the error it guards.
+constexpr double kBeta = 3.0, kBetaFine = 8.0;
+
+/// w(p) > ½, asking the tree more exactly the closer its answer is to ½: β = 3 first, β = 8
+/// within 0.1 of ½, and within 0.02 of ½ every face summed exactly.
 bool winding_inside(const WindingTree& tree, const double p[3]) {
-    double w = tree.winding(p);
-    if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, 8.0);
-    if (std::fabs(w - 0.5) < 0.01) w = tree.exact(p);
+    double w = tree.winding(p, kBeta);
+    if (std::fabs(w - 0.5) < 0.1) w = tree.winding(p, kBetaFine);
+    if (std::fabs(w - 0.5) < 0.02) w = tree.exact(p);
     return w > 0.5;
 }
 
@@ -510,7 +515,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
             double p[3];
             corner_point(bc, far_k, p);
             corner_queries.fetch_add(1, std::memory_order_relaxed);
-            const double wk = tree.winding(p) - rel[corner_sample(far_k)];
+            const double wk = tree.winding(p, kBeta) - rel[corner_sample(far_k)];
             offset = std::round(wk);
             return d[corner_sample(far_k)] > 0.01 && std::fabs(wk - offset) < 0.1;
         };
@@ -596,7 +601,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                         double p[3];
                         corner_point(bc, k, p);
                         corner_queries.fetch_add(1, std::memory_order_relaxed);
-                        ok = std::fabs(w0 + w[s] - tree.winding(p)) < 0.1;
+                        ok = std::fabs(w0 + w[s] - tree.winding(p, kBeta)) < 0.1;
                     }
                     if (ok)
                         for (int s = 0; s < kSamples; ++s) w[s] += w0;

@@ -107,6 +107,16 @@ void WindingTree::moments(int id) {
             nd.c[ax] = s / (3.0 * nd.count);
         }
     }
+    for (double& v : nd.m) v = 0;
+    for (int f = nd.first; f < nd.first + nd.count; ++f) {
+        const double* t = &tri_[9 * size_t(f)];
+        const double e1[3] = {t[3] - t[0], t[4] - t[1], t[5] - t[2]};
+        const double e2[3] = {t[6] - t[0], t[7] - t[1], t[8] - t[2]};
+        const double fn[3] = {0.5 * (e1[1] * e2[2] - e1[2] * e2[1]), 0.5 * (e1[2] * e2[0] - e1[0] * e2[2]),
+                              0.5 * (e1[0] * e2[1] - e1[1] * e2[0])};
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) nd.m[3 * i + j] += fn[i] * ((t[j] + t[3 + j] + t[6 + j]) / 3.0 - nd.c[j]);
+    }
     double r2 = 0;
     for (int f = nd.first; f < nd.first + nd.count; ++f)
         for (int k = 0; k < 3; ++k) {
@@ -133,7 +143,13 @@ double WindingTree::winding(const double p[3], double beta) const {
         const double d[3] = {nd.c[0] - p[0], nd.c[1] - p[1], nd.c[2] - p[2]};
         const double d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
         if (d2 > b2 * nd.r2) {
-            far += (nd.n[0] * d[0] + nd.n[1] * d[1] + nd.n[2] * d[2]) / (d2 * std::sqrt(d2));
+            const double inv_r = 1.0 / std::sqrt(d2), inv_r3 = inv_r / d2;
+            const double* m = nd.m;
+            const double rmr = d[0] * (m[0] * d[0] + m[1] * d[1] + m[2] * d[2]) +
+                               d[1] * (m[3] * d[0] + m[4] * d[1] + m[5] * d[2]) +
+                               d[2] * (m[6] * d[0] + m[7] * d[1] + m[8] * d[2]);
+            far += (nd.n[0] * d[0] + nd.n[1] * d[1] + nd.n[2] * d[2]) * inv_r3 +
+                   (m[0] + m[4] + m[8]) * inv_r3 - 3.0 * rmr * inv_r3 / d2;
         } else if (nd.left < 0) {
             for (int f = nd.first; f < nd.first + nd.count; ++f) {
                 const double* t = &tri_[9 * size_t(f)];
