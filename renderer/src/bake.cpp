@@ -165,45 +165,57 @@ struct FixTri {
 /// a shared edge or vertex belongs to exactly one face of a fan (the rasterization tie rule).
 inline bool owns(int64_t au, int64_t av, int64_t bu, int64_t bv) { return bv < av || (bv == av && bu > au); }
 
+/// One face's jumps along the lines parallel to `axis` (see line_jumps). `Wide` holds the edge
+/// functions exactly: int64 while the face's coordinates stay below 2^29 (products below 2^61),
+/// __int128 beyond.
+template <typename Wide>
+void face_jumps(const FixTri& t, int axis, int nu, int nv, int* jump) {
+    const int au = (axis + 1) % 3, av = (axis + 2) % 3;
+    const int64_t one = int64_t(1) << kFixBits;
+    int64_t pu[3], pv[3], pa[3];
+    for (int k = 0; k < 3; ++k) pu[k] = t.v[k][au], pv[k] = t.v[k][av], pa[k] = t.v[k][axis];
+    const Wide area = Wide(pu[1] - pu[0]) * (pv[2] - pv[0]) - Wide(pu[2] - pu[0]) * (pv[1] - pv[0]);
+    if (area == 0) return;  // parallel to the lines: no crossing under the perturbation
+    // moving along +axis through a face whose normal has a positive axis component leaves its
+    // back (inside): w drops by one
+    const int delta = area > 0 ? -1 : 1;
+    if (area < 0) std::swap(pu[1], pu[2]), std::swap(pv[1], pv[2]), std::swap(pa[1], pa[2]);
+    const int64_t umin = std::min({pu[0], pu[1], pu[2]}), umax = std::max({pu[0], pu[1], pu[2]});
+    const int64_t vmin_ = std::min({pv[0], pv[1], pv[2]}), vmax_ = std::max({pv[0], pv[1], pv[2]});
+    auto ceil_div = [one](int64_t a) { return a >= 0 ? (a + one - 1) / one : -((-a) / one); };
+    auto floor_div = [one](int64_t a) { return a >= 0 ? a / one : -((-a + one - 1) / one); };
+    const int64_t u0 = std::max<int64_t>(ceil_div(umin), 0), u1 = std::min<int64_t>(floor_div(umax), nu - 1);
+    const int64_t v0 = std::max<int64_t>(ceil_div(vmin_), 0), v1 = std::min<int64_t>(floor_div(vmax_), nv - 1);
+    for (int64_t u = u0; u <= u1; ++u)
+        for (int64_t v = v0; v <= v1; ++v) {
+            const int64_t qu = u * one, qv = v * one;
+            Wide e[3];  // e[k]: edge opposite vertex k, so e[k] / Σ e is k's barycentric weight
+            bool in = true;
+            for (int k = 0; k < 3 && in; ++k) {
+                const int i = (k + 1) % 3, j = (k + 2) % 3;
+                e[k] = Wide(pu[j] - pu[i]) * (qv - pv[i]) - Wide(pv[j] - pv[i]) * (qu - pu[i]);
+                in = e[k] > 0 || (e[k] == 0 && owns(pu[i], pv[i], pu[j], pv[j]));
+            }
+            if (!in) continue;
+            const double sum = double(e[0] + e[1] + e[2]);
+            const double hit = (double(e[0]) * double(pa[0]) + double(e[1]) * double(pa[1]) +
+                                double(e[2]) * double(pa[2])) / (sum * double(one));
+            if (!(hit > 0) || hit > kB) continue;  // outside (0, 8]: not between two samples
+            const int k = std::max(1, int(std::ceil(hit)));
+            jump[(u * nv + v) * kS + k] += delta;
+        }
+}
+
 /// Adds each face's jumps of the winding number along the lines parallel to `axis` through
 /// the lattice points (u, v) with u in [0, nu), v in [0, nv) (u = axis + 1, v = axis + 2, cyclic):
 /// jump[(u * nv + v) * 9 + k] += change of w from sample k − 1 to sample k (k = 1 … 8).
 void line_jumps(const std::vector<FixTri>& tris, int axis, int nu, int nv, int* jump) {
-    const int au = (axis + 1) % 3, av = (axis + 2) % 3;
-    const int64_t one = int64_t(1) << kFixBits;
+    constexpr int64_t narrow = int64_t(1) << 29;
     for (const FixTri& t : tris) {
-        int64_t pu[3], pv[3], pa[3];
-        for (int k = 0; k < 3; ++k) pu[k] = t.v[k][au], pv[k] = t.v[k][av], pa[k] = t.v[k][axis];
-        const i128 area = i128(pu[1] - pu[0]) * (pv[2] - pv[0]) - i128(pu[2] - pu[0]) * (pv[1] - pv[0]);
-        if (area == 0) continue;  // parallel to the lines: no crossing under the perturbation
-        // moving along +axis through a face whose normal has a positive axis component leaves
-        // its back (inside): w drops by one
-        const int delta = area > 0 ? -1 : 1;
-        if (area < 0) std::swap(pu[1], pu[2]), std::swap(pv[1], pv[2]), std::swap(pa[1], pa[2]);
-        const int64_t umin = std::min({pu[0], pu[1], pu[2]}), umax = std::max({pu[0], pu[1], pu[2]});
-        const int64_t vmin_ = std::min({pv[0], pv[1], pv[2]}), vmax_ = std::max({pv[0], pv[1], pv[2]});
-        auto ceil_div = [one](int64_t a) { return a >= 0 ? (a + one - 1) / one : -((-a) / one); };
-        auto floor_div = [one](int64_t a) { return a >= 0 ? a / one : -((-a + one - 1) / one); };
-        const int64_t u0 = std::max<int64_t>(ceil_div(umin), 0), u1 = std::min<int64_t>(floor_div(umax), nu - 1);
-        const int64_t v0 = std::max<int64_t>(ceil_div(vmin_), 0), v1 = std::min<int64_t>(floor_div(vmax_), nv - 1);
-        for (int64_t u = u0; u <= u1; ++u)
-            for (int64_t v = v0; v <= v1; ++v) {
-                const int64_t qu = u * one, qv = v * one;
-                i128 e[3];  // e[k]: edge opposite vertex k, so e[k] / Σ e is k's barycentric weight
-                bool in = true;
-                for (int k = 0; k < 3 && in; ++k) {
-                    const int i = (k + 1) % 3, j = (k + 2) % 3;
-                    e[k] = i128(pu[j] - pu[i]) * (qv - pv[i]) - i128(pv[j] - pv[i]) * (qu - pu[i]);
-                    in = e[k] > 0 || (e[k] == 0 && owns(pu[i], pv[i], pu[j], pv[j]));
-                }
-                if (!in) continue;
-                const double sum = double(e[0] + e[1] + e[2]);
-                const double hit = (double(e[0]) * double(pa[0]) + double(e[1]) * double(pa[1]) +
-                                    double(e[2]) * double(pa[2])) / (sum * double(one));
-                if (!(hit > 0) || hit > kB) continue;  // outside (0, 8]: not between two samples
-                const int k = std::max(1, int(std::ceil(hit)));
-                jump[(u * nv + v) * kS + k] += delta;
-            }
+        int64_t m = 0;
+        for (const auto& v : t.v) m = std::max({m, std::abs(v[0]), std::abs(v[1]), std::abs(v[2])});
+        if (m < narrow) face_jumps<int64_t>(t, axis, nu, nv, jump);
+        else face_jumps<i128>(t, axis, nu, nv, jump);
     }
 }
 
@@ -524,8 +536,12 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         // w at sample 0 of the brick; known[ai] where it was carried consistently.
         std::vector<double> offset(act.size(), 0.0);
         std::vector<uint8_t> known(act.size(), 0);
+        std::vector<int8_t> rel8;        // closed meshes: w − w(sample 0) of every sample
+        std::vector<uint8_t> have_rel;   //   where it fitted
         if (closed) {
             std::vector<std::array<int16_t, 8>> corner_rel(act.size());
+            rel8.resize(act.size() * kSamples);
+            have_rel.assign(act.size(), 0);
             tbb::enumerable_thread_specific<std::vector<FixTri>> local_fix;
             tbb::parallel_for(tbb::blocked_range<size_t>(0, act.size(), 4), [&](const tbb::blocked_range<size_t>& r) {
                 auto& fix = local_fix.local();
@@ -536,6 +552,13 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                     gather(act[ai], bc, fix);
                     walk_winding(fix, 0.0, w);
                     for (int k = 0; k < 8; ++k) corner_rel[ai][size_t(k)] = int16_t(w[corner_sample(k)]);
+                    // kept for the signing pass when it fits a byte (it always does but for
+                    // stacks of more than a hundred sheets)
+                    bool fits = true;
+                    for (int s = 0; s < kSamples; ++s) fits &= std::fabs(w[s]) <= 127;
+                    if (fits)
+                        for (int s = 0; s < kSamples; ++s) rel8[ai * kSamples + size_t(s)] = int8_t(w[s]);
+                    have_rel[ai] = fits;
                 }
             });
             std::vector<size_t> queue;
@@ -588,10 +611,14 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                 coord_of(cand_brick[c], bc);
                 float d[kSamples];
                 std::copy_n(&dist[c * kSamples], kSamples, d);
-                const bool open = gather(c, bc, fix);
+                const bool reuse = closed && known[ai] && have_rel[ai];
+                const bool open = !reuse && gather(c, bc, fix);
                 bool ok = !open;
                 if (ok) {
-                    walk_winding(fix, 0.0, w);  // w − w(sample 0)
+                    if (reuse)  // w − w(sample 0), walked in the carrying pass
+                        for (int s = 0; s < kSamples; ++s) w[s] = rel8[ai * kSamples + size_t(s)];
+                    else
+                        walk_winding(fix, 0.0, w);
                     double w0 = offset[ai];
                     ok = known[ai] || anchor(bc, d, w, w0);
                     // without a carried offset, every corner off the surface must agree with the tree
@@ -700,6 +727,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         out.node_value.assign(size_t(nodes) * 512, std::numeric_limits<float>::infinity());
         // stored bricks in node order, then x, y, z inside the node (docs/FORMAT.md)
         std::vector<size_t> far_slot, far_brick;  // far bricks of node tiles: their slot and brick
+        std::vector<std::array<int16_t, 3>> far_xyz;  //   and its coordinates
         for (size_t t = 0; t < ntiles; ++t) {
             const int32_t node = out.tile_child[t];
             if (node < 0) continue;
@@ -718,6 +746,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                         } else {
                             far_slot.push_back(slot);
                             far_brick.push_back(b);
+                            far_xyz.push_back({int16_t(bx), int16_t(by), int16_t(bz)});
                         }
                     }
         }
@@ -730,17 +759,17 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
             std::vector<int32_t> far_of_brick(nbricks, -1);
             for (size_t i = 0; i < far_brick.size(); ++i) far_of_brick[far_brick[i]] = int32_t(i);
             std::vector<size_t> queue;
-            auto neighbour = [&](size_t b, int dir, size_t& nbidx) {
-                int c3[3] = {int(b / (size_t(B) * B)), int((b / size_t(B)) % size_t(B)), int(b % size_t(B))};
-                c3[dir >> 1] += dir & 1 ? 1 : -1;
-                if (c3[dir >> 1] < 0 || c3[dir >> 1] >= B) return false;
-                nbidx = brick_index(c3[0], c3[1], c3[2]);
+            const size_t step[3] = {size_t(B) * B, size_t(B), 1};
+            auto neighbour = [&](size_t i, int dir, size_t& nbidx) {  // of far brick i, across face dir
+                const int ax = dir >> 1, c = far_xyz[i][size_t(ax)] + (dir & 1 ? 1 : -1);
+                if (c < 0 || c >= B) return false;
+                nbidx = dir & 1 ? far_brick[i] + step[ax] : far_brick[i] - step[ax];
                 return true;
             };
             for (size_t i = 0; i < far_brick.size(); ++i)
                 for (int dir = 0; dir < 6 && !far_side[i]; ++dir) {
                     size_t nbidx;
-                    if (!neighbour(far_brick[i], dir, nbidx) || act_of_brick[nbidx] < 0) continue;
+                    if (!neighbour(i, dir, nbidx) || act_of_brick[nbidx] < 0) continue;
                     int loc[3] = {4, 4, 4};
                     loc[dir >> 1] = dir & 1 ? 0 : 8;  // the stored brick's face that touches this one
                     const float v = dist[act[size_t(act_of_brick[nbidx])] * kSamples + size_t((loc[0] * kS + loc[1]) * kS + loc[2])];
@@ -750,7 +779,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
             for (size_t qi = 0; qi < queue.size(); ++qi)
                 for (int dir = 0; dir < 6; ++dir) {
                     size_t nbidx;
-                    if (!neighbour(far_brick[queue[qi]], dir, nbidx)) continue;
+                    if (!neighbour(queue[qi], dir, nbidx)) continue;
                     const int32_t j = far_of_brick[nbidx];
                     if (j < 0 || far_side[size_t(j)]) continue;
                     far_side[size_t(j)] = far_side[queue[qi]];
