@@ -18,7 +18,8 @@ ROOT = HERE.parent
 
 # (script, results name, section title)
 BENCHES = [
-    ("bench_bake.py", "bake", "Bake: sdf + tile on the bunny (issue 2)"),
+    ("bench_bake.py", "bake", "Bake: sdf + tile against OpenVDB's meshToLevelSet"),
+    ("bench_exact.py", "exact", "Bake: exactness against libigl"),
     ("bench_render.py", "render", "Tracer: frustum vs per-pixel, and Embree (issue 3)"),
     ("bench_instructions.py", "instructions", "Tracer: instructions per frame, callgrind (issue 3)"),
     ("bench_validate.py", "validate", "Validation cost and the demo (issue 4)"),
@@ -41,19 +42,30 @@ def targets_table() -> list[str]:
     """The issues' targets against the measured results (bench/results/*.json), one row each."""
     rows = ["| issue | target | measured | |", "|---|---|---|---|"]
     bake, render, val, dag = _load("bake"), _load("render"), _load("validate"), _load("dag")
+    exact = _load("exact")
     if bake:
-        by_n = {r["resolution"]: r for r in bake["runs"]}
-        r512 = by_n[512]
-        rows.append(f"| 2 | bunny 512³ sdf + tile ≤ 45 s | {r512['sdf_tile_s']:.1f} s (OpenVDB "
-                    f"meshToLevelSet, same voxel size: {r512['openvdb_meshToLevelSet']['seconds']:.2f} s) "
-                    f"| {_verdict(r512['sdf_tile_s'] <= 45)} |")
-        g = bake["growth_256_to_512"]
-        rows.append(f"| 2 | 256³ → 512³ time growth ≤ 4.5× | {g:.2f}× | {_verdict(g <= 4.5)} |")
-        worst = max(r["bytes_per_brick_voxel"] for r in bake["runs"])
-        strict = max(r["bytes_per_band_voxel"] for r in bake["runs"])
-        rows.append(f"| 2 | 8-bit file ≤ 1.5 bytes per surface-band voxel | ≤ {worst:.3f} per stored "
-                    f"band voxel (the voxels of the stored bricks); ≤ {strict:.2f} per voxel with "
-                    f"\\|d\\| ≤ 3 voxels | {_verdict(worst <= 1.5)} for the stored band |")
+        runs = bake["runs"]
+        ratios = [r["ratio_to_openvdb"] for r in runs]
+        worst = max(runs, key=lambda r: r["ratio_to_openvdb"])
+        rows.append(f"| 14 | sdf + tile ≤ 1.0× OpenVDB's meshToLevelSet on every mesh and size (goal 0.5×) "
+                    f"| {min(ratios):.2f}–{max(ratios):.2f}× over {len(runs)} cases (worst: {worst['mesh']} "
+                    f"{worst['resolution']}³) | {_verdict(max(ratios) <= 1.0)}; goal met on "
+                    f"{sum(x <= 0.5 for x in ratios)} of {len(runs)} |")
+        bunny512 = [r for r in runs if r["mesh"] == "bunny" and r["resolution"] == 512]
+        if bunny512:
+            mb = bunny512[0]["peak_rss_mb"]
+            rows.append(f"| 14 | peak RSS of sdf + tile, bunny 512³ ≤ 500 MB | {mb:.0f} MB | {_verdict(mb <= 500)} |")
+        g = bake["growth_512_to_1024"]
+        if g:
+            rows.append(f"| 14 | 512³ → 1024³ time growth ≤ 4.5× | {min(g.values()):.2f}–{max(g.values()):.2f}× "
+                        f"| {_verdict(max(g.values()) <= 4.5)} |")
+        b = max(r["grid_bytes_per_stored_voxel"] for r in runs)
+        rows.append(f"| 2 | 8-bit file ≤ 1.5 bytes per stored voxel | ≤ {b:.3f} | {_verdict(b <= 1.5)} |")
+    if exact:
+        rows.append(f"| 14 | max \\|native − libigl\\| ≤ 1e-6 of the diagonal over ≥ 1 M band samples on five "
+                    f"meshes; no sign disagreement at ≥ 0.5 voxel | {exact['max_error_over_diagonal']:.1e} over "
+                    f"{exact['samples']} samples; {exact['sign_disagreements']} disagreements | "
+                    f"{_verdict(exact['max_error_over_diagonal'] <= 1e-6 and exact['sign_disagreements'] == 0 and exact['samples'] >= 1_000_000)} |")
     if render:
         big = [c for c in render["cases"] if c["size"] == 1024]
         f1 = [c["modes"]["frustum"]["1"] for c in render["cases"]]

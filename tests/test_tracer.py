@@ -459,8 +459,8 @@ def test_trace_cache_validates_every_grid_it_is_handed(sphere_grid):
 def bake_mesh(V: np.ndarray, F: np.ndarray, n: int, bits: int = 8) -> SimpleNamespace:
     """Bake a mesh with libigl's signed distance (fast winding-number sign) through ``bake``.
 
-    The pipeline's exact baker (``sdfbake.pipeline.sdf.compute_sdf``) takes minutes at 128³ on
-    two cores; this test is about the tracer, any near-exact SDF of the bunny serves.
+    Independent of the pipeline's kernel (``sdfbake.pipeline.sdf.compute_sdf``): these tests are
+    about the tracer, and any near-exact SDF of the bunny serves.
     """
     igl = pytest.importorskip("igl")
     lo, hi = V.min(axis=0), V.max(axis=0)

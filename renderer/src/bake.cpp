@@ -322,6 +322,7 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
     if (!(params.band_voxels > 0) || !std::isfinite(params.band_voxels))
         throw std::invalid_argument("band_voxels must be > 0");
     if (nf <= 0) throw std::invalid_argument("the mesh has no faces");
+    if (nf >= (int64_t(1) << 31)) throw std::invalid_argument("more than 2^31 − 1 faces");
     for (int64_t i = 0; i < 3 * nf; ++i)
         if (F[i] < 0 || F[i] >= nv)
             throw std::invalid_argument("face " + std::to_string(i / 3) + " has vertex index " +

@@ -12,6 +12,15 @@ namespace {
 constexpr int kLeafFaces = 8;
 constexpr double kInv4Pi = 0.25 / 3.14159265358979323846;
 
+/// ½ (b − a) × (c − a) of the face t = (a, b, c) (9 doubles): its area times its unit normal.
+void area_vector(const double* t, double fn[3]) {
+    const double e1[3] = {t[3] - t[0], t[4] - t[1], t[5] - t[2]};
+    const double e2[3] = {t[6] - t[0], t[7] - t[1], t[8] - t[2]};
+    fn[0] = 0.5 * (e1[1] * e2[2] - e1[2] * e2[1]);
+    fn[1] = 0.5 * (e1[2] * e2[0] - e1[0] * e2[2]);
+    fn[2] = 0.5 * (e1[0] * e2[1] - e1[1] * e2[0]);
+}
+
 }  // namespace
 
 double triangle_winding(const double a[3], const double b[3], const double c[3], const double p[3]) {
@@ -85,10 +94,8 @@ void WindingTree::moments(int id) {
     double n[3] = {0, 0, 0}, c[3] = {0, 0, 0}, area = 0;
     for (int f = nd.first; f < nd.first + nd.count; ++f) {
         const double* t = &tri_[9 * size_t(f)];
-        const double e1[3] = {t[3] - t[0], t[4] - t[1], t[5] - t[2]};
-        const double e2[3] = {t[6] - t[0], t[7] - t[1], t[8] - t[2]};
-        const double fn[3] = {0.5 * (e1[1] * e2[2] - e1[2] * e2[1]), 0.5 * (e1[2] * e2[0] - e1[0] * e2[2]),
-                              0.5 * (e1[0] * e2[1] - e1[1] * e2[0])};
+        double fn[3];
+        area_vector(t, fn);
         const double a = std::sqrt(fn[0] * fn[0] + fn[1] * fn[1] + fn[2] * fn[2]);
         for (int ax = 0; ax < 3; ++ax) {
             n[ax] += fn[ax];
@@ -110,10 +117,8 @@ void WindingTree::moments(int id) {
     for (double& v : nd.m) v = 0;
     for (int f = nd.first; f < nd.first + nd.count; ++f) {
         const double* t = &tri_[9 * size_t(f)];
-        const double e1[3] = {t[3] - t[0], t[4] - t[1], t[5] - t[2]};
-        const double e2[3] = {t[6] - t[0], t[7] - t[1], t[8] - t[2]};
-        const double fn[3] = {0.5 * (e1[1] * e2[2] - e1[2] * e2[1]), 0.5 * (e1[2] * e2[0] - e1[0] * e2[2]),
-                              0.5 * (e1[0] * e2[1] - e1[1] * e2[0])};
+        double fn[3];
+        area_vector(t, fn);
         for (int i = 0; i < 3; ++i)
             for (int j = 0; j < 3; ++j) nd.m[3 * i + j] += fn[i] * ((t[j] + t[3 + j] + t[6 + j]) / 3.0 - nd.c[j]);
     }
