@@ -60,7 +60,9 @@ def targets_table() -> list[str]:
             rows.append(f"| 14 | 512³ → 1024³ time growth ≤ 4.5× | {min(g.values()):.2f}–{max(g.values()):.2f}× "
                         f"| {_verdict(max(g.values()) <= 4.5)} |")
         b = max(r["grid_bytes_per_stored_voxel"] for r in runs)
-        rows.append(f"| 2 | 8-bit file ≤ 1.5 bytes per stored voxel | ≤ {b:.3f} | {_verdict(b <= 1.5)} |")
+        over = [f"{r['mesh']} {r['resolution']}³" for r in runs if r["grid_bytes_per_stored_voxel"] > 1.5]
+        why = (f" ({', '.join(over)}: few bricks per node share each node's 2 KB of slot maps)" if over else "")
+        rows.append(f"| 2 | 8-bit file ≤ 1.5 bytes per stored voxel | ≤ {b:.3f}{why} | {_verdict(b <= 1.5)} |")
     if exact:
         rows.append(f"| 14 | max \\|native − libigl\\| ≤ 1e-6 of the diagonal over ≥ 1 M band samples on five "
                     f"meshes; no sign disagreement at ≥ 0.5 voxel | {exact['max_error_over_diagonal']:.1e} over "
