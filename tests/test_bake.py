@@ -35,15 +35,22 @@ def samples(out, N):
     return ijk.reshape(-1, 3) / N, out["brick_values"].reshape(-1).astype(np.float64)
 
 
+def magnitude_error(v, d, N):
+    """|v| must be d where d is within the clamp, and in [clamp, d] beyond it (a lower bound)."""
+    a, c = np.abs(v), CLAMP / N
+    beyond = np.maximum(np.maximum(c - a, 0), np.maximum(a - d, 0))
+    return np.where(d < c * (1 - 1e-6), np.abs(a - d), beyond)
+
+
 def check_against_libigl(V, F, N, out=None, min_clear_voxels=0.5):
-    """Every stored sample: |value| = min(exact distance, clamp) within 1e-6 of the diagonal;
-    its side = libigl's exact winding number's wherever the distance is ≥ min_clear voxels."""
+    """Every stored sample: |value| = the exact distance within the clamp, a lower bound of at
+    least the clamp beyond (within 1e-6 of the diagonal); its side = libigl's exact winding
+    number's wherever the distance is ≥ min_clear voxels."""
     out = bake(V, F, N) if out is None else out
     p, v = samples(out, N)
     d = np.sqrt(igl.point_mesh_squared_distance(p, V, F)[0])
     diag = np.linalg.norm(V.max(0) - V.min(0))
-    expected = np.minimum(d, CLAMP / N)
-    assert np.abs(np.abs(v) - expected).max() <= 1e-6 * diag
+    assert magnitude_error(v, d, N).max() <= 1e-6 * diag
     clear = d >= min_clear_voxels / N
     inside = igl.winding_number(V, F, p[clear]) > 0.5
     wrong = int(((v[clear] < 0) != inside).sum())
@@ -67,9 +74,9 @@ def test_box_matches_its_closed_form(lo, hi):
     out = bake(V, F, N)
     p, v = samples(out, N)
     truth = box_sdf(p, lo, hi)
-    exp = np.sign(truth) * np.minimum(np.abs(truth), CLAMP / N)
     on = np.abs(truth) < 1e-12  # samples on a face: either sign
-    np.testing.assert_allclose(v[~on], exp[~on], atol=1e-7)
+    assert magnitude_error(v, np.abs(truth), N).max() <= 1e-7
+    np.testing.assert_array_equal(np.sign(v[~on]), np.sign(truth[~on]))
     assert np.all(np.abs(v[on]) < 1e-7)
 
 
@@ -81,8 +88,8 @@ def test_plate_thinner_than_two_voxels_keeps_both_faces():
     out = bake(V, F, N)
     p, v = samples(out, N)
     truth = box_sdf(p, lo, hi)
-    exp = np.sign(truth) * np.minimum(np.abs(truth), CLAMP / N)
-    np.testing.assert_allclose(v, exp, atol=1e-7)
+    assert magnitude_error(v, np.abs(truth), N).max() <= 1e-7
+    np.testing.assert_array_equal(np.sign(v), np.sign(truth))
     assert (v < 0).sum() > 1000  # the samples on z = 0.5 + 1/N are inside
 
 
@@ -205,8 +212,8 @@ def test_bad_arrays_are_refused_in_words():
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="vertex 3 is not finite"):
         bake(bad, F, 32)
-    with pytest.raises(ValueError, match="canonical unit cube"):
-        bake(V * 100, F, 32)
+    with pytest.raises(ValueError, match="outside the canonical unit cube"):
+        bake(V + 0.6, F, 32)
     with pytest.raises(ValueError, match="multiple of 8"):
         bake(V, F, 60)
     with pytest.raises(TypeError, match="F: expected dtype int64"):
@@ -273,3 +280,21 @@ def test_winding_tree_errors_stay_within_the_bakes_margins():
         assert np.abs(_core.winding_number(V, F, P, 3.0) - exact).max() <= 0.03
         assert np.abs(_core.winding_number(V, F, P, 8.0) - exact).max() <= 0.004
         np.testing.assert_allclose(_core.winding_number(V, F, P[:200], np.inf), exact[:200], atol=1e-12)
+
+
+def test_clamped_samples_are_raised_to_a_lower_bound_and_stay_lipschitz():
+    """Beyond the clamp a sample holds the larger of the clamp and its distance to the nearby
+    bricks that may hold surface: never above the true distance, often well above the clamp,
+    and neighbouring samples differ by at most their distance (the tracer's steps rely on it)."""
+    N = 64
+    V, F = icosphere(4, 0.3, (0.5, 0.5, 0.5))
+    out = bake(V, F, N)
+    p, v = samples(out, N)
+    d = np.sqrt(igl.point_mesh_squared_distance(p, V, F)[0])
+    raised = np.abs(v) > CLAMP / N * (1 + 1e-6)
+    assert raised.sum() > 1000 and np.all(np.abs(v) <= d + 1e-7)  # float32 rounding
+    assert np.abs(v[raised]).max() > 1.5 * CLAMP / N
+    b = out["brick_values"].astype(np.float64) * N  # voxels
+    for axis in (1, 2, 3):
+        step = np.abs(np.diff(b, axis=axis))
+        assert step.max() <= 1 + 1e-5

@@ -132,12 +132,17 @@ def cfg(resolution: int, engine: str = "native", **kw) -> SdfConfig:
 ENGINES = ["native", "libigl"]
 
 
-def stored_truth(truth: np.ndarray, sdf) -> np.ndarray:
-    """What a stored sample holds for a point at unsigned distance ``truth``: the distance itself
-    (libigl), or the distance clamped at band + √3 voxels (native; a lower bound beyond)."""
-    if sdf.report.get("engine") == "native":
-        return np.minimum(truth, sdf.report["clamp_voxels"] * sdf.voxel_size)
-    return truth
+def stored_error(stored: np.ndarray, truth: np.ndarray, sdf) -> np.ndarray:
+    """How far stored magnitudes are from what they must be, for points at unsigned distance
+    ``truth``: the distance itself (libigl); for the native engine the distance up to the clamp
+    (band + √3 voxels), and beyond it any lower bound of at least the clamp."""
+    stored = np.abs(stored)
+    if sdf.report.get("engine") != "native":
+        return np.abs(stored - truth)
+    clamp = sdf.report["clamp_voxels"] * sdf.voxel_size
+    exact = truth < clamp * (1 - 1e-6)
+    beyond = np.maximum(np.maximum(clamp - stored, 0), np.maximum(stored - truth, 0))
+    return np.where(exact, np.abs(stored - truth), beyond)
 
 
 # ---- the generic builder on a closed form -------------------------------------------------------
@@ -246,7 +251,7 @@ def test_mesh_values_exact_and_far_field_conservative(name, mesh, resolution, en
     pick = rng.choice(len(pts), 600, replace=False)
     truth = brute_distance(pts[pick], V, F)
     inside = convex_inside(pts[pick], V, F)
-    err = np.abs(np.abs(vals[pick]) - stored_truth(truth, sdf))
+    err = stored_error(vals[pick], truth, sdf)
     assert err.max() <= 1e-6 * diag, f"{name}: max error {err.max()}"
     far_enough = truth > 1e-9
     assert np.all((vals[pick] < 0)[far_enough] == inside[far_enough])
@@ -270,7 +275,7 @@ def test_bunny_values_exact_and_far_field_conservative(engine):
     pts, vals = stored_samples(sdf)
     pick = rng.choice(len(pts), 150, replace=False)
     truth = brute_distance(pts[pick], V, F, chunk=4)
-    assert np.abs(np.abs(vals[pick]) - stored_truth(truth, sdf)).max() <= 1e-6 * diag
+    assert stored_error(vals[pick], truth, sdf).max() <= 1e-6 * diag
     inside = igl.winding_number(V, F, pts[pick]) > 0.5  # exact solid angles, the slow reference
     clear = truth > 1.0 / 128
     assert np.all((vals[pick] < 0)[clear] == inside[clear])
