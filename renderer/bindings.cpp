@@ -435,7 +435,6 @@ void add_bake_bindings(nb::module_& m) {
             s["bricks_active"] = st.bricks_active, s["corner_queries"] = st.corner_queries;
             s["bricks_sign_fallback"] = st.bricks_sign_fallback, s["sample_queries"] = st.sample_queries;
             s["far_queries"] = st.far_queries, s["boundary_edges"] = st.boundary_edges;
-            s["distance_queries"] = st.distance_queries;
             s["tiles_far"] = st.tiles_far, s["tiles_node"] = st.tiles_node, s["bricks_far"] = st.bricks_far;
             s["clamp_voxels"] = st.clamp_voxels, s["threads"] = st.threads, s["simd"] = st.simd;
             d["stats"] = s;

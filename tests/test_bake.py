@@ -281,20 +281,17 @@ def test_winding_tree_errors_stay_within_the_bakes_margins():
         assert np.abs(_core.winding_number(V, F, P, 8.0) - exact).max() <= 0.004
         np.testing.assert_allclose(_core.winding_number(V, F, P[:200], np.inf), exact[:200], atol=1e-12)
 
-
-def test_clamped_samples_are_raised_to_a_lower_bound_and_stay_lipschitz():
-    """Beyond the clamp a sample holds the larger of the clamp and its distance to the nearby
-    bricks that may hold surface: never above the true distance, often well above the clamp,
-    and neighbouring samples differ by at most their distance (the tracer's steps rely on it)."""
+def test_samples_beyond_the_clamp_hold_it_and_stay_lipschitz():
+    """Beyond the clamp a sample holds the clamp: never above the true distance, and
+    neighbouring samples differ by at most their distance (the tracer's steps rely on it)."""
     N = 64
     V, F = icosphere(4, 0.3, (0.5, 0.5, 0.5))
     out = bake(V, F, N)
     p, v = samples(out, N)
     d = np.sqrt(igl.point_mesh_squared_distance(p, V, F)[0])
-    raised = np.abs(v) > CLAMP / N * (1 + 1e-6)
-    assert raised.sum() > 1000 and np.all(np.abs(v) <= d + 1e-7)  # float32 rounding
-    assert np.abs(v[raised]).max() > 1.5 * CLAMP / N
+    beyond = d > CLAMP / N
+    assert beyond.sum() > 1000 and np.all(np.abs(v) <= d + 1e-7)  # float32 rounding
+    np.testing.assert_allclose(np.abs(v[beyond]), CLAMP / N, rtol=1e-6)
     b = out["brick_values"].astype(np.float64) * N  # voxels
     for axis in (1, 2, 3):
-        step = np.abs(np.diff(b, axis=axis))
-        assert step.max() <= 1 + 1e-5
+        assert np.abs(np.diff(b, axis=axis)).max() <= 1 + 1e-5

@@ -501,10 +501,6 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
         st.bricks_active = int64_t(act.size());
         std::vector<int32_t> act_of_brick(nbricks, -1);
         for (size_t ai = 0; ai < act.size(); ++ai) act_of_brick[dense_of(cand_brick[act[ai]])] = int32_t(ai);
-        // bricks that may hold surface: within √3/2 of a sample with |d| ≤ √3/2 (the others are
-        // surface-free: every point is within √3/2 of a sample and d is 1-Lipschitz)
-        std::vector<uint8_t> surface_brick(nbricks, 0);
-        for (size_t c : act) surface_brick[dense_of(cand_brick[c])] = double(cand_min[c]) <= kHalfDiag;
         const bool closed = st.boundary_edges == 0;
         auto corner_sample = [](int k) { return ((k >> 2 & 1) * 8 * kS + (k >> 1 & 1) * 8) * kS + (k & 1) * 8; };
         // faces of a stored brick, snapped and brick-local; true if one has a boundary edge
@@ -607,48 +603,6 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
             }
             if (!consistent) std::fill(known.begin(), known.end(), 0);  // every brick on its own
         }
-        // A sample at the clamp is at least `clamp` from the surface, and at least its distance
-        // to the union of the surface bricks' boxes (every surface point lies in one) among the
-        // 3³ bricks around the brick that owns it (FORMAT.md: the upper brick for a shared
-        // sample, so both copies agree), or else to the edge of that block. The larger of the
-        // two is still a lower bound, and the samples stay 1-Lipschitz (BAKE.md).
-        auto raise_clamped = [&](const int bc[3], float* d) {
-            bool surf[4][4][4];  // bricks bc − 1 … bc + 2: owners are bc or bc + 1
-            for (int x = 0; x < 4; ++x)
-                for (int y = 0; y < 4; ++y)
-                    for (int z = 0; z < 4; ++z) {
-                        const int g[3] = {bc[0] + x - 1, bc[1] + y - 1, bc[2] + z - 1};
-                        const bool in = g[0] >= 0 && g[1] >= 0 && g[2] >= 0 && g[0] < B && g[1] < B && g[2] < B;
-                        surf[x][y][z] = in && surface_brick[brick_index(g[0], g[1], g[2])];
-                    }
-            const float top = float(clamp);
-            for (int s = 0; s < kSamples; ++s) {
-                if (d[s] < top * (1 - 1e-6f)) continue;  // exact (sqrt(clamp²) may round below clamp)
-                const int l[3] = {s / 81, (s / 9) % 9, s % 9};
-                int own[3];  // the owner's offset from bc (0 or 1), and the sample in its frame
-                float lb = 3 * kB;
-                for (int ax = 0; ax < 3; ++ax) {
-                    own[ax] = l[ax] == kB && bc[ax] + 1 < B;
-                    const int q = l[ax] - kB * own[ax];
-                    lb = std::min(lb, float(std::min(q + kB, 2 * kB - q)));  // the block's edge
-                }
-                float lb2 = lb * lb;
-                for (int ox = 0; ox < 3; ++ox)
-                    for (int oy = 0; oy < 3; ++oy)
-                        for (int oz = 0; oz < 3; ++oz) {
-                            const int o[3] = {own[0] + ox, own[1] + oy, own[2] + oz};  // index into surf
-                            if (!surf[o[0]][o[1]][o[2]]) continue;
-                            float g2 = 0;
-                            for (int ax = 0; ax < 3; ++ax) {  // the box spans [8 (o − 1), 8 o] here
-                                const float lo = float(kB * (o[ax] - 1)), hi = lo + kB;
-                                const float g = std::max({lo - float(l[ax]), float(l[ax]) - hi, 0.0f});
-                                g2 += g * g;
-                            }
-                            lb2 = std::min(lb2, g2);
-                        }
-                d[s] = std::max(d[s], std::sqrt(lb2) * (1 - 1e-6f));
-            }
-        };
         std::vector<uint8_t> fallback(act.size());
         std::vector<int64_t> fallback_queries(act.size());
         tbb::enumerable_thread_specific<std::vector<FixTri>> local_fix;
@@ -695,7 +649,6 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                         ++fallback_queries[ai];
                     }
                 }
-                raise_clamped(bc, d);
                 float* outv = &dist[c * kSamples];  // signed, canonical units, in place
                 for (int s = 0; s < kSamples; ++s) {
                     const double v = double(d[s]) / N;
@@ -837,25 +790,15 @@ BakeResult bake_sdf(const double* V, int64_t nv, const int64_t* F, int64_t nf, c
                     queue.push_back(size_t(j));
                 }
         }
-        // Far bricks that touch a stored brick (gap 0) also take the exact distance at their centre
-        // less the half-diagonal (4√3): a much better bound there than the gap's, where rays and
-        // frustums leave the band (BAKE.md: frustum queries per pixel at 512³/512² 0.62 → 0.48).
-        std::atomic<int64_t> distance_queries{0};
         tbb::parallel_for(size_t(0), far_brick.size(), [&](size_t i) {
             const size_t b = far_brick[i];
             const double p[3] = {kB * (double(b / (size_t(B) * B)) + 0.5), kB * (double((b / size_t(B)) % size_t(B)) + 0.5),
                                  kB * (double(b % size_t(B)) + 0.5)};
-            double bound = bound_of(b);
-            if (gap2[b] == 0) {
-                distance_queries.fetch_add(1, std::memory_order_relaxed);
-                bound = std::max(bound, (tree.distance(p, 4.0 * kB) - 0.5 * kB * std::sqrt(3.0)) * (1 - 1e-9));
-            }
-            const double v = bound / N;
+            const double v = bound_of(b) / N;
             const bool inside = far_side[i] ? far_side[i] < 0 : centre_inside(p);
             out.node_value[far_slot[i]] = round_toward_zero(inside ? -v : v);
         });
         st.far_queries = far_queries.load();
-        st.distance_queries = distance_queries.load();
         st.bricks_far = int64_t(far_brick.size());
         // the stored bricks' samples, moved forward over the candidates that were not stored
         out.brick_coord.resize(act.size() * 3);

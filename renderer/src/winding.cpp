@@ -23,32 +23,6 @@ void area_vector(const double* t, double fn[3]) {
 
 }  // namespace
 
-double triangle_distance2(const double a[3], const double b[3], const double c[3], const double p[3]) {
-    const double* v[3] = {a, b, c};
-    auto sub = [](const double* x, const double* y, double* o) { o[0] = x[0] - y[0], o[1] = x[1] - y[1], o[2] = x[2] - y[2]; };
-    auto dot = [](const double* x, const double* y) { return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]; };
-    double e[3][3], q[3][3];
-    for (int k = 0; k < 3; ++k) sub(v[(k + 1) % 3], v[k], e[k]), sub(p, v[k], q[k]);
-    const double n[3] = {e[0][1] * (-e[2][2]) - e[0][2] * (-e[2][1]), e[0][2] * (-e[2][0]) - e[0][0] * (-e[2][2]),
-                         e[0][0] * (-e[2][1]) - e[0][1] * (-e[2][0])};
-    const double nn = dot(n, n);
-    bool inside = nn > 0;
-    double best = INFINITY;
-    for (int k = 0; k < 3; ++k) {
-        const double m[3] = {n[1] * e[k][2] - n[2] * e[k][1], n[2] * e[k][0] - n[0] * e[k][2], n[0] * e[k][1] - n[1] * e[k][0]};
-        inside = inside && dot(q[k], m) >= 0;
-        const double ee = dot(e[k], e[k]);
-        const double t = ee > 0 ? std::min(std::max(dot(q[k], e[k]) / ee, 0.0), 1.0) : 0.0;
-        const double r[3] = {q[k][0] - t * e[k][0], q[k][1] - t * e[k][1], q[k][2] - t * e[k][2]};
-        best = std::min(best, dot(r, r));
-    }
-    if (inside) {
-        const double pd = dot(q[0], n);
-        return pd * pd / nn;
-    }
-    return best;
-}
-
 double triangle_winding(const double a[3], const double b[3], const double c[3], const double p[3]) {
     const double x[3] = {a[0] - p[0], a[1] - p[1], a[2] - p[2]};
     const double y[3] = {b[0] - p[0], b[1] - p[1], b[2] - p[2]};
@@ -149,11 +123,9 @@ void WindingTree::moments(int id) {
             for (int j = 0; j < 3; ++j) nd.m[3 * i + j] += fn[i] * ((t[j] + t[3 + j] + t[6 + j]) / 3.0 - nd.c[j]);
     }
     double r2 = 0;
-    for (int ax = 0; ax < 3; ++ax) nd.lo[ax] = INFINITY, nd.hi[ax] = -INFINITY;
     for (int f = nd.first; f < nd.first + nd.count; ++f)
         for (int k = 0; k < 3; ++k) {
             const double* v = &tri_[9 * size_t(f) + 3 * k];
-            for (int ax = 0; ax < 3; ++ax) nd.lo[ax] = std::min(nd.lo[ax], v[ax]), nd.hi[ax] = std::max(nd.hi[ax], v[ax]);
             const double d[3] = {v[0] - nd.c[0], v[1] - nd.c[1], v[2] - nd.c[2]};
             r2 = std::max(r2, d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
         }
@@ -194,37 +166,6 @@ double WindingTree::winding(const double p[3], double beta) const {
         }
     }
     return near + far * kInv4Pi;
-}
-
-double WindingTree::distance(const double p[3], double upper) const {
-    if (nodes_.empty()) return upper;
-    double best2 = upper * upper;
-    int stack[128];
-    int top = 0;
-    stack[top++] = 0;
-    auto lower2 = [&](const Node& nd) {  // squared distance from p to the node's box
-        double g2 = 0;
-        for (int ax = 0; ax < 3; ++ax) {
-            const double g = std::max({nd.lo[ax] - p[ax], p[ax] - nd.hi[ax], 0.0});
-            g2 += g * g;
-        }
-        return g2;
-    };
-    while (top > 0) {
-        const Node& nd = nodes_[size_t(stack[--top])];
-        if (lower2(nd) >= best2) continue;
-        if (nd.left < 0) {
-            for (int f = nd.first; f < nd.first + nd.count; ++f) {
-                const double* t = &tri_[9 * size_t(f)];
-                best2 = std::min(best2, triangle_distance2(t, t + 3, t + 6, p));
-            }
-            continue;
-        }
-        const int a = nd.left, b = nd.right;  // the nearer child on top of the stack
-        if (lower2(nodes_[size_t(a)]) < lower2(nodes_[size_t(b)])) stack[top++] = b, stack[top++] = a;
-        else stack[top++] = a, stack[top++] = b;
-    }
-    return std::sqrt(best2);
 }
 
 double WindingTree::exact(const double p[3]) const {

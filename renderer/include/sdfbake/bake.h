@@ -39,7 +39,6 @@ struct BakeStats {
     int64_t bricks_sign_fallback = 0;  ///< bricks signed per sample (boundary edges, failed check)
     int64_t sample_queries = 0;     ///< winding-number queries at samples of those bricks
     int64_t far_queries = 0;        ///< winding-number queries at far brick and tile centres
-    int64_t distance_queries = 0;   ///< exact distance queries at far brick centres next to the band
     int64_t boundary_edges = 0;     ///< edges (welded by position) with unbalanced orientation
     int64_t tiles_far = 0, tiles_node = 0, bricks_far = 0;
     double clamp_voxels = 0;

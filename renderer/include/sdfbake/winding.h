@@ -18,10 +18,6 @@
 
 namespace sdfbake {
 
-/// Squared distance from p to triangle (a, b, c): to its plane where p projects inside it, else
-/// to the nearest of its edges (a degenerate triangle is its edges).
-double triangle_distance2(const double a[3], const double b[3], const double c[3], const double p[3]);
-
 /// Solid angle of triangle (a, b, c) seen from p, divided by 4π (signed: positive behind a
 /// counter-clockwise face). Exact up to rounding; 0 for a degenerate triangle.
 double triangle_winding(const double a[3], const double b[3], const double c[3], const double p[3]);
@@ -36,9 +32,6 @@ public:
     /// `exact` sums every face (β → ∞).
     double winding(const double p[3], double beta) const;
     double exact(const double p[3]) const;
-    /// Exact unsigned distance from p to the nearest face (the same hierarchy, nodes bounded by
-    /// their boxes), or `upper` when every face is farther.
-    double distance(const double p[3], double upper) const;
     int64_t faces() const { return int64_t(tri_.size() / 9); }
 
 private:
@@ -47,7 +40,6 @@ private:
         double n[3];      // area vector
         double m[9];      // second moment Σ_t A_t ⊗ (c_t − c), row-major (A_t: face area vector)
         double r2;        // squared radius of the ball about c holding the node's vertices
-        double lo[3], hi[3];  // the node's box (distance queries)
         int32_t first;    // first face in tri_ (faces of a subtree are contiguous)
         int32_t count;    // faces in the subtree
         int32_t left = -1, right = -1;  // children; −1 for a leaf
