@@ -513,7 +513,7 @@ def estimate_memory_mb(n_faces: int, resolution: int, area: float = 6.0, band_vo
     ~60 a brick); per brick of the whole lattice 21 B of dense maps (far-field bounds, the
     distance transform); per face ~300 B (winding tree, snapped copies, edge table).
 
-    Per active brick: int64 keys + inverse for 729 samples, float32 output, and per unique
+    ``libigl``: per active brick: int64 keys + inverse for 729 samples, float32 output, and per unique
     sample (~1.35 per cell for a shell of 8³ bricks) its int64 coords, float64 position,
     distances and temporaries (~100 B). Per face and process: libigl's AABB and winding-number
     trees plus the mesh (~600 B, measured ~400). Dense node arrays: 512 bricks × (4+8+8 B).
