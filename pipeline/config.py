@@ -77,6 +77,7 @@ class RenderConfig:
     fov: float = 35.0
     mode: str = "frustum"
     ambient_occlusion: bool = True
+    samples: int = 4
 
 
 @dataclass(frozen=True)

@@ -190,9 +190,13 @@ properties:
         enum: [frustum, pixel]
         default: frustum
       ambient_occlusion:
-        description: Shade with ambient occlusion sampled from the field.
+        description: Shade with ambient occlusion sampled from the field within the band.
         type: boolean
         default: true
+      samples:
+        description: "Anti-aliasing: 1, or 4 rotated-grid samples on the pixels of coverage and shading edges (colour only; depth, normals and masks stay the pixel centre's)."
+        enum: [1, 4]
+        default: 4
   validate:
     type: object
     additionalProperties: false

@@ -212,8 +212,8 @@ void add_tracer_bindings(nb::module_& m) {
         [](const nb::dict& tensors, int resolution, double voxel_size, std::array<double, 3> origin, int bits,
            std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
            int width, int height, bool orthographic, double ortho_height, const std::string& mode,
-           const std::string& interpolation, int threads, double offset, bool ao, int tile_size,
-           double over_relaxation, sdfbake::TraceCache* cache) {
+           const std::string& interpolation, int threads, double offset, bool ao, double ao_range_voxels,
+           int samples, int tile_size, double over_relaxation, sdfbake::TraceCache* cache) {
             BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin, /*validate=*/false);
             if (bits != 0 && bits != g.view.bits)
                 throw nb::value_error(("bits=" + std::to_string(bits) + " but brick_data holds " +
@@ -228,6 +228,9 @@ void add_tracer_bindings(nb::module_& m) {
             if (threads < 0) throw nb::value_error("threads must be >= 0 (0: all cores)");
             opt.threads = threads, opt.offset = offset, opt.ambient_occlusion = ao, opt.tile_size = tile_size;
             opt.over_relaxation = float(over_relaxation);
+            if (samples != 1 && samples != 4) throw nb::value_error("samples must be 1 or 4");
+            if (!(ao_range_voxels > 0)) throw nb::value_error("ao_range_voxels must be positive");
+            opt.samples = samples, opt.ao_range_voxels = ao_range_voxels;
             sdfbake::RenderImages img;
             sdfbake::RenderStats st;
             std::string err;
@@ -248,6 +251,8 @@ void add_tracer_bindings(nb::module_& m) {
             d["frustum_queries"] = st.frustum_queries;
             d["pixel_queries"] = st.pixel_queries;
             d["ao_queries"] = st.ao_queries;
+            d["aa_pixels"] = st.aa_pixels;
+            d["aa_queries"] = st.aa_queries;
             d["frustums"] = st.frustums;
             d["cell_steps"] = st.cell_steps;
             d["hits"] = st.hits;
@@ -257,19 +262,21 @@ void add_tracer_bindings(nb::module_& m) {
         "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "bits"_a = 0, "eye"_a, "target"_a,
         "up"_a = std::array<double, 3>{0, 1, 0}, "fov_deg"_a = 35.0, "width"_a = 512, "height"_a = 512,
         "orthographic"_a = false, "ortho_height"_a = 1.0, "mode"_a = "frustum", "interpolation"_a = "trilinear",
-        "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "tile_size"_a = 16,
+        "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "ao_range_voxels"_a = 3.0, "samples"_a = 1,
+        "tile_size"_a = 16,
         "over_relaxation"_a = 1.3, "cache"_a.none() = nb::none(),
         "Sphere-trace a grid (dict of FORMAT.md tensors, borrowed zero-copy; resolution N,\n"
         "voxel_size, origin world units; bits 0 = from brick_data's dtype) with the camera of\n"
         "renderer/camera.py. mode 'frustum' | 'pixel' | 'sphere' (plain sphere tracing, the baseline),\n"
         "interpolation 'trilinear' | 'tetrahedral',\n"
-        "threads 0 = all cores, offset (world) renders d - offset = 0, ao = ambient occlusion,\n"
+        "threads 0 = all cores, offset (world) renders d - offset = 0, ao = ambient occlusion within\n"
+        "ao_range_voxels of the surface (the grid's band), samples 1 | 4 (rotated-grid samples on edge pixels),\n"
         "over_relaxation: frustum steps query this many safe steps ahead (1: plain; docs/TRACING.md),\n"
         "cache: a TraceCache for a grid whose arrays never change (tables and validation kept across renders).\n"
         "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
         "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries, cell_steps,\n"
-        "ao_queries, frustums, hits, wall_s.");
+        "ao_queries, aa_pixels, aa_queries, frustums, hits, wall_s.");
 
     m.def(
         "sample",

@@ -93,3 +93,69 @@ def turntable(
         eye = center + offset
         cams.append(Camera(tuple(eye), tuple(center), (0.0, 1.0, 0.0), fov_deg, size, size))
     return cams
+
+
+def framed_turntable(
+    points: np.ndarray,
+    frames: int,
+    elevation_deg: float = 20.0,
+    fov_deg: float = 35.0,
+    size: int = 512,
+    fill: float = 0.85,
+) -> list[Camera]:
+    """``frames`` cameras circling ``points`` about +y, each framed to fit them.
+
+    ``points`` (n, 3) world: the object, or its convex hull's vertices (the image of a convex
+    hull's vertices bounds the image of the object). Frame f looks along azimuth 360°·f/frames
+    (frame 0 along −z) at ``elevation_deg``; its eye and target are moved so that the points'
+    image is centred and spans ``fill`` of the frame's width or height, whichever binds (the
+    perspective image of a point set is fitted exactly, not through a bounding sphere).
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        raise ValueError("framed_turntable: no points to frame")
+    if not 0.0 < fill < 1.0:
+        raise ValueError(f"framed_turntable: fill must be in (0, 1), got {fill}")
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    q = pts - centre
+    radius = max(float(np.sqrt((q * q).sum(axis=1).max())), 1e-12)
+    k = math.tan(math.radians(fov_deg) / 2.0)
+    el = math.radians(elevation_deg)
+    cams = []
+    for f in range(frames):
+        az = 2.0 * math.pi * f / frames
+        back = np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        fwd, right, up = Camera(tuple(back), (0.0, 0.0, 0.0)).basis()
+        x, y, z = q @ right, q @ up, q @ fwd  # camera-frame coordinates about the centre
+        shift = np.zeros(2)  # the target's offset in (right, up), world units
+        dist = radius / math.sin(math.atan(k * fill))  # the bounding sphere's fit: an upper bound
+        for _ in range(4):
+            dist = _fit_distance(x - shift[0], y - shift[1], z, k, fill, dist)
+            depth = z + dist
+            sx, sy = (x - shift[0]) / (depth * k), (y - shift[1]) / (depth * k)
+            # centre the image: move the view so the extremes are symmetric (small moves)
+            shift[0] += 0.5 * (sx.max() + sx.min()) * dist * k
+            shift[1] += 0.5 * (sy.max() + sy.min()) * dist * k
+        dist = _fit_distance(x - shift[0], y - shift[1], z, k, fill, dist)
+        target = centre + shift[0] * right + shift[1] * up
+        eye = target + dist * back
+        cams.append(Camera(tuple(eye), tuple(target), (0.0, 1.0, 0.0), fov_deg, size, size))
+    return cams
+
+
+def _fit_distance(x: np.ndarray, y: np.ndarray, z: np.ndarray, k: float, fill: float, hi: float) -> float:
+    """The eye distance D at which max(|x|, |y|) / ((z + D) k) = fill: points (x, y, z) in a
+    camera frame about the target (z along the view), square image, tan(fov/2) = k. The ratio
+    falls as D grows (every z + D > 0), so bisection between a near D and a far one."""
+    need = np.maximum(np.abs(x), np.abs(y))
+    lo = float(max(0.0, (-z).max())) * (1 + 1e-9) + 1e-12  # the eye in front of every point
+    hi = max(hi, lo * 2.0)
+    while (need / ((z + hi) * k)).max() > fill:
+        hi *= 2.0
+    for _ in range(40):  # to 1e-12 of the bracket
+        mid = 0.5 * (lo + hi)
+        if (need / ((z + mid) * k)).max() > fill:
+            lo = mid
+        else:
+            hi = mid
+    return hi

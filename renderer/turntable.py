@@ -21,11 +21,12 @@ import numpy as np
 
 from sdfbake.pipeline.atomic import atomic_path, write_json
 from sdfbake.renderer import _core
-from sdfbake.renderer.camera import Camera, turntable
+from sdfbake.renderer.camera import Camera, framed_turntable
 
 log = logging.getLogger(__name__)
 
 Progress = Callable[[int, int], None]  # (frames done, frames total)
+FRAME_FILL = 0.85  # each turntable frame: the surface spans this much of the width or height
 
 _CACHES: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
 
@@ -69,6 +70,7 @@ def render(
     ao: bool = False,
     tile_size: int = 16,
     over_relaxation: float = 1.3,
+    samples: int = 1,
 ) -> RenderResult:
     """Sphere-trace ``grid`` (a :class:`sdfbake.pipeline.grid.Grid`, or anything with
     ``tensors``, ``resolution``, ``voxel_size``, ``origin``) from ``camera``.
@@ -76,8 +78,12 @@ def render(
     ``mode`` "frustum" (recursive frustum tracing), "pixel" (one trace per pixel) or "sphere"
     (plain per-pixel sphere tracing, the baseline); ``offset`` (world units) renders the surface
     ``d = offset``; ``threads`` 0 = all cores; ``over_relaxation`` ω ∈ [1, 2]: frustums query ω
-    safe steps ahead (docs/TRACING.md). The image is bitwise independent of ``threads``. Loader
-    grids keep the tracer's per-brick tables across renders (``_core.TraceCache``).
+    safe steps ahead (docs/TRACING.md). ``ao`` darkens by ambient occlusion sampled within the
+    grid's band (``band_voxels`` of its metadata, 3 when it has none): beyond it the stored
+    values are lower bounds. ``samples`` 4 anti-aliases: pixels on a coverage or shading edge
+    of the one-sample image get four rotated-grid samples (``rgb`` only; depth, normal, mask
+    and queries stay the pixel centre's). The image is bitwise independent of ``threads``.
+    Loader grids keep the tracer's per-brick tables across renders (``_core.TraceCache``).
 
     Example
     -------
@@ -92,7 +98,8 @@ def render(
         up=tuple(map(float, camera.up)), fov_deg=float(camera.fov_deg), width=int(camera.width),
         height=int(camera.height), orthographic=bool(camera.orthographic),
         ortho_height=float(camera.ortho_height), mode=mode, interpolation=interpolation,
-        threads=int(threads), offset=float(offset), ao=bool(ao), tile_size=int(tile_size),
+        threads=int(threads), offset=float(offset), ao=bool(ao),
+        ao_range_voxels=_band_voxels(grid), samples=int(samples), tile_size=int(tile_size),
         over_relaxation=float(over_relaxation), cache=_trace_cache(grid),
     )
     pixels = camera.width * camera.height
@@ -104,6 +111,8 @@ def render(
         "frustum_queries": int(out["frustum_queries"]),
         "pixel_queries": int(out["pixel_queries"]),
         "ao_queries": int(out["ao_queries"]),
+        "aa_pixels": int(out["aa_pixels"]),
+        "aa_queries": int(out["aa_queries"]),
         "frustums": int(out["frustums"]),
         "cell_steps": int(out["cell_steps"]),
         "hits": int(out["hits"]),
@@ -116,6 +125,12 @@ def render(
         "mrays_per_s": pixels / wall / 1e6 if wall > 0 else math.inf,
     }
     return RenderResult(out["rgb"], out["depth"], out["normal"], out["mask"], out["queries"], stats)
+
+
+def _band_voxels(grid: Any) -> float:
+    """The half-width of the band where ``grid``'s values are distances, voxels."""
+    band = float(getattr(grid, "metadata", {}).get("band_voxels", 0.0) or 0.0)
+    return band if band > 0 else 3.0
 
 
 def stored_bounds(grid: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -131,6 +146,35 @@ def stored_bounds(grid: Any) -> tuple[np.ndarray, np.ndarray]:
     lo = origin + h * 8 * bricks.min(axis=0)
     hi = origin + h * 8 * (bricks.max(axis=0) + 1)
     return lo, hi
+
+
+def surface_hull(grid: Any) -> np.ndarray:
+    """(k, 3) world points whose convex hull holds the grid's surface to within a voxel: the
+    convex hull's vertices of the lattice samples within one voxel of it (|v| ≤ h, every
+    stored brick). The stored bricks' box corners when there are too few such samples."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    from sdfbake.pipeline.grid import _brick_coords
+
+    h, origin = float(grid.voxel_size), np.asarray(grid.origin, np.float64)
+    t = grid.tensors
+    scale = np.asarray(t["brick_scale"], np.float64)
+    offset = np.asarray(t["brick_offset"], np.float64)
+    data = np.asarray(t["brick_data"]).reshape(len(scale), -1)  # (b, 729), x slowest
+    # |offset + scale q| ≤ h  ⇔  q in [(−h − offset)/scale, (h − offset)/scale] (scale > 0)
+    safe = np.where(scale > 0, scale, 1.0)
+    q_lo, q_hi = (-h - offset) / safe, (h - offset) / safe
+    bi, si = np.nonzero((data >= q_lo[:, None]) & (data <= q_hi[:, None]) & (scale > 0)[:, None])
+    if len(bi) < 4:
+        lo, hi = stored_bounds(grid)
+        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    local = np.stack(np.unravel_index(si, (9, 9, 9)), axis=1)
+    coords = _brick_coords(t["node_coord"], t["node_child"], len(scale)).astype(np.float64)
+    pts = origin + h * (8.0 * coords[bi] + local)
+    try:
+        return pts[ConvexHull(pts).vertices]
+    except QhullError:  # flat (a single plane of samples): every point may be extreme
+        return pts
 
 
 def _png(path: Path, rgb: np.ndarray) -> None:
@@ -201,7 +245,9 @@ def render_turntable(
         queries; float32), ``contact_sheet.png``, ``turntable.gif``, ``queries_heatmap.png``
         (frame 0) and ``render.json`` (cameras, per-frame stats, means, histogram, timings).
     cfg : sdfbake.pipeline.config.RenderConfig
-        frames, size, elevation, fov, mode, ambient_occlusion.
+        frames, size, elevation, fov, mode, ambient_occlusion, samples. Each frame is framed on
+        its own (:func:`framed_turntable` on :func:`surface_hull`): the surface spans
+        ``FRAME_FILL`` of the frame's width or height, whichever binds.
     mode : "frustum" | "pixel" | None
         Overrides ``cfg.mode``.
     threads : int
@@ -220,14 +266,15 @@ def render_turntable(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     mode = mode or cfg.mode
-    lo, hi = stored_bounds(grid)
+    hull = surface_hull(grid)
+    lo, hi = hull.min(axis=0), hull.max(axis=0)
     center = 0.5 * (lo + hi)
-    radius = float(0.5 * np.linalg.norm(hi - lo))
-    cams = turntable(center, radius, int(cfg.frames), cfg.elevation, cfg.fov, int(cfg.size))
+    radius = float(np.sqrt(((hull - center) ** 2).sum(axis=1).max()))
+    cams = framed_turntable(hull, int(cfg.frames), cfg.elevation, cfg.fov, int(cfg.size), FRAME_FILL)
     frames, thumbs = [], []
     heat = None
     for i, cam in enumerate(cams):
-        r = render(grid, cam, mode=mode, threads=threads, ao=bool(cfg.ambient_occlusion))
+        r = render(grid, cam, mode=mode, threads=threads, ao=bool(cfg.ambient_occlusion), samples=int(cfg.samples))
         _png(out_dir / f"frame_{i:03d}.png", r.rgb)
         _exr(out_dir / f"frame_{i:03d}.exr", r)
         thumbs.append(_to_u8(r.rgb))
@@ -255,6 +302,9 @@ def render_turntable(
         "mode": mode,
         "frames": len(frames),
         "size": int(cfg.size),
+        "samples": int(cfg.samples),
+        "ambient_occlusion": bool(cfg.ambient_occlusion),
+        "frame_fill": FRAME_FILL,
         "threads": threads,
         "grid": {"resolution": int(grid.resolution), "voxel_size": float(grid.voxel_size),
                  "origin": np.asarray(grid.origin, np.float64).tolist()},

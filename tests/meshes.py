@@ -58,6 +58,22 @@ def box_mesh(lo=(0.0, 0.0, 0.0), hi=(1.0, 1.0, 1.0)) -> tuple[np.ndarray, np.nda
     return V, F
 
 
+def notched_box(depth: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """An L-shaped prism: the box [0, 2]² × [0, depth] less the notch [1, 2]² × [0, depth].
+    Its one concave feature is the edge x = y = 1 (a 90° inner corner); 12 vertices, 20
+    outward triangles."""
+    L = np.array([[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]], np.float64)  # CCW seen from +z
+    V = np.concatenate([np.c_[L, np.zeros(6)], np.c_[L, np.full(6, depth)]])  # bottom 0–5, top 6–11
+    fan = [[0, i, i + 1] for i in range(1, 5)]  # the L is star-shaped from vertex 0
+    top = [[a + 6, b + 6, c + 6] for a, b, c in fan]
+    bottom = [[a, c, b] for a, b, c in fan]
+    sides = []
+    for i in range(6):
+        j = (i + 1) % 6
+        sides += [[i, j, j + 6], [i, j + 6, i + 6]]
+    return V, np.array(top + bottom + sides, np.int64)
+
+
 def open_box() -> tuple[np.ndarray, np.ndarray]:
     """Unit box without its z = 1 lid: 10 faces, 4 boundary edges."""
     V, F = box_mesh()

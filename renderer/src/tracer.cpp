@@ -97,6 +97,10 @@ namespace {
 
 constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr float kBackground[3] = {0.12f, 0.12f, 0.14f};  // missed pixels' colour
+// Ambient occlusion ignores this much of a shortfall (voxels): the trilinear zero set cuts a
+// convex edge's corner, and field samples off it fall short by up to 0.48 voxels (a cube at
+// 128³; a sphere 0.07).
+constexpr float kAoInterpolationError = 0.5f;
 constexpr float kSqrtHalf3 = 0.8660254f;  // √3 / 2: max of corner_spread
 constexpr float kSqrt3 = 1.7320508f;
 constexpr float kSwitch = 0.5f;           // voxels: sphere mode goes cell by cell below this clearance
@@ -492,6 +496,7 @@ private:
 struct TileCounters {
     Staging* out = nullptr;  // where this thread's pixels go
     uint64_t frustum_queries = 0, frustums = 0, ao_queries = 0, pixel_queries = 0, hits = 0, cell_steps = 0;
+    uint64_t aa_pixels = 0, aa_queries = 0;
     uint64_t histogram[kQueryHistogramBins] = {};
     void pixel(uint32_t queries, bool hit) {
         pixel_queries += queries;
@@ -634,6 +639,8 @@ public:
         offset_ = float(opt.offset / h_);
         // A point q of the rendered surface has d(q) − offset ≤ spread + quantization error.
         e_max_ = kSqrtHalf3 + s_.max_quant_error();
+        ao_range_ = std::max(float(opt.ao_range_voxels) - offset_, 0.5f);
+        ao_noise_ = s_.max_quant_error() + kAoInterpolationError;
         Vec3 f, r, u;
         camera_basis(cam, f, r, u);
         fwd_[0] = float(f.x), fwd_[1] = float(f.y), fwd_[2] = float(f.z);
@@ -675,6 +682,19 @@ public:
                 for (int x = x0; x < x1; ++x) trace_and_shade(x, y, 0.0f, tc);
         } else {
             frustum(x0, y0, x1, y1, 0.0f, tc);
+        }
+    }
+
+    /// Pixel (px, py)'s colour from four rotated-grid samples (offsets (±1/8, ±3/8) pixel and
+    /// their quarter turns: four distinct rows and columns, so edges near horizontal, vertical
+    /// and diagonal each get four coverage levels).
+    void antialias(int px, int py, float rgb[3], TileCounters& tc) const {
+        static constexpr double kOffsets[4][2] = {{-0.125, -0.375}, {0.375, -0.125}, {0.125, 0.375}, {-0.375, 0.125}};
+        rgb[0] = rgb[1] = rgb[2] = 0;
+        for (const auto& off : kOffsets) {
+            float c[3];
+            sample_colour(px + 0.5 + off[0], py + 0.5 + off[1], c, tc);
+            for (int a = 0; a < 3; ++a) rgb[a] += 0.25f * c[a];
         }
     }
 
@@ -1543,34 +1563,61 @@ private:
             img.background(i, 1, kBackground);
             return;
         }
-        float n[3] = {hit.n[0], hit.n[1], hit.n[2]};
-        float len = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
-        if (!(len > 0)) n[0] = -d[0], n[1] = -d[1], n[2] = -d[2], len = 1;
-        const float inv_len = 1.0f / len;
-        for (float& v : n) v *= inv_len;
+        float n[3];
+        const float shade = shade_hit(o, d, hit, n, tc.ao_queries);
         img.depth[i] = float(hit.t * h_);
         img.mask[i] = 1;
         for (int a = 0; a < 3; ++a) img.normal[3 * i + a] = n[a];
-        const float lambert = std::fabs(n[0] * d[0] + n[1] * d[1] + n[2] * d[2]);
-        float ao = 1;
-        if (opt_.ambient_occlusion) {
-            // A few field samples along the normal: occlusion where the field is below the
-            // distance travelled (Quilez-style, weights halving).
-            const float delta = std::max(1.5f, n_ / 96.0f);
-            float occ = 0, w = 0.5f;
-            float sign = (n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) > 0 ? -1.0f : 1.0f;  // face the eye
-            for (int k = 1; k <= 4; ++k, w *= 0.5f) {
-                const float dist = k * delta;
-                float p[3];
-                for (int a = 0; a < 3; ++a) p[a] = o[a] + hit.t * d[a] + sign * n[a] * dist;
-                const float v = s_.value(p, opt_.interpolation) - offset_;
-                ++tc.ao_queries;
-                occ += w * std::min(std::max((dist - v) / dist, 0.0f), 1.0f);
-            }
-            ao = std::min(std::max(1.0f - 1.6f * occ, 0.0f), 1.0f);
-        }
-        const float shade = (0.12f + 0.88f * lambert) * ao;
         for (int a = 0; a < 3; ++a) img.rgb[3 * i + a] = kAlbedo[a] * shade;
+    }
+
+    /// The colour of image point (xs, ys) (pixel units, pixel centres at +0.5) traced on its
+    /// own from the eye: one sample of the anti-aliasing pass.
+    void sample_colour(double xs, double ys, float rgb[3], TileCounters& tc) const {
+        double wo[3], wd[3];
+        rg_.ray(xs, ys, wo, wd);
+        float o[3], d[3];
+        for (int a = 0; a < 3; ++a) o[a] = float((wo[a] - g_.origin[a]) / h_), d[a] = float(wd[a]);
+        uint32_t q = 0;
+        const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, 0.0f, q, tc);
+        tc.aa_queries += q;
+        if (!hit.hit) {
+            for (int a = 0; a < 3; ++a) rgb[a] = kBackground[a];
+            return;
+        }
+        float n[3];
+        const float shade = shade_hit(o, d, hit, n, tc.ao_queries);
+        for (int a = 0; a < 3; ++a) rgb[a] = kAlbedo[a] * shade;
+    }
+
+    /// Headlight Lambert × ambient occlusion of a hit of ray (o, d) (voxel units); n: the unit
+    /// normal (the interpolant's gradient direction; −d where it vanishes).
+    float shade_hit(const float o[3], const float d[3], const Hit& hit, float n[3], uint64_t& ao_queries) const {
+        for (int a = 0; a < 3; ++a) n[a] = hit.n[a];
+        float len = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+        if (!(len > 0)) n[0] = -d[0], n[1] = -d[1], n[2] = -d[2], len = 1;
+        const float inv_len = 1.0f / len;
+        for (int a = 0; a < 3; ++a) n[a] *= inv_len;
+        const float lambert = std::fabs(n[0] * d[0] + n[1] * d[1] + n[2] * d[2]);
+        if (!opt_.ambient_occlusion) return 0.12f + 0.88f * lambert;
+        // Four field samples along the outward normal, at k/4 of the range where the grid's
+        // values are distances (the band, less the render offset): a sample closer to some
+        // surface than to this point is occluded by it (Quilez-style, weights halving). Values
+        // beyond the band are lower bounds (the clamp, far-field bounds), so each read is capped
+        // at the range: a bound reads as "unoccluded", never as an occluder. The first
+        // ao_noise_ of a shortfall is the interpolant's error, not occlusion: at a convex edge
+        // the zero set cuts the corner and the samples fall short by up to half a voxel.
+        float occ = 0, w = 0.5f;
+        for (int k = 1; k <= 4; ++k, w *= 0.5f) {
+            const float dist = 0.25f * k * ao_range_;
+            float p[3];
+            for (int a = 0; a < 3; ++a) p[a] = o[a] + hit.t * d[a] + n[a] * dist;
+            const float v = std::min(s_.value(p, opt_.interpolation) - offset_, ao_range_);
+            ++ao_queries;
+            occ += w * std::min(std::max((dist - v - ao_noise_) / dist, 0.0f), 1.0f);
+        }
+        const float ao = std::min(std::max(1.0f - 1.6f * occ, 0.0f), 1.0f);
+        return (0.12f + 0.88f * lambert) * ao;
     }
 
     // ---- recursive frustum tracing --------------------------------------------------------
@@ -1749,6 +1796,7 @@ private:
     float n_;
     double h_;
     float offset_, e_max_;
+    float ao_range_, ao_noise_;      // shade_hit: voxels
     float fwd_[3];
     float eye_v_[3];                 // eye, voxel units
     std::vector<float> ray_col_, ray_row_;  // init_ray_tables
@@ -1806,6 +1854,24 @@ void flush(Staging& t, RenderImages& img, const float background[3]) {
         std::memcpy(img.mask.data() + dst, src_px.mask.data() + src, w);
     }
 }
+/// Pixel (x, y) of the one-sample image is on an edge: a neighbour (of 8) differs in coverage,
+/// or one of its 4 neighbours differs in shade by more than kEdgeContrast in some channel.
+constexpr float kEdgeContrast = 0.1f;
+bool is_edge(const RenderImages& img, int x, int y) {
+    const int w = img.width, h = img.height;
+    const size_t i = size_t(y) * w + x;
+    for (int dy = -1; dy <= 1; ++dy)
+        for (int dx = -1; dx <= 1; ++dx) {
+            const int xn = x + dx, yn = y + dy;
+            if ((dx == 0 && dy == 0) || xn < 0 || yn < 0 || xn >= w || yn >= h) continue;
+            const size_t j = size_t(yn) * w + xn;
+            if (img.mask[j] != img.mask[i]) return true;
+            if (dx != 0 && dy != 0) continue;
+            for (int a = 0; a < 3; ++a)
+                if (std::fabs(img.rgb[3 * j + a] - img.rgb[3 * i + a]) > kEdgeContrast) return true;
+        }
+    return false;
+}
 }  // namespace
 
 std::string render(const GridView& grid, const Camera& cam, const RenderOptions& opt, RenderImages& img,
@@ -1817,6 +1883,8 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
         return cam.orthographic ? "ortho_height must be positive" : "fov must be in (0, 180) degrees";
     if (opt.tile_size < 1) return "tile_size must be ≥ 1";
     if (!(opt.over_relaxation >= 1 && opt.over_relaxation <= 2)) return "over_relaxation must be in [1, 2]";
+    if (opt.samples != 1 && opt.samples != 4) return "samples must be 1 or 4";
+    if (!(opt.ao_range_voxels > 0)) return "ao_range_voxels must be positive";
     const auto start = std::chrono::steady_clock::now();
     const size_t np = size_t(cam.width) * cam.height;
     img.width = cam.width, img.height = cam.height;
@@ -1846,11 +1914,38 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
         }
         stream_fence();  // this thread's streaming stores are visible before the render returns
     };
+    // Anti-aliasing: pixels on an edge of the one-sample image get four samples. The edges are
+    // found on the finished image first, then resampled: the result does not depend on the
+    // order the threads take the rows in.
+    std::vector<uint8_t> edge;
+    auto find_edges = [&](const tbb::blocked_range<int>& rows) {
+        for (int y = rows.begin(); y != rows.end(); ++y)
+            for (int x = 0; x < cam.width; ++x) edge[size_t(y) * cam.width + x] = is_edge(img, x, y);
+    };
+    tbb::enumerable_thread_specific<TileCounters> aa_counters;
+    auto resample = [&](const tbb::blocked_range<int>& rows) {
+        TileCounters& tc = aa_counters.local();
+        for (int y = rows.begin(); y != rows.end(); ++y)
+            for (int x = 0; x < cam.width; ++x) {
+                const size_t i = size_t(y) * cam.width + x;
+                if (!edge[i]) continue;
+                ++tc.aa_pixels;
+                tracer.antialias(x, y, img.rgb.data() + 3 * i, tc);
+            }
+    };
+    auto run = [&] {
+        tbb::parallel_for(tbb::blocked_range<int>(0, ntx * nty, 1), body);
+        if (opt.samples > 1) {
+            edge.assign(np, 0);
+            tbb::parallel_for(tbb::blocked_range<int>(0, cam.height, 8), find_edges);
+            tbb::parallel_for(tbb::blocked_range<int>(0, cam.height, 4), resample);
+        }
+    };
     if (opt.threads > 0) {
         tbb::task_arena arena(opt.threads);
-        arena.execute([&] { tbb::parallel_for(tbb::blocked_range<int>(0, ntx * nty, 1), body); });
+        arena.execute(run);
     } else {
-        tbb::parallel_for(tbb::blocked_range<int>(0, ntx * nty, 1), body);
+        run();
     }
 
     stats = RenderStats();
@@ -1862,6 +1957,12 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
         stats.hits += c.hits;
         stats.cell_steps += c.cell_steps;
         for (int b = 0; b < kQueryHistogramBins; ++b) stats.histogram[b] += c.histogram[b];
+    }
+    for (const TileCounters& c : aa_counters) {
+        stats.aa_pixels += c.aa_pixels;
+        stats.aa_queries += c.aa_queries;
+        stats.ao_queries += c.ao_queries;
+        stats.cell_steps += c.cell_steps;
     }
     stats.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
     return {};

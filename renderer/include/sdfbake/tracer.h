@@ -45,6 +45,13 @@ struct RenderOptions {
     int threads = 0;           ///< 0: TBB's default
     double offset = 0;         ///< world units; renders d − offset = 0 (keep |offset| < band − 1 voxel)
     bool ambient_occlusion = false;
+    /// How far from the surface the grid's values are distances (voxels): the band. Ambient
+    /// occlusion samples the field within it and reads any larger value as "at least this far"
+    /// (far-field values are lower bounds, docs/TRACING.md "Shading").
+    double ao_range_voxels = 3;
+    /// 1, or 4: pixels on an edge of the 1-sample image (coverage or shading contrast) get
+    /// four rotated-grid samples, averaged (rgb only; depth, normal, mask stay the centre's).
+    int samples = 1;
     int tile_size = 16;        ///< screen tile edge (pixels): the unit of threading and top frustum
     float split_margin = 0.25f;  ///< split when R ≤ ρ (1 + margin) + min_advance
     float over_relaxation = 1.3f;  ///< frustum steps: query ω × the safe step ahead (1: plain)
@@ -56,6 +63,8 @@ struct RenderStats {
     uint64_t frustum_queries = 0;  ///< distance queries made by frustums (all levels above pixels)
     uint64_t pixel_queries = 0;    ///< distance queries made by per-pixel tracing (incl. DDA cells)
     uint64_t ao_queries = 0;
+    uint64_t aa_pixels = 0;        ///< pixels given four rotated-grid samples (samples = 4)
+    uint64_t aa_queries = 0;       ///< distance queries of those samples (not in the histogram)
     uint64_t hits = 0;
     uint64_t frustums = 0;         ///< frustums marched (all levels)
     uint64_t cell_steps = 0;       ///< fast modes: cells the per-pixel DDA crossed (a bit test
