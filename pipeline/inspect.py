@@ -13,15 +13,23 @@ The scene, all in **world** units:
 - checkboxes (bottom left) toggling each layer, and a readout (top left) of the stored distance
   under the cursor.
 
-``--screenshot`` renders the same layers off-screen and writes a PNG: static slices through the
-centre instead of the widgets, and the isosurface cut away in the octant facing the camera so
-the slices show the inside.
+In the window the slices are translucent (``SLICE_OPACITY``) so the whole isosurface shows
+through them. ``--screenshot`` renders the same layers off-screen and writes a PNG: a cutaway
+instead of the widgets. The octant facing the camera (``VIEW``: from +x +y +z, y up) is
+removed from the isosurface at the centre of its bounds, and the slices are cut to that
+octant's three inner faces, so the picture shows the surface, and on the cut faces the field
+inside and around it; the rest of the slices would hide the surface and is left out.
+
+Off-screen on a machine without a display, VTK is asked for its EGL window first
+(:func:`prefer_headless_window`): its default order tries X (GLX) first and logs a warning
+when there is no X server, before it falls back to EGL.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +45,20 @@ TILE = 8
 WINDOW = (1280, 960)
 COLORS = {"isosurface": "#e8c07d", "slices": "#2166ac", "repaired": "#4caf50", "original": "#9c27b0", "bricks": "#607d8b",
           "far": "#ff9800"}
+SLICE_OPACITY = 0.45  # the window's slices: the isosurface stays visible through them
+VIEW = (1.0, 1.0, 1.0)  # the camera's direction from the scene's centre: the cutaway octant's side
+OFF_TINT = 0.35  # a hidden layer's checkbox: its colour at this strength over white
+HEADLESS_WINDOW = "vtkEGLRenderWindow"  # VTK falls back to OSMesa by itself where EGL fails
+
+
+def prefer_headless_window() -> None:
+    """Without a display (no ``DISPLAY`` nor ``WAYLAND_DISPLAY``), make VTK create its EGL render
+    window first. VTK ≥ 9.4 picks the window class when one is created, X (GLX) first, and
+    logs "bad X server connection" before falling back. ``VTK_DEFAULT_OPENGL_WINDOW`` is VTK's
+    documented switch; a value the user set is kept."""
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", HEADLESS_WINDOW)
 
 
 @dataclass
@@ -187,19 +209,25 @@ def build_scene(plotter: Any, inputs: SceneInputs, show_far: bool = False, inter
     finite = values[np.isfinite(values)]
     deepest = float(-finite.min()) if finite.size and finite.min() < 0 else 0.0
     c = max(deepest, 4.0 * _band_voxels(grid) * grid.voxel_size)
+    # mostly ambient: a slice's colours stay close to the colour bar's at any angle to the
+    # light, with enough shading left to read the cutaway's faces as a corner
     slice_kw = {"scalars": "distance", "cmap": "RdBu", "clim": (-c, c), "show_scalar_bar": True,
+                "ambient": 0.6, "diffuse": 0.4, "specular": 0.0,
                 "scalar_bar_args": {"title": "signed distance (world)"}}
     actors: dict[str, Any] = {}
-    if iso.n_points and not interactive:
-        # a cutaway: the octant facing the 'iso' camera is removed so the slices show inside
-        mid = 0.5 * (lo + hi)
-        iso = iso.clip_box((mid[0], hi[0], mid[1], hi[1], mid[2], hi[2]), invert=True).extract_surface(algorithm="dataset_surface")
-    if iso.n_points:
-        actors["isosurface"] = plotter.add_mesh(iso, color=COLORS["isosurface"], smooth_shading=True)
     if interactive:
-        actors["slices"] = plotter.add_mesh_slice_orthogonal(vol, **slice_kw)
+        if iso.n_points:
+            actors["isosurface"] = plotter.add_mesh(iso, color=COLORS["isosurface"], smooth_shading=True)
+        actors["slices"] = plotter.add_mesh_slice_orthogonal(vol, opacity=SLICE_OPACITY, **slice_kw)
     else:
-        actors["slices"] = [plotter.add_mesh(s, **slice_kw) for s in vol.slice_orthogonal()]
+        inner, outer = cutaway(vol, iso, pad=2.0 * _band_voxels(grid) * grid.voxel_size)
+        corner = np.asarray(vol.origin) + inner * np.asarray(vol.spacing)
+        if iso.n_points:
+            iso = iso.clip_box((corner[0], hi[0], corner[1], hi[1], corner[2], hi[2]),
+                               invert=True).extract_surface(algorithm="dataset_surface")
+        if iso.n_points:
+            actors["isosurface"] = plotter.add_mesh(iso, color=COLORS["isosurface"], smooth_shading=True)
+        actors["slices"] = [plotter.add_mesh(f, **slice_kw) for f in cutaway_faces(vol, inner, outer)]
     bricks = box_outlines(np.asarray(grid.brick_coords) * BRICK * grid.voxel_size + lo, BRICK * grid.voxel_size)
     if bricks.n_points:
         actors["bricks"] = plotter.add_mesh(bricks, color=COLORS["bricks"], opacity=0.25, line_width=1)
@@ -217,9 +245,36 @@ def build_scene(plotter: Any, inputs: SceneInputs, show_far: bool = False, inter
     readout = plotter.add_text(_describe(grid, inputs), position="upper_left", font_size=10, name="readout")
     if interactive:
         _hover_readout(plotter, grid, readout, _describe(grid, inputs))
-    plotter.camera_position = "iso"
+    plotter.view_vector(VIEW, viewup=(0.0, 1.0, 0.0))  # world is y up (the turntable's convention)
     plotter.reset_camera()
     return actors
+
+
+def cutaway(volume: Any, iso: Any, pad: float) -> tuple[np.ndarray, np.ndarray]:
+    """The cutaway octant as lattice indices (3,) int into ``volume``: its inner corner at the
+    centre of the isosurface's bounds, its outer corner at their top padded by ``pad`` (world;
+    the domain's when the isosurface is empty), both clipped to the lattice. The cut faces stop
+    at the outer corner: reaching the domain's edge, they would hide most of the surface."""
+    bounds = np.asarray(iso.bounds if iso.n_points else volume.bounds, dtype=np.float64)
+    origin, spacing = np.asarray(volume.origin), np.asarray(volume.spacing)
+    top = np.asarray(volume.dimensions) - 1
+
+    def index(p: np.ndarray) -> np.ndarray:
+        return np.clip(np.rint((p - origin) / spacing), 0, top).astype(int)
+
+    return index(0.5 * (bounds[0::2] + bounds[1::2])), index(bounds[1::2] + pad)
+
+
+def cutaway_faces(volume: Any, inner: np.ndarray, outer: np.ndarray) -> list[Any]:
+    """The three faces of the cutaway octant, lattice indices ``inner`` to ``outer`` (3,) of
+    ``volume``: for each axis, the plane through ``inner`` over the other two axes' ranges.
+    Each is a flat ``pv.ImageData`` carrying the volume's ``'distance'`` samples."""
+    faces = []
+    for axis in range(3):
+        voi = [int(v) for pair in zip(inner, outer, strict=True) for v in pair]
+        voi[2 * axis + 1] = int(inner[axis])  # one sample thick along this axis
+        faces.append(volume.extract_subset(voi))
+    return faces
 
 
 def _band_voxels(grid: Any) -> float:
@@ -247,9 +302,16 @@ def _add_toggles(plotter: Any, actors: dict[str, Any], show_far: bool) -> None:
                 a.SetVisibility(state)
 
         plotter.add_checkbox_button_widget(toggle, value=visible, position=(10, y), size=size,
-                                           border_size=2, color_on=COLORS[name])
+                                           border_size=2, color_on=COLORS[name],
+                                           color_off=_tint(COLORS[name], OFF_TINT))
         plotter.add_text(name, position=(10 + size + 6, y + 3), font_size=9, name=f"label-{name}")
         y += size + 6
+
+
+def _tint(color: str, strength: float) -> tuple[float, float, float]:
+    """``color`` (``#rrggbb``) at ``strength`` over white, RGB in [0, 1]."""
+    rgb = np.array([int(color[i:i + 2], 16) for i in (1, 3, 5)]) / 255.0
+    return tuple(float(v) for v in 1.0 - strength * (1.0 - rgb))
 
 
 def _hover_readout(plotter: Any, grid: Any, readout: Any, header: str) -> None:
@@ -278,10 +340,16 @@ def inspect(path: str | Path, screenshot: str | Path | None = None, show_far: bo
     the same scene off-screen to that PNG instead and return its path."""
     import pyvista as pv
 
+    if screenshot is None and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        from sdfbake.pipeline.errors import BakeError
+
+        raise BakeError(path, "inspect", "no display to open a window on (DISPLAY is not set)",
+                        "use --screenshot out.png to render the scene off-screen")
     inputs = load_inputs(path)
     if screenshot is not None:
         from sdfbake.pipeline.atomic import atomic_path
 
+        prefer_headless_window()
         plotter = pv.Plotter(off_screen=True, window_size=WINDOW)
         build_scene(plotter, inputs, show_far=show_far, interactive=False)
         out = Path(screenshot)

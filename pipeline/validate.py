@@ -458,9 +458,40 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
         Image.fromarray(rgb).save(tmp, format="PNG", compress_level=1)  # speed over size
 
 
+PANEL_TITLES = ("ours (sphere tracer)", "mesh reference (Embree)", "difference: depth error, voxels")
+PANEL_GAP = 4  # white pixels between cells
+PANEL_TITLE_PX = 24  # the strip of column titles above the rows
+PANEL_SCALE_PX = 40  # the strip below the rows: the difference's colour bar and its key
+PANEL_BAR_PX = 12  # the colour bar's height
+PANEL_BAR_PAD = 16  # the colour bar's margin left and right within the difference column
+PANEL_FONT_PX = 13
+
+
+def _panel_font(size: int = PANEL_FONT_PX) -> Any:
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)  # Pillow's bundled font (needs FreeType)
+    except (TypeError, OSError, ImportError):
+        return ImageFont.load_default()
+
+
+def diff_scale_bar(width: int, height: int = PANEL_BAR_PX) -> np.ndarray:
+    """(height, width, 3) uint8: the colours :func:`diff_heatmap` gives a depth error rising
+    linearly from 0 (left) to DIFF_CLIP_VOXELS voxels (right) — its colour bar, made by the
+    heat map itself so the two cannot disagree."""
+    ramp = np.linspace(0.0, DIFF_CLIP_VOXELS, max(1, width))[None, :]
+    row = diff_heatmap(ramp, np.ones_like(ramp, bool), np.zeros_like(ramp, bool))
+    return np.repeat(row, height, axis=0)
+
+
 def panel_image(ours: list[np.ndarray], refs: list[np.ndarray], diffs: list[np.ndarray], cell: int = 256) -> np.ndarray:
-    """Rows of (our render | mesh reference | difference), each cell resized to ``cell`` pixels high."""
-    from PIL import Image
+    """(H, W, 3) uint8: a strip of column titles (ours | mesh reference | difference), rows of
+    those three images, each resized to ``cell`` pixels high with PANEL_GAP white pixels
+    between, and a strip under the difference column with its colour bar in voxels (0 to
+    DIFF_CLIP_VOXELS, saturating), and under the middle column the key of its other colours
+    (cyan: only one of the two hits; black: neither). Cheap: the text is Pillow's bundled font."""
+    from PIL import Image, ImageDraw
 
     def fit(a: np.ndarray) -> np.ndarray:
         h, w = a.shape[:2]
@@ -469,12 +500,41 @@ def panel_image(ours: list[np.ndarray], refs: list[np.ndarray], diffs: list[np.n
     rows = []
     for a, b, c in zip(ours, refs, diffs, strict=True):
         cells = [fit(a), fit(b), fit(c)]
-        gap = np.full((cell, 4, 3), 255, np.uint8)
+        gap = np.full((cell, PANEL_GAP, 3), 255, np.uint8)
         rows.append(np.hstack([cells[0], gap, cells[1], gap, cells[2]]))
-    out = []
+    body = []
     for r in rows:
-        out += [r, np.full((4, r.shape[1], 3), 255, np.uint8)]
-    return np.vstack(out[:-1])
+        body += [r, np.full((PANEL_GAP, r.shape[1], 3), 255, np.uint8)]
+    body_img = np.vstack(body[:-1])
+    col_w = fit(diffs[0]).shape[1] if diffs else cell
+    width = body_img.shape[1]
+    panel = np.full((PANEL_TITLE_PX + body_img.shape[0] + PANEL_SCALE_PX, width, 3), 255, np.uint8)
+    panel[PANEL_TITLE_PX:PANEL_TITLE_PX + body_img.shape[0]] = body_img
+
+    # ---- the scale strip: text first, then the bar pasted as pixels (its colours exact)
+    x0 = 2 * (col_w + PANEL_GAP) + PANEL_BAR_PAD
+    bar_w = max(1, col_w - 2 * PANEL_BAR_PAD)
+    y_bar = PANEL_TITLE_PX + body_img.shape[0] + 4
+    img = Image.fromarray(panel)
+    draw = ImageDraw.Draw(img)
+    font = _panel_font()
+    for k, title in enumerate(PANEL_TITLES):
+        cx = k * (col_w + PANEL_GAP) + col_w / 2
+        draw.text((cx, PANEL_TITLE_PX / 2), title, fill=(0, 0, 0), font=font, anchor="mm")
+    y_ticks = y_bar + PANEL_BAR_PX + 2
+    for v in np.arange(0.0, DIFF_CLIP_VOXELS + 1e-9, 0.5):
+        x = x0 + v / DIFF_CLIP_VOXELS * (bar_w - 1)
+        draw.line([(x, y_bar + PANEL_BAR_PX), (x, y_bar + PANEL_BAR_PX + 2)], fill=(0, 0, 0))
+        label = f"{v:g}+" if v >= DIFF_CLIP_VOXELS else f"{v:g}"  # the bar saturates there
+        draw.text((x, y_ticks + 1), label, fill=(0, 0, 0), font=font, anchor="mt")
+    # the key of the difference's two other colours, under the middle column
+    kx = col_w + PANEL_GAP + PANEL_BAR_PAD
+    for y, rgb, text in ((y_bar, MISMATCH_RGB, "one hit only"), (y_ticks + 4, (0, 0, 0), "no hit")):
+        draw.rectangle([kx, y, kx + PANEL_BAR_PX, y + PANEL_BAR_PX], fill=rgb)
+        draw.text((kx + PANEL_BAR_PX + 6, y + PANEL_BAR_PX / 2), text, fill=(0, 0, 0), font=font, anchor="lm")
+    out = np.asarray(img).copy()
+    out[y_bar:y_bar + PANEL_BAR_PX, x0:x0 + bar_w] = diff_scale_bar(bar_w)
+    return out
 
 
 def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,12 +14,14 @@ import pyvista as pv
 from meshes import icosphere
 
 from sdfbake.pipeline import inspect as insp
+from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.grid import load_grid
 from sdfbake.pipeline.meshio import save_ply
 from sdfbake.pipeline.sdf import build_sparse
 from sdfbake.pipeline.tile import quantize, write_grid
 
 pv.OFF_SCREEN = True
+insp.prefer_headless_window()
 RADIUS = 0.3  # canonical
 CENTER = np.array([0.5, 0.45, 0.55])
 
@@ -79,6 +84,76 @@ def test_screenshot_is_a_picture(result_dir, tmp_path):
     red = (img[..., 0] > img[..., 2] + 60).mean()
     blue = (img[..., 2] > img[..., 0] + 60).mean()
     assert red > 0.002 and blue > 0.01, (red, blue)
+
+
+def _render(p: pv.Plotter) -> np.ndarray:
+    p.render()
+    return p.screenshot(return_img=True).astype(int)
+
+
+def test_screenshot_shows_the_isosurface(result_dir):
+    """Of the (cut-away) isosurface's own silhouette, a good part is visible in the whole
+    screenshot scene: slices, bricks and box do not hide it. Found by rendering the scene with
+    and without the surface, and the surface alone."""
+    p = pv.Plotter(off_screen=True, window_size=(320, 240))
+    actors = insp.build_scene(p, insp.load_inputs(result_dir), interactive=False)
+    iso = actors["isosurface"]
+    full = _render(p)
+    iso.SetVisibility(False)
+    shown = np.abs(full - _render(p)).sum(axis=-1) > 30  # pixels the surface changes
+    for a in p.renderer.actors.values():
+        a.SetVisibility(a is iso)
+    only_surface = _render(p)
+    iso.SetVisibility(False)
+    alone = np.abs(only_surface - _render(p)).sum(axis=-1) > 30  # the surface's silhouette
+    p.close()
+    assert alone.mean() > 0.03
+    visible = (shown & alone).sum() / alone.sum()
+    assert visible > 0.25, visible
+
+
+def test_legend_swatches_in_their_colours(result_dir):
+    """Each layer's checkbox shows the layer's colour: full when shown, a tint when hidden."""
+    p = pv.Plotter(off_screen=True, window_size=(400, 300))
+    actors = insp.build_scene(p, insp.load_inputs(result_dir), show_far=False, interactive=False)
+    img = _render(p)
+    p.close()
+    height = img.shape[0]
+    names = [n for n in ("isosurface", "slices", "bricks", "far", "repaired", "original") if n in actors]
+    assert {"isosurface", "far", "repaired"} <= set(names)
+    for k, name in enumerate(names):
+        targets = actors[name] if isinstance(actors[name], list) else [actors[name]]
+        on = bool(targets[0].GetVisibility())
+        hex_ = insp.COLORS[name]
+        rgb = np.array([int(hex_[i:i + 2], 16) for i in (1, 3, 5)])
+        want = rgb if on else np.round(np.array(insp._tint(hex_, insp.OFF_TINT)) * 255)
+        y = height - 1 - (10 + k * 30 + 12)  # swatch centre: 24-px boxes every 30 px from the bottom
+        got = img[y, 10 + 12]
+        assert np.abs(got - want).max() <= 3, (name, on, got, want)
+        assert on or np.abs(got - 128).max() > 10  # a hidden layer's swatch is not plain grey
+
+
+def test_headless_screenshot_prints_no_warnings(result_dir, tmp_path):
+    """Without a display, the CLI screenshot writes nothing to stderr but its log lines (VTK's
+    X-server warning before it falls back to EGL used to be printed in colour)."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "VTK_DEFAULT_OPENGL_WINDOW")}
+    out = tmp_path / "shot.png"
+    res = subprocess.run([sys.executable, "-c", "import sys; from sdfbake.pipeline.cli import main; "
+                          "sys.exit(main(sys.argv[1:]))", "inspect", str(result_dir), "--screenshot", str(out)],
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert out.stat().st_size > 10_000
+    stray = [line for line in res.stderr.splitlines() if not line.startswith("INFO ")]
+    assert not stray, res.stderr
+    assert "\x1b[" not in res.stderr and "X server" not in res.stderr
+
+
+def test_window_without_display_says_what_to_do(result_dir, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(BakeError, match="--screenshot"):
+        insp.inspect(result_dir)
 
 
 def test_scene_inputs_in_world(result_dir):

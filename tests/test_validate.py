@@ -148,6 +148,46 @@ def test_judge_needs_every_number():
     assert any("could not be measured" in r for r in val.judge({}, ValidateConfig()))
 
 
+def _panel_inputs(rows: int = 2, size: int = 64) -> tuple[list, list, list]:
+    grey = np.full((size, size, 3), 90, np.uint8)
+    err = np.linspace(0.0, 3.0, size * size).reshape(size, size)
+    hit = np.ones((size, size), bool)
+    diff = val.diff_heatmap(err, hit, ~hit)
+    return [grey] * rows, [grey] * rows, [diff] * rows
+
+
+def test_panel_has_column_titles():
+    ours, refs, diffs = _panel_inputs()
+    panel = val.panel_image(ours, refs, diffs, cell=128)
+    assert panel.shape[0] == val.PANEL_TITLE_PX + 2 * 128 + 4 + val.PANEL_SCALE_PX
+    strip = panel[:val.PANEL_TITLE_PX].astype(int)
+    col = panel.shape[1] // 3
+    for k in range(3):  # dark text on white above each of the three columns
+        ink = (strip[:, k * col:(k + 1) * col].max(axis=-1) < 100).sum()
+        assert ink > 40, (k, ink)
+    assert (panel[val.PANEL_TITLE_PX + 1, 1] == 90).all()  # the first row starts below the strip
+
+
+def test_panel_colour_bar_follows_the_heatmap():
+    """The bar under the difference column is the heat map's mapping: each of its pixels is the
+    colour diff_heatmap gives the depth error at that position of the 0..DIFF_CLIP_VOXELS scale."""
+    ours, refs, diffs = _panel_inputs()
+    cell = 128
+    panel = val.panel_image(ours, refs, diffs, cell=cell).astype(int)
+    y = val.PANEL_TITLE_PX + 2 * cell + 4 + 4 + val.PANEL_BAR_PX // 2
+    x0 = 2 * (cell + val.PANEL_GAP) + val.PANEL_BAR_PAD
+    width = cell - 2 * val.PANEL_BAR_PAD
+    bar = panel[y, x0:x0 + width]
+    expect = val.diff_scale_bar(width)[0].astype(int)
+    assert np.abs(bar - expect).max() <= 2
+    # and it spans the map: near-black floor on the left, pale yellow at saturation on the right
+    lut_err = np.array([[0.0, val.DIFF_CLIP_VOXELS]])
+    ends = val.diff_heatmap(lut_err, np.ones_like(lut_err, bool), np.zeros_like(lut_err, bool))[0].astype(int)
+    np.testing.assert_array_equal(bar[0], ends[0])
+    np.testing.assert_array_equal(bar[-1], ends[1])
+    assert bar[-1].sum() > 3 * 200 and bar[0].sum() < 3 * 80
+
+
 # ---- the adapter, on real files ----------------------------------------------------------------------
 
 
@@ -175,8 +215,9 @@ def test_good_grid_passes(good_dir):
     from PIL import Image
 
     panel = np.asarray(Image.open(good_dir / "validation" / "panel.png"))
-    # PANEL_FRAMES rows of three 256-pixel cells, 4-pixel white gaps
-    assert panel.shape == (val.PANEL_FRAMES * 260 - 4, 3 * 256 + 8, 3) and panel.std() > 10
+    # the title strip, PANEL_FRAMES rows of three 256-pixel cells with 4-pixel white gaps, the scale strip
+    assert panel.shape == (val.PANEL_TITLE_PX + val.PANEL_FRAMES * 260 - 4 + val.PANEL_SCALE_PX, 3 * 256 + 8, 3)
+    assert panel.std() > 10
     row = summary_row("sphere", good_dir / "original.ply", good_dir)
     assert row["status"] == "ok" and row["validation"] == "pass"
 
