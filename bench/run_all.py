@@ -21,6 +21,7 @@ BENCHES = [
     ("bench_bake.py", "bake", "Bake: sdf + tile against OpenVDB's meshToLevelSet"),
     ("bench_exact.py", "exact", "Bake: exactness against libigl"),
     ("bench_render.py", "render", "Tracer: frustum vs per-pixel, and Embree (issue 3)"),
+    ("bench_turntable.py", "turntable", "Turntable: shading options and outputs"),
     ("bench_instructions.py", "instructions", "Tracer: instructions per frame, callgrind (issue 3)"),
     ("bench_validate.py", "validate", "Validation cost and the demo (issue 4)"),
     ("bench_dag.py", "dag", "Time to DAG for large manifests (issue 5)"),

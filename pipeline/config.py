@@ -78,6 +78,11 @@ class RenderConfig:
     mode: str = "frustum"
     ambient_occlusion: bool = True
     samples: int = 4
+    outputs: tuple[str, ...] = ("png", "sheet", "gif", "heatmap")
+    exr_compression: str = "zip"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "outputs", tuple(self.outputs))  # YAML gives a list
 
 
 @dataclass(frozen=True)
@@ -107,9 +112,12 @@ class Config:
         return float(getattr(self.limits, f"{stage}_s")), self.limits.mem_mb or self.sdf.mem_budget_mb
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["inputs"] = list(self.inputs)
-        return d
+        def plain(v: Any) -> Any:  # tuples as lists: what YAML and JSON hold
+            if isinstance(v, dict):
+                return {k: plain(x) for k, x in v.items()}
+            return [plain(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+        return plain(dataclasses.asdict(self))
 
 
 _SECTIONS = {

@@ -197,6 +197,17 @@ properties:
         description: "Anti-aliasing: 1, or 4 rotated-grid samples on the pixels of coverage and shading edges (colour only; depth, normals and masks stay the pixel centre's)."
         enum: [1, 4]
         default: 4
+      outputs:
+        description: "What the turntable writes besides render.json: png (frames), exr (frames with depth, normals and query counts, float32; 2.5 MB a 512² frame), sheet (contact sheet), gif, heatmap (pixel queries of frame 0)."
+        type: array
+        items:
+          enum: [png, exr, sheet, gif, heatmap]
+        uniqueItems: true
+        default: [png, sheet, gif, heatmap]
+      exr_compression:
+        description: EXR compression of the exr frames (OpenEXR's codecs; none is fastest, zip the smallest lossless of the fast ones).
+        enum: [none, rle, zip, zips, piz, dwaa]
+        default: zip
   validate:
     type: object
     additionalProperties: false

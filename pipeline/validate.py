@@ -5,8 +5,9 @@ Two families of checks, both in **world units** (reported in voxels = world / ``
 - *Renders.* The repaired mesh (``repaired.ply`` is in the canonical frame; ``world_from_canonical``
   maps it to world) is ray cast by Embree (embreex) with exactly the turntable's cameras
   (``turntable/render.json`` → :class:`sdfbake.renderer.camera.Camera`, ``Camera.rays()``), and
-  each of our frames (``frame_%03d.exr``: hit mask, depth ``t`` along the unit ray, normal) is
-  compared with it: silhouette IoU, depth error where both hit, normal angle error.
+  each of our frames (traced from the grid with those cameras: hit mask, depth ``t`` along the
+  unit ray, normal — what the turntable's frames hold) is compared with it: silhouette IoU,
+  depth error where both hit, normal angle error.
 - *Field.* ``grid.sample`` at points uniform in the grid box and near the surface is compared with
   libigl's exact signed distance of the repaired mesh: error inside the stored band,
   conservativeness (``|stored| ≤ |true| + tol``) outside it, sign errors beyond one voxel; and the
@@ -433,17 +434,30 @@ def read_frame_exr(path: Path) -> Frame:
     return Frame(hit, np.where(hit, z, np.inf), ch("N.x", "N.y", "N.z"), ch("R", "G", "B"))
 
 
-class _ExrFrames(Sequence):
-    """Our frames, read from their EXR files on access (one in memory at a time)."""
+class TracedFrames(Sequence):
+    """Our frames, traced from the grid on access with the turntable's cameras and mode (one in
+    memory at a time; the tracer runs on the calling thread, so frames overlap in threads). The
+    tracer is deterministic: these are the depth, normals and masks the turntable's frames
+    hold, bit for bit, whichever outputs the turntable wrote."""
 
-    def __init__(self, paths: list[Path]):
-        self.paths = paths
+    def __init__(self, grid: Any, cameras: list[Any], mode: str = "frustum"):
+        self.grid, self.cameras, self.mode = grid, cameras, mode
 
     def __len__(self) -> int:
-        return len(self.paths)
+        return len(self.cameras)
 
     def __getitem__(self, i: int) -> Frame:  # type: ignore[override]
-        return read_frame_exr(self.paths[i])
+        from sdfbake.renderer.turntable import render
+
+        r = render(self.grid, self.cameras[i], mode=self.mode, threads=1)
+        hit = r.mask.astype(bool)
+        return Frame(hit, np.where(hit, r.depth, np.inf), r.normal, r.rgb)
+
+    def shaded(self, i: int, ao: bool, samples: int) -> np.ndarray:
+        """Frame i's colours as the turntable shades them (AO, anti-aliasing)."""
+        from sdfbake.renderer.turntable import render
+
+        return render(self.grid, self.cameras[i], mode=self.mode, ao=ao, samples=samples).rgb
 
 
 def _to_uint8(rgb: np.ndarray) -> np.ndarray:
@@ -566,10 +580,7 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
     except BakeError as exc:  # the source may have moved since the bake: report, don't fail
         log.warning("original mesh unavailable, no Hausdorff distance: %s", exc)
     cameras = cameras_from_render_json(render)
-    frames = _ExrFrames([d / "turntable" / f"frame_{i:03d}.exr" for i in range(len(cameras))])
-    for f in frames.paths:
-        if not f.exists():
-            raise BakeError(f, STAGE, "missing turntable frame", "re-run the turntable stage")
+    frames = TracedFrames(grid, cameras, render.get("mode", "frustum"))
     pick = sorted(set(np.linspace(0, len(cameras), PANEL_FRAMES, endpoint=False).astype(int).tolist()))
     t_inputs = time.perf_counter() - t0
     numbers, diffs, refs = validate(grid, (V, F), frames, cameras, cfg, original, keep=pick,
@@ -579,7 +590,8 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
     for i, img in enumerate(diffs):
         write_png(vdir / f"diff_{i:03d}.png", img)
     if cameras:
-        ours_imgs = [_to_uint8(frames[i].rgb) for i in pick]
+        shading = {"ao": bool(render.get("ambient_occlusion", True)), "samples": int(render.get("samples", 1))}
+        ours_imgs = [_to_uint8(frames.shaded(i, **shading)) for i in pick]
         ref_imgs = [shade(refs[i], cameras[i].rays()[1]) for i in pick]
         write_png(vdir / "panel.png", panel_image(ours_imgs, ref_imgs, [diffs[i] for i in pick]))
     seconds = time.perf_counter() - t0

@@ -177,28 +177,34 @@ def surface_hull(grid: Any) -> np.ndarray:
         return pts
 
 
-def _png(path: Path, rgb: np.ndarray) -> None:
-    from PIL import Image
-
-    with atomic_path(path) as tmp:
-        Image.fromarray(_to_u8(rgb)).save(tmp, format="PNG")
+OUTPUTS = ("png", "exr", "sheet", "gif", "heatmap")
+EXR_CHANNELS = ("R", "G", "B", "Z", "N.x", "N.y", "N.z", "queries")
 
 
 def _to_u8(rgb: np.ndarray) -> np.ndarray:
     return (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
-def _exr(path: Path, r: RenderResult) -> None:
+def _png(path: Path, rgb_u8: np.ndarray) -> None:
+    from PIL import Image
+
+    with atomic_path(path) as tmp:
+        # zlib level 1: 2.6× faster than Pillow's default level 6 for 10 % more bytes
+        Image.fromarray(rgb_u8).save(tmp, format="PNG", compress_level=1)
+
+
+def _exr(path: Path, r: RenderResult, compression: str) -> None:
+    """Every channel float32 (EXR_CHANNELS): depth must keep float precision, and per-channel
+    half types cost more in OpenImageIO's conversion than they save (bench/results/turntable.md)."""
     import OpenImageIO as oiio
 
     h, w = r.depth.shape
-    channels = ("R", "G", "B", "Z", "N.x", "N.y", "N.z", "queries")
     pixels = np.concatenate(
         [r.rgb, r.depth[..., None], r.normal, r.queries[..., None].astype(np.float32)], axis=-1
     ).astype(np.float32)
-    spec = oiio.ImageSpec(w, h, len(channels), oiio.FLOAT)
-    spec.channelnames = channels
-    spec.attribute("compression", "zip")
+    spec = oiio.ImageSpec(w, h, len(EXR_CHANNELS), oiio.FLOAT)
+    spec.channelnames = EXR_CHANNELS
+    spec.attribute("compression", compression)
     with atomic_path(path) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None:
@@ -210,20 +216,47 @@ def _exr(path: Path, r: RenderResult) -> None:
             out.close()
 
 
+# Matplotlib's "inferno" at 17 knots, linearly interpolated (within 7/255 of it): the heat
+# map without importing matplotlib (0.5–0.8 s per process).
+_INFERNO = np.array([
+    [0, 0, 4], [11, 7, 36], [33, 12, 74], [61, 9, 101], [87, 16, 110], [113, 25, 110],
+    [138, 34, 106], [163, 44, 97], [188, 55, 84], [210, 70, 68], [228, 90, 49], [241, 115, 29],
+    [249, 142, 9], [252, 172, 17], [249, 203, 53], [242, 234, 105], [252, 255, 164],
+], np.float64)
+
+
+def inferno(t: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 colours of t in [0, 1] (clipped)."""
+    t = np.clip(np.asarray(t, np.float64), 0.0, 1.0)
+    knots = np.linspace(0.0, 1.0, len(_INFERNO))
+    return np.stack([np.interp(t, knots, _INFERNO[:, c]) + 0.5 for c in range(3)], axis=-1).astype(np.uint8)
+
+
 def _heatmap(path: Path, queries: np.ndarray, title: str) -> None:
-    import matplotlib
+    """The query counts in inferno, a colour bar with ticks, and a title (Pillow only)."""
+    from PIL import Image, ImageDraw, ImageFont
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 5), dpi=100)
-    im = ax.imshow(queries, cmap="inferno", vmin=0, vmax=max(8, float(np.percentile(queries, 99.5))))
-    ax.set_title(title)
-    ax.axis("off")
-    fig.colorbar(im, ax=ax, label="pixel-level distance queries")
+    vmax = max(8.0, float(np.percentile(queries, 99.5)))
+    h, w = queries.shape
+    bar_w, pad, top = 16, 10, 24
+    img = Image.new("RGB", (w + 3 * pad + bar_w + 40, h + top + pad), (255, 255, 255))
+    img.paste(Image.fromarray(inferno(queries / vmax)), (pad, top))
+    ramp = np.linspace(1.0, 0.0, h)[:, None].repeat(bar_w, axis=1)
+    x_bar = w + 2 * pad
+    img.paste(Image.fromarray(inferno(ramp)), (x_bar, top))
+    draw = ImageDraw.Draw(img)
+    try:
+        font = ImageFont.load_default(size=12)
+    except TypeError:  # Pillow without FreeType sizes
+        font = ImageFont.load_default()
+    draw.text((pad, top / 2), title, fill=(0, 0, 0), font=font, anchor="lm")
+    for v in np.linspace(0.0, vmax, 5):
+        y = top + (1.0 - v / vmax) * (h - 1)
+        draw.line([(x_bar + bar_w, y), (x_bar + bar_w + 3, y)], fill=(0, 0, 0))
+        label = f"{v:.0f}+" if v >= vmax else f"{v:.0f}"
+        draw.text((x_bar + bar_w + 5, y), label, fill=(0, 0, 0), font=font, anchor="lm")
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", bbox_inches="tight")
-    plt.close(fig)
+        img.save(tmp, format="PNG", compress_level=1)
 
 
 def render_turntable(
@@ -241,17 +274,22 @@ def render_turntable(
     grid_or_path : Grid or path
         A loaded grid or a grid file (``.safetensors`` / ``.vdb``, via ``sdfbake.load_grid``).
     out_dir : path
-        Receives ``frame_%03d.png``, ``frame_%03d.exr`` (channels R, G, B, Z, N.x, N.y, N.z,
-        queries; float32), ``contact_sheet.png``, ``turntable.gif``, ``queries_heatmap.png``
-        (frame 0) and ``render.json`` (cameras, per-frame stats, means, histogram, timings).
+        Receives, by ``cfg.outputs``: ``frame_%03d.png`` ("png"), ``frame_%03d.exr`` ("exr":
+        channels EXR_CHANNELS, float32, ``cfg.exr_compression``), ``contact_sheet.png``
+        ("sheet"), ``turntable.gif`` ("gif": the sheet's thumbnails, one palette),
+        ``queries_heatmap.png`` ("heatmap", frame 0), and always ``render.json`` (cameras,
+        per-frame stats, means, histogram, timings). Frames of an earlier render that this one
+        does not write are removed, so the folder holds one turntable.
     cfg : sdfbake.pipeline.config.RenderConfig
-        frames, size, elevation, fov, mode, ambient_occlusion, samples. Each frame is framed on
-        its own (:func:`framed_turntable` on :func:`surface_hull`): the surface spans
-        ``FRAME_FILL`` of the frame's width or height, whichever binds.
+        frames, size, elevation, fov, mode, ambient_occlusion, samples, outputs,
+        exr_compression. Each frame is framed on its own (:func:`framed_turntable` on
+        :func:`surface_hull`): the surface spans ``FRAME_FILL`` of the frame's width or height,
+        whichever binds.
     mode : "frustum" | "pixel" | None
         Overrides ``cfg.mode``.
     threads : int
-        0 = all cores.
+        Tracer threads, 0 = all cores. Frames are encoded on two more threads while the next
+        frame is traced (Pillow and OpenImageIO release the GIL).
     progress : callable(done, total), optional
         Called after each frame.
 
@@ -259,10 +297,17 @@ def render_turntable(
     -------
     dict : the content of ``render.json``.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from sdfbake import load_grid
 
     t_start = time.perf_counter()
     grid = load_grid(grid_or_path) if isinstance(grid_or_path, (str, Path)) else grid_or_path
+    outputs = tuple(getattr(cfg, "outputs", ("png", "sheet", "gif", "heatmap")))
+    unknown = sorted(set(outputs) - set(OUTPUTS))
+    if unknown:
+        raise ValueError(f"render.outputs: unknown {unknown} (choose from {', '.join(OUTPUTS)})")
+    compression = str(getattr(cfg, "exr_compression", "zip"))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     mode = mode or cfg.mode
@@ -271,30 +316,44 @@ def render_turntable(
     center = 0.5 * (lo + hi)
     radius = float(np.sqrt(((hull - center) ** 2).sum(axis=1).max()))
     cams = framed_turntable(hull, int(cfg.frames), cfg.elevation, cfg.fov, int(cfg.size), FRAME_FILL)
-    frames, thumbs = [], []
+    t_framed = time.perf_counter()
+    frames, thumbs, pending = [], [], []
     heat = None
-    for i, cam in enumerate(cams):
-        r = render(grid, cam, mode=mode, threads=threads, ao=bool(cfg.ambient_occlusion), samples=int(cfg.samples))
-        _png(out_dir / f"frame_{i:03d}.png", r.rgb)
-        _exr(out_dir / f"frame_{i:03d}.exr", r)
-        thumbs.append(_to_u8(r.rgb))
-        if heat is None:
-            heat = r.queries
-        stats = {k: v for k, v in r.stats.items() if k != "histogram"}
-        stats["histogram"] = r.stats["histogram"]
-        frames.append({"frame": i, "camera": {"eye": list(cam.eye), "target": list(cam.target),
-                                                "up": list(cam.up), "fov_deg": cam.fov_deg,
-                                                "width": cam.width, "height": cam.height},
-                       "stats": stats})
-        log.info("render: frame %d/%d: %.1f ms, %.2f pixel + %.2f frustum queries/pixel",
-                 i + 1, len(cams), 1e3 * r.stats["wall_s"], r.stats["pixel_queries_per_pixel"],
-                 r.stats["frustum_queries_per_pixel"])
-        if progress is not None:
-            progress(i + 1, len(cams))
-    _write_sheet_and_gif(out_dir, thumbs)
-    if heat is not None:
-        _heatmap(out_dir / "queries_heatmap.png", heat, f"pixel-level queries, frame 0 ({mode})")
+    encode_s = 0.0
+    with ThreadPoolExecutor(2) as pool:
+        for i, cam in enumerate(cams):
+            r = render(grid, cam, mode=mode, threads=threads, ao=bool(cfg.ambient_occlusion),
+                       samples=int(cfg.samples))
+            rgb = _to_u8(r.rgb)
+            if "png" in outputs:
+                pending.append(pool.submit(_png, out_dir / f"frame_{i:03d}.png", rgb))
+            if "exr" in outputs:
+                pending.append(pool.submit(_exr, out_dir / f"frame_{i:03d}.exr", r, compression))
+            if "sheet" in outputs or "gif" in outputs:
+                thumbs.append(rgb)
+            if heat is None:
+                heat = r.queries
+            frames.append({"frame": i, "camera": {"eye": list(cam.eye), "target": list(cam.target),
+                                                    "up": list(cam.up), "fov_deg": cam.fov_deg,
+                                                    "width": cam.width, "height": cam.height},
+                           "stats": r.stats})
+            log.info("render: frame %d/%d: %.1f ms, %.2f pixel + %.2f frustum queries/pixel",
+                     i + 1, len(cams), 1e3 * r.stats["wall_s"], r.stats["pixel_queries_per_pixel"],
+                     r.stats["frustum_queries_per_pixel"])
+            if progress is not None:
+                progress(i + 1, len(cams))
+        t_traced = time.perf_counter()
+        if thumbs:
+            pending.append(pool.submit(_write_sheet_and_gif, out_dir, thumbs, outputs))
+        if heat is not None and "heatmap" in outputs:
+            pending.append(pool.submit(_heatmap, out_dir / "queries_heatmap.png", heat,
+                                       f"pixel-level queries, frame 0 ({mode})"))
+        for f in pending:
+            f.result()  # re-raises an encoder's error
+        encode_s = time.perf_counter() - t_traced
+    _remove_stale(out_dir, len(cams), outputs)
     hist = np.sum([f["stats"]["histogram"] for f in frames], axis=0) if frames else np.zeros(0)
+
     def mean(key: str) -> float:
         return float(np.mean([f["stats"][key] for f in frames])) if frames else 0.0
 
@@ -304,6 +363,8 @@ def render_turntable(
         "size": int(cfg.size),
         "samples": int(cfg.samples),
         "ambient_occlusion": bool(cfg.ambient_occlusion),
+        "outputs": list(outputs),
+        "exr_compression": compression,
         "frame_fill": FRAME_FILL,
         "threads": threads,
         "grid": {"resolution": int(grid.resolution), "voxel_size": float(grid.voxel_size),
@@ -313,6 +374,8 @@ def render_turntable(
                                        "total_queries_per_pixel", "wall_s", "mrays_per_s")},
         "histogram": hist.tolist(),
         "render_seconds": float(sum(f["stats"]["wall_s"] for f in frames)),
+        "seconds_framing": t_framed - t_start,
+        "seconds_encoding_after_tracing": encode_s,
         "total_seconds": time.perf_counter() - t_start,
         "per_frame": frames,
     }
@@ -320,20 +383,38 @@ def render_turntable(
     return report
 
 
-def _write_sheet_and_gif(out_dir: Path, thumbs: list[np.ndarray]) -> None:
+def _remove_stale(out_dir: Path, frames: int, outputs: tuple[str, ...]) -> None:
+    """Delete what an earlier render left that this one did not write: frames beyond
+    ``frames``, and the files of outputs not asked for."""
+    import re
+
+    pattern = re.compile(r"frame_(\d{3,})\.(png|exr)")
+    for p in out_dir.iterdir():
+        m = pattern.fullmatch(p.name)
+        if m and (int(m.group(1)) >= frames or m.group(2) not in outputs):
+            p.unlink()
+    for name, key in (("contact_sheet.png", "sheet"), ("turntable.gif", "gif"), ("queries_heatmap.png", "heatmap")):
+        if key not in outputs and (out_dir / name).exists():
+            (out_dir / name).unlink()
+
+
+def _write_sheet_and_gif(out_dir: Path, thumbs: list[np.ndarray], outputs: tuple[str, ...]) -> None:
+    """The contact sheet (half-size frames, ⌈√n⌉ columns) and the GIF of the same thumbnails,
+    quantized once to one palette taken from the sheet (no per-frame palette search)."""
     from PIL import Image
 
-    if not thumbs:
-        return
     cols = math.ceil(math.sqrt(len(thumbs)))
     rows = math.ceil(len(thumbs) / cols)
-    th = [Image.fromarray(t).resize((max(1, t.shape[1] // 2), max(1, t.shape[0] // 2))) for t in thumbs]
+    th = [Image.fromarray(t).reduce(2) if min(t.shape[:2]) >= 2 else Image.fromarray(t) for t in thumbs]
     w, h = th[0].size
     sheet = Image.new("RGB", (cols * w, rows * h))
     for i, im in enumerate(th):
         sheet.paste(im, ((i % cols) * w, (i // cols) * h))
-    with atomic_path(out_dir / "contact_sheet.png") as tmp:
-        sheet.save(tmp, format="PNG")
-    frames = [Image.fromarray(t) for t in thumbs]
-    with atomic_path(out_dir / "turntable.gif") as tmp:
-        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=80, loop=0)
+    if "sheet" in outputs:
+        with atomic_path(out_dir / "contact_sheet.png") as tmp:
+            sheet.save(tmp, format="PNG", compress_level=1)
+    if "gif" in outputs:
+        palette = sheet.quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+        frames = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in th]
+        with atomic_path(out_dir / "turntable.gif") as tmp:
+            frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=80, loop=0)

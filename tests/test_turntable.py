@@ -20,7 +20,8 @@ def grid():
 def test_turntable_outputs(tmp_path, grid):
     OpenImageIO = pytest.importorskip("OpenImageIO")
     calls = []
-    cfg = RenderConfig(frames=4, size=64, mode="frustum", ambient_occlusion=True)
+    cfg = RenderConfig(frames=4, size=64, mode="frustum", ambient_occlusion=True,
+                       outputs=("png", "exr", "sheet", "gif", "heatmap"))
     report = render_turntable(grid, tmp_path, cfg, threads=2, progress=lambda i, n: calls.append((i, n)))
     assert calls == [(1, 4), (2, 4), (3, 4), (4, 4)]
     for i in range(4):
@@ -40,6 +41,43 @@ def test_turntable_outputs(tmp_path, grid):
     z = px[..., names.index("Z")]
     assert np.isfinite(z).any() and np.isinf(z).any()
     assert report["means"]["pixel_queries_per_pixel"] > 0
+    # the GIF is the sheet's thumbnails (half size), one palette for every frame
+    from PIL import Image
+
+    with Image.open(tmp_path / "turntable.gif") as gif:
+        assert gif.n_frames == 4 and gif.size == (32, 32)
+        palettes = set()
+        for k in range(gif.n_frames):
+            gif.seek(k)
+            palettes.add(bytes(gif.getpalette() or b""))
+        assert len(palettes - {b""}) == 1  # frames without a local palette use the global one
+
+
+def test_default_outputs_and_stale_files(tmp_path, grid):
+    """The default outputs (PNG frames, sheet, GIF, heat map: no EXR) and a second render into
+    the same folder: frames it does not write, and outputs it was not asked for, are gone."""
+    big = RenderConfig(frames=5, size=32, outputs=("png", "exr", "sheet", "gif", "heatmap"))
+    render_turntable(grid, tmp_path, big, threads=1)
+    assert len(list(tmp_path.glob("frame_*.exr"))) == 5
+    render_turntable(grid, tmp_path, RenderConfig(frames=3, size=32), threads=1)
+    assert RenderConfig().outputs == ("png", "sheet", "gif", "heatmap")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "contact_sheet.png", "frame_000.png", "frame_001.png", "frame_002.png", "queries_heatmap.png",
+        "render.json", "turntable.gif"]
+    render_turntable(grid, tmp_path, RenderConfig(frames=2, size=32, outputs=("png",)), threads=1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frame_000.png", "frame_001.png", "render.json"]
+    with pytest.raises(ValueError, match="render.outputs"):
+        render_turntable(grid, tmp_path, RenderConfig(frames=1, size=32, outputs=("tiff",)), threads=1)
+
+
+def test_heatmap_colours_follow_inferno():
+    """The heat map's built-in colour map stays within 8/255 of matplotlib's inferno."""
+    matplotlib = pytest.importorskip("matplotlib")
+    from sdfbake.renderer.turntable import inferno
+
+    t = np.linspace(0.0, 1.0, 501)
+    ref = matplotlib.colormaps["inferno"](t)[:, :3] * 255
+    assert np.abs(inferno(t).astype(np.float64) - ref).max() <= 8
 
 
 def test_stored_bounds_cover_the_sphere(grid):

@@ -192,13 +192,37 @@ def test_panel_colour_bar_follows_the_heatmap():
 
 
 def test_cameras_are_the_turntables(good_dir):
+    from sdfbake.renderer.camera import framed_turntable
+    from sdfbake.renderer.turntable import FRAME_FILL, surface_hull
+
     render = json.loads((good_dir / "turntable" / "render.json").read_text())
     cams = val.cameras_from_render_json(render)
-    b = render["bounds"]
-    expect = turntable(b["center"], b["radius"], RENDER.frames, RENDER.elevation, RENDER.fov, RENDER.size)
+    grid = load_grid(good_dir / "sdf.safetensors")
+    expect = framed_turntable(surface_hull(grid), RENDER.frames, RENDER.elevation, RENDER.fov, RENDER.size,
+                              FRAME_FILL)
     assert len(cams) == RENDER.frames
     for a, e in zip(cams, expect, strict=True):
         np.testing.assert_allclose(a.rays()[1], e.rays()[1], atol=1e-12)
+
+
+def test_traced_frames_are_the_turntables_exr_frames(tmp_path):
+    """Validation traces our frames from the grid with render.json's cameras: the depth, normals
+    and masks are those of the turntable's EXR frames, bit for bit."""
+    from sdfbake.renderer.turntable import render_turntable
+
+    grid_path = tmp_path / "sdf.safetensors"
+    sparse = build_sparse(lambda p: np.linalg.norm(p - C, axis=1) - R, 64)
+    tensors, meta, _ = quantize(sparse, 8, WFC)
+    write_grid(grid_path, tensors, meta)
+    cfg = RenderConfig(frames=3, size=64, outputs=("exr",))
+    report = render_turntable(grid_path, tmp_path / "tt", cfg)
+    frames = val.TracedFrames(load_grid(grid_path), val.cameras_from_render_json(report), report["mode"])
+    for i in range(3):
+        exr = val.read_frame_exr(tmp_path / "tt" / f"frame_{i:03d}.exr")
+        traced = frames[i]
+        assert exr.hit.sum() > 100
+        assert np.array_equal(exr.hit, traced.hit) and np.array_equal(exr.depth, traced.depth)
+        assert np.array_equal(exr.normal, traced.normal)
 
 
 def test_good_grid_passes(good_dir):
