@@ -81,10 +81,13 @@ def validate_mesh(path: str | Path, V: np.ndarray, F: np.ndarray) -> None:
     if F.min() < 0:
         raise BakeError(path, STAGE, f"negative vertex index {int(F.min())} in a face")
     if F.max() >= len(V):
+        # OBJ counts vertices from 1, PLY and OFF from 0: say it the way the file does
+        first = 1 if str(path).lower().endswith(".obj") else 0
         raise BakeError(
             path,
             STAGE,
-            f"a face references missing vertex {int(F.max())} (the file has {len(V)} vertices)",
+            f"a face references missing vertex {int(F.max()) + first} (counted from {first}; "
+            f"the file has {len(V)} vertices)",
         )
     e1 = V[F[:, 1]] - V[F[:, 0]]  # (m, 3)
     e2 = V[F[:, 2]] - V[F[:, 0]]

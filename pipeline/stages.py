@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import logging
 import sys
@@ -22,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sdfbake.pipeline.atomic import atomic_path, sha256_file, write_bytes, write_json
+from sdfbake.pipeline.atomic import atomic_dir, atomic_path, sha256_file, write_bytes, write_json
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.workflow import STAGE_MARKERS
 
@@ -41,16 +40,25 @@ def record_failure(mesh_dir: Path, stage: str, source: str, problem: str, hint: 
     return 1
 
 
-def run_guarded(stage: str, mesh_dir: Path, source: str, body: Callable[[], None]) -> int:
-    """Run ``body``; on failure record ``error.json`` in ``mesh_dir`` and return 1."""
+def run_guarded(stage: str, mesh_dir: Path, source: str, body: Callable[[], None],
+                section: dict | None = None) -> int:
+    """Run ``body``; on failure record ``error.json`` in ``mesh_dir`` and return 1.
+
+    On success the stage's provenance record (config ``section`` and the upstream it read,
+    see :mod:`sdfbake.pipeline.freshness`) is written after its outputs.
+    """
+    from sdfbake.pipeline import freshness
+
     mesh_dir.mkdir(parents=True, exist_ok=True)
     sweep_temporaries(mesh_dir)  # a previous run may have been killed mid-write
     stale = mesh_dir / ERROR_FILE
     if stale.exists():
         stale.unlink()
+    upstream = freshness.begin(mesh_dir, stage, source)
     t0 = time.perf_counter()
     try:
         body()
+        freshness.finish(mesh_dir, stage, section or {}, upstream)
     except BakeError as exc:
         return record_failure(mesh_dir, stage, source, exc.problem, exc.hint, str(exc))
     except MemoryError:
@@ -64,13 +72,23 @@ def run_guarded(stage: str, mesh_dir: Path, source: str, body: Callable[[], None
 
 
 def sweep_temporaries(mesh_dir: Path) -> None:
-    """Remove what a killed atomic write left behind (``.<name>.<random>``, see atomic.py)."""
+    """Remove what a killed atomic write left behind: ``.<name>.<random>`` files and
+    ``.<name>.<random>.tmp|.old`` folders (see atomic.py)."""
+    import shutil
+
     if not mesh_dir.is_dir():
         return
-    for p in [mesh_dir, *(q for q in mesh_dir.rglob("*") if q.is_dir())]:
-        for f in p.iterdir():
-            if f.is_file() and f.name.startswith(".") and f.name.count(".") >= 2:
-                f.unlink(missing_ok=True)
+    for f in list(mesh_dir.rglob(".*")):
+        if f.name.count(".") < 2:
+            continue
+        if f.is_dir() and f.suffix in (".tmp", ".old"):
+            shutil.rmtree(f, ignore_errors=True)
+        elif f.is_file():
+            f.unlink(missing_ok=True)
+
+
+# how long a stopped stage's process session has to exit on SIGTERM before it is killed
+STOP_GRACE_S = 1.5
 
 
 def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
@@ -78,23 +96,39 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
     """Run one stage in a child process that is killed past ``timeout_s`` or ``mem_mb``.
 
     The child (with its worker processes) runs in its own session so the whole tree is
-    stopped; the stop is recorded in ``error.json`` like any other failure.
+    stopped; the stop is recorded in ``error.json`` like any other failure. When this process
+    receives SIGINT, SIGTERM or SIGHUP, the child's session gets SIGTERM (SIGKILL after
+    ``STOP_GRACE_S``), what it was writing is swept, nothing is recorded, and 128 + the signal
+    number is returned: an interrupted stage is unfinished, not failed.
     """
     import os
     import signal
     import subprocess
+    import threading
 
     import psutil
 
     cmd = [sys.executable, "-m", "sdfbake.pipeline.stages", stage, "--src", src,
            "--out-dir", str(d), "--cfg", json.dumps(section), "--threads", str(threads)]
+    stop: list[int] = []
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, lambda signum, frame: stop.append(signum))
     out = open(log_file, "ab") if log_file else None
     t0 = time.monotonic()
+    child = None
     try:
         child = subprocess.Popen(cmd, start_new_session=True, stdout=out, stderr=out)
         problem = None
         while child.poll() is None:
-            time.sleep(0.2)
+            if stop:
+                _stop_session(child, STOP_GRACE_S)
+                sweep_temporaries(d)
+                log.warning("%s: stage %s stopped by %s", d.name, stage,
+                            signal.Signals(stop[0]).name)
+                return 128 + stop[0]
+            time.sleep(0.1)
             try:
                 tree = [psutil.Process(child.pid), *psutil.Process(child.pid).children(recursive=True)]
                 rss = sum(p.memory_info().rss for p in tree) / 2**20
@@ -109,14 +143,46 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
                 child.wait()
                 sweep_temporaries(d)
                 return record_failure(d, stage, src, problem, "raise limits.* or lower sdf.resolution")
+        if stop:  # the child ended while the stop was on its way
+            sweep_temporaries(d)
+            return 128 + stop[0]
         if child.returncode < 0 and not (d / ERROR_FILE).exists():  # died by a signal
             sweep_temporaries(d)
             name = signal.Signals(-child.returncode).name
             return record_failure(d, stage, src, f"crashed ({name})", "see the stage log")
         return child.returncode
     finally:
+        if child is not None and child.poll() is None:  # an exception on the way out
+            _stop_session(child, 0)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if out:
             out.close()
+
+
+def _stop_session(child: Any, grace_s: float) -> None:
+    """SIGTERM to the child's whole session (its workers too), SIGKILL after ``grace_s``."""
+    import os
+    import signal
+    import subprocess
+
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, None)):
+        if sig == signal.SIGTERM and grace_s <= 0:
+            continue
+        try:
+            os.killpg(child.pid, sig)
+        except ProcessLookupError:
+            pass
+        try:
+            child.wait(wait_s)
+        except subprocess.TimeoutExpired:
+            continue
+        break
+    # workers that outlived their leader still carry its process group
+    try:
+        os.killpg(child.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
 
 
 # ---- sparse exact SDF on disk (the hand-over between the sdf and tile stages) -----------------
@@ -216,14 +282,19 @@ def stage_turntable(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import RenderConfig
     from sdfbake.renderer.turntable import render_turntable
 
-    render_turntable(d / "sdf.safetensors", d / "turntable", RenderConfig(**section),
-                     threads=threads, progress=_progress("turntable"))
+    # the whole folder is replaced: a re-render with fewer frames keeps none of the old ones
+    with atomic_dir(d / "turntable") as tmp:
+        render_turntable(d / "sdf.safetensors", tmp, RenderConfig(**section),
+                         threads=threads, progress=_progress("turntable"))
 
 
 def stage_validate(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import ValidateConfig
     from sdfbake.pipeline.validate import main_validate
 
+    import shutil
+
+    shutil.rmtree(d / "validation", ignore_errors=True)  # no diff images of an older turntable
     main_validate(d, ValidateConfig(**section), source=src, threads=threads)
 
 
@@ -239,42 +310,34 @@ ORDER = list(STAGES)
 
 
 def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threads: int) -> dict:
-    """Every stage of one mesh up to ``stop_after``, skipping those already complete for this
-    config (a shard job after a crash redoes only what was unfinished). Returns a status dict."""
+    """Every stage of one mesh up to ``stop_after``, skipping those whose outputs are current
+    (:mod:`sdfbake.pipeline.freshness`: a shard job after a crash redoes only what was
+    unfinished). Returns a status dict. A stop by a signal ends the process (exit 128 + n)."""
+    from sdfbake.pipeline import freshness
     from sdfbake.pipeline.config import from_dict
 
     cfg = from_dict(config, "config")  # once per mesh: the limits of every stage
-    key = config_key(config)
-    stamps = d / ".stages"
     log_dir = d / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
+    freshness.prune_stale(d, config, src, stop_after)
     for stage in ORDER[: ORDER.index(stop_after) + 1]:
-        fn, section, marker = STAGES[stage]
-        stamp = stamps / f"{stage}.key"
-        done = (d / marker).exists() and stamp.exists() and stamp.read_text() == key
-        # the sdf → tile hand-over is temporary: a finished tile needs no sdf_exact.npz
+        section = config.get(STAGES[stage][1], {})
+        current = freshness.current_stages(d, config, src)
+        done = stage in current
+        # the sdf → tile hand-over is temporary: a current tile needs no sdf_exact.npz
         if stage == "sdf" and done and not (d / "sdf_exact.npz").exists():
-            done = (d / "bake.json").exists() and (stamps / "tile.key").exists() and \
-                (stamps / "tile.key").read_text() == key
+            done = "tile" in current
         if done:
             continue
-        rc = run_supervised(stage, src, d, config.get(section, {}), threads,
+        rc = run_supervised(stage, src, d, section, threads,
                             *cfg.stage_limits(stage), log_file=log_dir / f"{stage}.log")
+        if rc >= 128:
+            raise SystemExit(rc)
         if rc != 0:
             return {"name": name, "status": "failed", "stage": stage}
-        stamps.mkdir(exist_ok=True)
-        write_bytes(stamp, key.encode())
-        # a stage that reran invalidates what follows
-        for later in ORDER[ORDER.index(stage) + 1:]:
-            (stamps / f"{later}.key").unlink(missing_ok=True)
     if ORDER.index(stop_after) >= ORDER.index("tile"):
         (d / "sdf_exact.npz").unlink(missing_ok=True)
     return {"name": name, "status": "ok"}
-
-
-def config_key(config: dict) -> str:
-    stable = {k: v for k, v in config.items() if k not in ("inputs", "output", "stop_after")}
-    return hashlib.sha256(json.dumps(stable, sort_keys=True).encode()).hexdigest()
 
 
 def run_shard(shard_file: Path, config_file: Path, out: Path, threads: int) -> int:
@@ -335,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         return run_supervised(args.command, args.src, args.out_dir, section, args.threads,
                               args.timeout_s, args.mem_mb)
     return run_guarded(args.command, args.out_dir, args.src,
-                       lambda: fn(args.src, args.out_dir, section, args.threads))
+                       lambda: fn(args.src, args.out_dir, section, args.threads), section)
 
 
 if __name__ == "__main__":

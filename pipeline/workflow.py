@@ -78,7 +78,14 @@ def read_json(path: Path) -> dict[str, Any] | None:
 
 
 def summary_row(name: str, source: str | Path, mesh_dir: Path,
-                stop_after: str = "validate") -> dict[str, Any]:
+                stop_after: str = "validate", interrupted: bool = False) -> dict[str, Any]:
+    """One mesh's summary.csv row from the JSON files in ``mesh_dir``.
+
+    ``status`` is ``ok`` / ``invalid`` (validated: passed / not), ``stopped after <stage>``
+    (went through every stage up to ``stop_after`` < validate), ``failed`` (``failed_stage`` and
+    ``reason`` say where and why), ``interrupted`` (the bake was stopped before this mesh
+    finished) or ``incomplete`` (not finished for another reason).
+    """
     row: dict[str, Any] = {c: "" for c in SUMMARY_COLUMNS}
     row.update(name=name, source=str(source))
     err = read_json(mesh_dir / "error.json")
@@ -121,19 +128,27 @@ def summary_row(name: str, source: str | Path, mesh_dir: Path,
     finished = (mesh_dir / STAGE_MARKERS[stop_after]).exists()
     if err:
         row.update(status="failed", failed_stage=err.get("stage", ""), reason=err.get("message", ""))
-    elif bake and finished:
-        row["status"] = "ok" if not validation or validation.get("passed") else "invalid"
-        if validation and not validation.get("passed"):
+    elif finished and stop_after != "validate":
+        row["status"] = f"stopped after {stop_after}"
+    elif finished:
+        row["status"] = "ok" if validation.get("passed") else "invalid"
+        if not validation.get("passed"):
             row["reason"] = "; ".join(validation.get("reasons", []))
+    elif interrupted:
+        row.update(status="interrupted",
+                   reason="the bake was interrupted first; the same command resumes it")
     else:
-        row.update(status="incomplete", reason="not finished (interrupted, or stopped earlier)")
+        row.update(status="incomplete", reason="not finished (see the stage logs)")
     return row
 
 
-def write_summary(out_dir: str | Path, sources: dict[str, Path], stop_after: str = "validate") -> Path:
-    """``<out_dir>/summary.csv``: one row a mesh, the failed ones with their reason."""
+def write_summary(out_dir: str | Path, sources: dict[str, Path], stop_after: str = "validate",
+                  interrupted: bool = False) -> Path:
+    """``<out_dir>/summary.csv``: one row a mesh (``name`` ↔ ``source``), the failed ones with
+    their reason (see :func:`summary_row`)."""
     out_dir = Path(out_dir)
-    rows = [summary_row(name, src, out_dir / name, stop_after) for name, src in sorted(sources.items())]
+    rows = [summary_row(name, src, out_dir / name, stop_after, interrupted)
+            for name, src in sorted(sources.items())]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS)
     w.writeheader()
@@ -142,6 +157,29 @@ def write_summary(out_dir: str | Path, sources: dict[str, Path], stop_after: str
     write_bytes(path, buf.getvalue().encode())
     failed = [r for r in rows if r["status"] != "ok"]
     log.info("summary: %d meshes, %d not ok → %s", len(rows), len(failed), path)
+    return path
+
+
+def finish_batch(out_dir: str | Path, sources: dict[str, Path], config: dict[str, Any],
+                 interrupted: bool = False) -> Path:
+    """Remove stale stage outputs (:func:`sdfbake.pipeline.freshness.prune_stale`), then write
+    ``summary.csv`` and ``report.html`` from what is left; returns the summary's path.
+
+    ``config`` is the batch's config with its defaults filled in (what the stages received).
+    """
+    from sdfbake.pipeline.freshness import prune_stale
+
+    out_dir = Path(out_dir)
+    stop_after = config.get("stop_after", "validate")
+    for name, src in sources.items():
+        prune_stale(out_dir / name, config, src, stop_after)
+    path = write_summary(out_dir, sources, stop_after, interrupted)
+    try:
+        from sdfbake.pipeline.report import write_report
+
+        write_report(out_dir, sources, stop_after)
+    except Exception as exc:  # the report must never hide the summary
+        log.warning("report not written: %s", exc)
     return path
 
 

@@ -242,7 +242,7 @@ def check_case(result: dict[str, Any]) -> list[str]:
     if result["seconds"] > MAX_CASE_SECONDS:
         problems.append(f"took {result['seconds']:.0f} s (limit {MAX_CASE_SECONDS:.0f} s)")
     # never a temporary file, whatever happened
-    temps = [p.relative_to(d).as_posix() for p in d.rglob(".*") if p.name != ".stages"]
+    temps = [p.relative_to(d).as_posix() for p in d.rglob(".*")]
     if temps:
         problems.append(f"temporary files left: {temps}")
     if status["status"] == "ok":
@@ -308,14 +308,14 @@ def _check_error(case: Case, result: dict[str, Any]) -> list[str]:
     order = list(STAGE_OUTPUTS)
     for stage in order[: order.index(failed)] if failed in order else []:
         allowed |= STAGE_OUTPUTS[stage]
-    left = {p.name for p in d.iterdir()} - allowed - {".stages"}
+    left = {p.name for p in d.iterdir()} - allowed - {"provenance"}
     if left:
         problems.append(f"half-written outputs left: {sorted(left)}")
-    stamps = d / ".stages"
-    if stamps.exists():
-        done = {p.stem for p in stamps.iterdir()}
+    records = d / "provenance"
+    if records.exists():
+        done = {p.stem for p in records.iterdir()}
         if failed in done or not done <= set(order[: order.index(failed)] if failed in order else []):
-            problems.append(f"stage stamps of unfinished stages left: {sorted(done)}")
+            problems.append(f"provenance records of unfinished stages left: {sorted(done)}")
     return problems
 
 

@@ -17,7 +17,7 @@ SHARDED = SHARD_SIZE > 1
 STAGE_OUTPUT = wf.STAGE_MARKERS
 
 wildcard_constraints:
-    name="[A-Za-z0-9._-]+",
+    name=r"[\w.-]+",  # sources.safe_name: Unicode letters and digits, "_", ".", "-"
 
 
 def mesh_dir(name):
@@ -56,10 +56,4 @@ def stage_cmd(stage):
 
 
 def finish_batch():
-    wf.write_summary(OUT, SOURCES, CFG.stop_after)
-    try:
-        from sdfbake.pipeline.report import write_report
-
-        write_report(OUT, SOURCES, CFG.stop_after)
-    except Exception as exc:  # the report must never hide the summary
-        print(f"sdfbake: report not written: {exc}", file=sys.stderr)
+    wf.finish_batch(OUT, SOURCES, config)

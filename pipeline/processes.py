@@ -1,0 +1,85 @@
+"""Every process a bake started, found and stopped: the CLI's side of Ctrl-C and SIGTERM.
+
+The stage supervisors put each stage in its own session (so a memory or time limit stops the
+stage with its workers), which also hides those sessions from a terminal's Ctrl-C and from a
+signal to the CLI's process group. The CLI therefore makes itself a *child subreaper*
+(Linux ``PR_SET_CHILD_SUBREAPER``): a process of the bake whose parent died is re-parented to
+the CLI instead of to init, so :func:`descendants` still sees the whole tree, whatever died
+first.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import os
+import signal
+import time
+
+import psutil
+
+log = logging.getLogger("sdfbake.processes")
+
+PR_SET_CHILD_SUBREAPER = 36
+
+
+def become_subreaper() -> bool:
+    """Adopt the orphaned descendants of this process (Linux only); False where unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def descendants() -> list[psutil.Process]:
+    """Every live process below this one (children, grandchildren, adopted orphans)."""
+    try:
+        return [p for p in psutil.Process().children(recursive=True) if p.is_running()
+                and p.status() != psutil.STATUS_ZOMBIE]
+    except psutil.Error:
+        return []
+
+
+def reap_orphans() -> None:
+    """Collect the exit status of adopted orphans so none stays a zombie."""
+    while True:
+        try:
+            pid, _ = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            return
+
+
+def signal_all(sig: int, processes: list[psutil.Process]) -> None:
+    for p in processes:
+        with contextlib.suppress(psutil.Error):
+            p.send_signal(sig)
+
+
+def stop_tree(first: list[psutil.Process], grace_s: float, hard: bool = False) -> list[int]:
+    """Stop ``first`` (the processes to ask politely), then everything left below this process.
+
+    ``first`` gets SIGTERM (SIGKILL when ``hard``); after ``grace_s`` every remaining
+    descendant gets SIGKILL, repeatedly, until none is left; exit statuses are collected on the
+    way (a ``Popen`` among them then reads 0). Returns the pids still alive (empty on success).
+    """
+    signal_all(signal.SIGKILL if hard else signal.SIGTERM, first)
+    deadline = time.monotonic() + (0 if hard else grace_s)
+    while time.monotonic() < deadline and descendants():
+        time.sleep(0.05)
+        reap_orphans()
+    for _ in range(100):
+        left = descendants()
+        if not left:
+            break
+        signal_all(signal.SIGKILL, left)
+        time.sleep(0.05)
+        reap_orphans()
+    reap_orphans()
+    left = descendants()
+    if left:
+        log.warning("processes still running after the stop: %s", [p.pid for p in left])
+    return [p.pid for p in left]
