@@ -16,6 +16,7 @@ import logging
 import os
 import signal
 import time
+from collections.abc import Callable
 
 import psutil
 
@@ -59,16 +60,18 @@ def signal_all(sig: int, processes: list[psutil.Process]) -> None:
             p.send_signal(sig)
 
 
-def stop_tree(first: list[psutil.Process], grace_s: float, hard: bool = False) -> list[int]:
+def stop_tree(first: list[psutil.Process], grace_s: float, hard: bool = False,
+              hurry: Callable[[], bool] = lambda: False) -> list[int]:
     """Stop ``first`` (the processes to ask politely), then everything left below this process.
 
     ``first`` gets SIGTERM (SIGKILL when ``hard``); after ``grace_s`` every remaining
     descendant gets SIGKILL, repeatedly, until none is left; exit statuses are collected on the
-    way (a ``Popen`` among them then reads 0). Returns the pids still alive (empty on success).
+    way (a ``Popen`` among them then reads 0). ``hurry()`` turning true ends the grace early
+    (a second Ctrl-C). Returns the pids still alive (empty on success).
     """
     signal_all(signal.SIGKILL if hard else signal.SIGTERM, first)
     deadline = time.monotonic() + (0 if hard else grace_s)
-    while time.monotonic() < deadline and descendants():
+    while time.monotonic() < deadline and descendants() and not hurry():
         time.sleep(0.05)
         reap_orphans()
     for _ in range(100):

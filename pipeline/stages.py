@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sdfbake.pipeline.atomic import atomic_dir, atomic_path, sha256_file, write_bytes, write_json
+from sdfbake.pipeline.atomic import atomic_dir, atomic_path, sha256_file, write_json
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.workflow import STAGE_MARKERS
 
@@ -289,10 +289,10 @@ def stage_turntable(src: str, d: Path, section: dict, threads: int) -> None:
 
 
 def stage_validate(src: str, d: Path, section: dict, threads: int) -> None:
+    import shutil
+
     from sdfbake.pipeline.config import ValidateConfig
     from sdfbake.pipeline.validate import main_validate
-
-    import shutil
 
     shutil.rmtree(d / "validation", ignore_errors=True)  # no diff images of an older turntable
     main_validate(d, ValidateConfig(**section), source=src, threads=threads)

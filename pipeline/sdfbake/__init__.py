@@ -2,10 +2,25 @@
 
 from importlib.metadata import PackageNotFoundError, version
 
+
+def _source_version() -> str:
+    """The version in the source checkout's pyproject.toml (a development overlay has no
+    installed metadata)."""
+    import re
+    from pathlib import Path
+
+    try:
+        text = (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()
+    except OSError:
+        return "0.0.0"
+    found = re.search(r'^version = "([^"]+)"', text, re.MULTILINE)
+    return found.group(1) if found else "0.0.0"
+
+
 try:
     __version__ = version("sdfbake")
 except PackageNotFoundError:  # running from a source tree without an install
-    __version__ = "0.0.0"
+    __version__ = _source_version()
 
 
 def load_grid(path, verify=True):
