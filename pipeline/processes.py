@@ -34,6 +34,18 @@ def become_subreaper() -> bool:
         return False
 
 
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """``preexec_fn`` of a stage process: SIGKILL it when its supervisor dies, even by SIGKILL
+    (Linux only; elsewhere nothing happens)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
 def descendants() -> list[psutil.Process]:
     """Every live process below this one (children, grandchildren, adopted orphans)."""
     try:

@@ -119,7 +119,10 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
     t0 = time.monotonic()
     child = None
     try:
-        child = subprocess.Popen(cmd, start_new_session=True, stdout=out, stderr=out)
+        from sdfbake.pipeline.processes import die_with_parent
+
+        child = subprocess.Popen(cmd, start_new_session=True, stdout=out, stderr=out,
+                                 preexec_fn=die_with_parent)
         problem = None
         while child.poll() is None:
             if stop:

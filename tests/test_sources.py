@@ -22,7 +22,7 @@ def test_files_folders_globs_manifests(tmp_path):
     manifest.write_text(f"# a comment\n{c}\n\n")
     got = resolve_inputs([str(a), str(tmp_path / "b"), str(tmp_path / "*" / "*.obj"), str(manifest)])
     assert [s.path for s in got] == [a, b, c]  # duplicates dropped, order kept
-    assert [s.name for s in got] == ["mesh_obj", "mesh_ply", "other"]
+    assert [s.name for s in got] == ["a_mesh", "b_mesh", "other"]  # parent folders tell apart
 
 
 def test_package_files_are_found_not_downloaded():

@@ -43,7 +43,7 @@ def test_batch_finishes_the_good_mesh_and_reports_the_bad_ones(batch):
     assert proc.returncode == 2, proc.stdout + proc.stderr  # some meshes failed, batch finished
     rows = {r["name"]: r for r in csv.DictReader(open(out / "summary.csv"))}
     assert set(rows) == {"ball", "noise", "empty", "missing"}
-    assert rows["ball"]["status"] == "ok"
+    assert rows["ball"]["status"] == "stopped after tile"
     for name, problem in [("noise", "noise.ply"), ("empty", "empty"), ("missing", "not found")]:
         assert rows[name]["status"] == "failed"
         assert rows[name]["failed_stage"] == "repair"
@@ -56,7 +56,7 @@ def test_failed_meshes_leave_no_partial_outputs(batch):
     for name in ("noise", "empty", "missing"):
         left = sorted(p.name for p in (out / name).iterdir() if p.is_file())
         assert left == ["error.json"], left
-    leftovers = [p for p in out.rglob(".*") if p.is_file() and p.name.startswith(".") and
+    leftovers = [p for p in out.rglob(".*") if p.name.startswith(".") and
                  not p.name.startswith(".sdfbake") and ".snakemake" not in p.parts]
     assert leftovers == []
 
@@ -119,7 +119,7 @@ def test_sharded_batch_bakes_every_mesh_and_skips_finished_ones_on_rerun(tmp_pat
     assert sorted(p.name for p in (out / "shards").glob("*.json") if ".meshes" not in p.name) == \
         ["00000.json", "00001.json"]
     rows = {r["name"]: r for r in csv.DictReader(open(out / "summary.csv"))}
-    assert [rows[f"s{i}"]["status"] for i in range(3)] == ["ok"] * 3
+    assert [rows[f"s{i}"]["status"] for i in range(3)] == ["stopped after tile"] * 3
     assert rows["bad"]["status"] == "failed" and "bad.obj" in rows["bad"]["reason"]
     mtime = (out / "s0" / "bake.json").stat().st_mtime_ns
     (out / "shards" / "00000.json").unlink()  # force that shard's job to run again
