@@ -129,6 +129,8 @@ def _report_bake(result, out: Path, quiet: bool) -> int:
     """Print the final table and the paths; return the exit code (see ``EXIT_CODES``)."""
     import csv
 
+    from sdfbake.pipeline.progress import shown_path
+
     rows = list(csv.DictReader(open(out / "summary.csv", encoding="utf-8")))
     by_status: dict[str, list[str]] = {}
     for r in rows:
@@ -142,17 +144,17 @@ def _report_bake(result, out: Path, quiet: bool) -> int:
         if r["status"] in ("ok",) or r["status"].startswith("stopped after"):
             if quiet:
                 continue
-            print(f"  {r['name']:<24} {r['status']:<20} {r['source']}")
+            print(f"  {r['name']:<24} {r['status']:<20} {shown_path(r['source'])}")
         else:
             stage = f" in {r['failed_stage']}" if r["failed_stage"] else ""
             print(f"  {r['name']:<24} {r['status'] + stage:<20} {r['reason']}")
     if result.engine_error:
         print(f"sdfbake: error: {result.engine_error}", file=sys.stderr)
     if not quiet:
-        print(f"summary: {out / 'summary.csv'}")
+        print(f"summary: {shown_path(out / 'summary.csv')}")
         if (out / "report.html").exists():
-            print(f"report:  {out / 'report.html'}")
-        print(f"log:     {result.log_path}")
+            print(f"report:  {shown_path(out / 'report.html')}")
+        print(f"log:     {shown_path(result.log_path)}")
     if result.interrupted:
         return 130 if result.interrupted == "SIGINT" else 143
     finished = {"ok", "invalid"} | {k for k in by_status if k.startswith("stopped after")}

@@ -80,6 +80,17 @@ def scan(out_dir: Path, names: list[str], stop_after: str, since: float,
     return state
 
 
+def shown_path(path: str | Path) -> str:
+    """``path`` relative to the working folder when it lies inside it, else as it is."""
+    import os
+
+    p = Path(path)
+    try:
+        return str(p.relative_to(Path.cwd()))
+    except ValueError:
+        return os.fspath(p)
+
+
 def _clock(seconds: float) -> str:
     seconds = int(seconds)
     return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}" if seconds >= 3600 \
@@ -122,7 +133,7 @@ class LineView:
                 self.seen_failed.add(n)
                 stage, message = state.failed[n]
                 self._say(f"{n}: FAILED in {stage}: {message} "
-                          f"(log: {self.out_dir / n / 'logs' / f'{stage}.log'})")
+                          f"(log: {shown_path(self.out_dir / n / 'logs' / f'{stage}.log')})")
 
     def stop(self) -> None:
         pass
@@ -170,7 +181,7 @@ class LiveView(LineView):
 
         elapsed = time.monotonic() - self.t0
         eta = eta_seconds(state, self.done_at_start, elapsed)
-        head = Text(f"{len(state.names)} meshes → {self.out_dir}   elapsed {_clock(elapsed)}"
+        head = Text(f"{len(state.names)} meshes → {shown_path(self.out_dir)}   elapsed {_clock(elapsed)}"
                     f"   ETA {_clock(eta) if eta is not None else '–'}"
                     f"   failed {len(state.failed)}", style="bold")
         bars = Table.grid(padding=(0, 1))
