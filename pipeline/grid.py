@@ -668,13 +668,37 @@ class Grid:
         )
 
 
+def _baked_domain(grid: Grid) -> tuple[int, np.ndarray, np.ndarray, float] | None:
+    """For a ``.vdb`` that sdfbake wrote: the baked (resolution, lo, hi, band voxels) its
+    metadata records. The reader lays a VDB out on the lattice its active voxels need (padded,
+    another origin), and its band is the far bound below the background; the numbers a user
+    compares with the ``.safetensors`` grid are the recorded ones."""
+    if grid.path.suffix.lower() != ".vdb":
+        return None
+    from sdfbake.renderer.vdb import inspect_vdb
+
+    try:
+        m = inspect_vdb(grid.path)["metadata"]
+        if m.get("format") != "sdfbake-grid":
+            return None
+        n = int(m["resolution"])
+        origin = np.array(json.loads(m["origin"]), dtype=np.float64)
+        h = float(m["voxel_size"])
+        return n, origin, origin + n * h, float(m["band_voxels"])
+    except (KeyError, ValueError, TypeError, RuntimeError):
+        return None
+
+
 def info_text(grid: Grid) -> str:
     """The text of ``sdfbake info FILE``: geometry, storage and errors of a grid."""
     n = grid.resolution
     lo, hi = grid.bounds
     size = grid.path.stat().st_size
     stored = grid.n_bricks * BRICK**3
-    meta = grid.metadata
+    meta = dict(grid.metadata)
+    baked = _baked_domain(grid)
+    if baked is not None:
+        n, lo, hi, meta["band_voxels"] = baked
 
     def vec(v: Any) -> str:
         return "(" + ", ".join(f"{x:.6g}" for x in v) + ")"

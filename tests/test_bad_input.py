@@ -57,7 +57,7 @@ CASES = {
     "absurd.obj": (_obj1(V_BOX * 1e16, F_BOX + 1), "absurd coordinates", "load"),
     "missing_vertex.obj": (
         _obj1(V_BOX, np.vstack([F_BOX + 1, [[1, 2, 99]]])),
-        "missing vertex 99 (counted from 1",
+        r"missing vertex 99 \(counted from 1",
         "load",
     ),
     "missing_vertex.ply": (

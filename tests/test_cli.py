@@ -425,3 +425,17 @@ def test_the_live_view_draws_bars_running_meshes_and_failures(tmp_path):
     out = lines.getvalue()
     assert "a: repair done (2/3)" in out and "c: FAILED in repair" in out
     assert "\x1b[" not in out
+
+
+@pytest.mark.slow
+def test_info_on_the_vdb_shows_the_baked_domain_and_band(rebaked, tmp_path):
+    out, _, _ = rebaked
+    d = out / "ball"
+    texts = [_sdfbake("info", str(d / f), cwd=tmp_path).stdout for f in ("sdf.safetensors", "sdf.vdb")]
+
+    def lines(text: str) -> list[str]:
+        return [ln.split("(")[0] if ln.startswith("bricks") else ln for ln in text.splitlines()
+                if ln.startswith(("resolution", "world bounds", "voxel size"))] + \
+            [ln.split(", band")[1] for ln in text.splitlines() if ", band" in ln]
+
+    assert lines(texts[0]) == lines(texts[1]) and "72³" in texts[1] and "±3 voxels" in texts[1]
