@@ -382,7 +382,7 @@ def test_no_engine_error_blocks_on_the_terminal_one_line_per_failed_mesh(failing
         assert noise not in proc.stderr + proc.stdout
     failed = [ln for ln in proc.stdout.splitlines() if "missing" in ln and "FAILED" in ln]
     assert len(failed) == 1 and "not found" in failed[0].lower()
-    assert str(out / "missing" / "logs" / "repair.log") in failed[0]
+    assert "(log: out/missing/logs/repair.log)" in failed[0]  # relative to where the user stands
     assert "good: sdf done" in proc.stdout  # plain lines, not a terminal
     log = (out / "logs" / "snakemake.log").read_text()
     assert "rule repair" in log or "localrule" in log or "repair" in log
