@@ -3,6 +3,7 @@
     sdfbake bake INPUT... -o OUT [--config F] [-j N] [--until STAGE] [--resolution N]
     sdfbake info FILE
     sdfbake render GRID [-o DIR] [--frames 36] [--size 512] [--elevation 20] [--mode frustum|pixel]
+                        [--samples 1|4] [--no-ao] [--outputs png,exr,sheet,gif,heatmap]
     sdfbake validate RESULT_DIR...
     sdfbake inspect RESULT_DIR_OR_GRID [--screenshot out.png]
 
@@ -185,7 +186,10 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     base = load_config(args.config).render if args.config else RenderConfig()
     changes = {k: v for k, v in (("frames", args.frames), ("size", args.size),
-                                 ("elevation", args.elevation), ("mode", args.mode)) if v is not None}
+                                 ("elevation", args.elevation), ("mode", args.mode),
+                                 ("samples", args.samples), ("outputs", args.outputs)) if v is not None}
+    if args.no_ao:
+        changes["ambient_occlusion"] = False
     cfg = dataclasses.replace(base, **changes)
     grid = Path(args.grid)
     if not grid.is_file():
@@ -233,6 +237,22 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     if shot:
         print(shot)
     return 0
+
+
+def _turntable_outputs() -> list[str]:
+    from sdfbake.pipeline.config import load_schema
+
+    return load_schema()["properties"]["render"]["properties"]["outputs"]["items"]["enum"]
+
+
+def _outputs(text: str) -> tuple[str, ...]:
+    """An argparse type: a comma-separated list of turntable outputs (the schema's choices)."""
+    allowed = _turntable_outputs()
+    items = tuple(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
+    bad = [t for t in items if t not in allowed]
+    if bad:
+        raise argparse.ArgumentTypeError(f"{bad[0]!r}: not an output (choose from {', '.join(allowed)})")
+    return items
 
 
 def _schema_value(key: str, kind: type = int) -> Any:
@@ -369,6 +389,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"camera elevation, degrees (default: {rd.elevation:g})")
     r.add_argument("--mode", choices=["frustum", "pixel"],
                    help=f"frustum (cone) tracing or one ray a pixel (default: {rd.mode})")
+    r.add_argument("--samples", type=int, choices=[1, 4],
+                   help=f"anti-aliasing: rotated-grid samples on edge pixels (default: {rd.samples})")
+    r.add_argument("--no-ao", action="store_true", help="no ambient occlusion (default: on)")
+    r.add_argument("--outputs", type=_outputs, metavar="LIST",
+                   help=f"comma-separated, from {','.join(_turntable_outputs())} "
+                        f"(default: {','.join(rd.outputs)})")
     r.add_argument("--threads", type=_int_at_least(0, " (0 = all cores)"), default=0, metavar="N",
                    help="render threads (default: 0, all cores)")
     r.set_defaults(func=cmd_render)

@@ -92,6 +92,7 @@ class ValidateConfig:
     max_field_error_voxels: float = 0.5
     max_sign_error_rate: float = 0.001
     samples: int = 20000
+    frames: int = 12
 
 
 @dataclass(frozen=True)

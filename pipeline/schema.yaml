@@ -234,3 +234,8 @@ properties:
         type: integer
         minimum: 100
         default: 20000
+      frames:
+        description: "Turntable frames compared with the reference renders, evenly spaced from frame 0 (0: all). On the demo set 12, 8, 6 or 4 of 24 give the same verdicts as all 24 (bench/results/validate.md)."
+        type: integer
+        minimum: 0
+        default: 12

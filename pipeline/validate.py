@@ -4,7 +4,8 @@ Two families of checks, both in **world units** (reported in voxels = world / ``
 
 - *Renders.* The repaired mesh (``repaired.ply`` is in the canonical frame; ``world_from_canonical``
   maps it to world) is ray cast by Embree (embreex) with exactly the turntable's cameras
-  (``turntable/render.json`` → :class:`sdfbake.renderer.camera.Camera`, ``Camera.rays()``), and
+  (``turntable/render.json`` → :class:`sdfbake.renderer.camera.Camera`; its rays from the
+  tracer's own camera code, :func:`camera_rays`), and
   each of our frames (traced from the grid with those cameras: hit mask, depth ``t`` along the
   unit ray, normal — what the turntable's frames hold) is compared with it: silhouette IoU,
   depth error where both hit, normal angle error.
@@ -95,6 +96,16 @@ class ReferenceCaster:
         return Frame(hit.reshape(h, w), depth.reshape(h, w), normal.reshape(h, w, 3))
 
 
+def camera_rays(camera: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's pixel-centre rays from the tracer's camera code (``_core.camera_rays``, the
+    same maths as ``Camera.rays()``, in C++): origins and unit directions, (H, W, 3) float32."""
+    from sdfbake.renderer import _core
+
+    return _core.camera_rays(tuple(map(float, camera.eye)), tuple(map(float, camera.target)),
+                             tuple(map(float, camera.up)), float(camera.fov_deg), int(camera.width),
+                             int(camera.height), bool(camera.orthographic), float(camera.ortho_height))
+
+
 def orient_toward(normals: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     """Unit normals (n, 3), flipped to face against the ray directions (n, 3) (toward the camera).
     Zero normals stay zero."""
@@ -139,10 +150,10 @@ def compare_frame(ours: Frame, ref: Frame, dirs: np.ndarray, voxel_size: float) 
 def diff_heatmap(err_voxels: np.ndarray, both: np.ndarray, mismatch: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8: depth error through 'inferno' (saturating at DIFF_CLIP_VOXELS) where both
     hit, cyan where only one hits, black elsewhere."""
-    from matplotlib import colormaps
+    from sdfbake.renderer.turntable import inferno
 
     rgb = np.zeros(err_voxels.shape + (3,), dtype=np.uint8)
-    lut = (colormaps["inferno"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
+    lut = inferno(np.linspace(0.0, 1.0, 256))  # the tracer's query heat map's colours
     idx = np.clip(err_voxels / DIFF_CLIP_VOXELS * 255, 0, 255).astype(np.int64)
     # a small floor so a perfect hit is still visibly "hit" (dark purple, not background black)
     rgb[both] = lut[np.maximum(idx[both], 24)]
@@ -194,8 +205,10 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generato
 
 def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Signed distance (n,) of points (n, 3) to the mesh V (m, 3), F: the magnitude is libigl's
-    exact point–triangle distance, the sign the exact generalized winding number (inside where
-    w > 1/2), negative inside.
+    exact point–triangle distance, the sign the generalized winding number (inside where
+    w > 1/2), negative inside. w is libigl's fast winding number (Barill et al.; its own tree,
+    independent of the bake's), and libigl's exact sum wherever that is within 0.3 of 1/2: the
+    fast one's error is ~1e-3 (0.003 at most on the bunny), 8× cheaper than the exact sum.
 
     Not ``igl.signed_distance``: with winding-number signs it returns ``w · |d|`` (w unclamped:
     3 where a repaired mesh overlaps itself three times), and its pseudonormal sign assumes a
@@ -207,7 +220,10 @@ def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> n
     F = np.ascontiguousarray(F, np.int64)
     P = np.ascontiguousarray(points, np.float64)
     d2, _, _ = igl.point_mesh_squared_distance(P, V, F)
-    w = igl.winding_number(V, F, P)
+    w = np.asarray(igl.fast_winding_number(V, F, P), dtype=np.float64)
+    near_half = np.abs(w - 0.5) < 0.3
+    if near_half.any():
+        w[near_half] = igl.winding_number(V, F, np.ascontiguousarray(P[near_half]))
     return np.where(w > 0.5, -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0))
 
 
@@ -319,24 +335,27 @@ def validate(
     seed: int = 0,
     keep: Sequence[int] = (),
     threads: int = 1,
+    frame_ids: Sequence[int] | None = None,
 ) -> tuple[dict[str, Any], list[np.ndarray], dict[int, Frame]]:
     """The pure core: grid (``.sample``, ``.voxel_size``, ``.resolution``, ``.origin``,
     ``.metadata['band_voxels']``), the repaired mesh in **world** coordinates, our frames (read
     one at a time, so a lazy sequence keeps memory flat) and their cameras. Returns the numbers
     (with ``passed``/``reasons``), the diff heatmaps and the reference frames listed in ``keep``.
-    ``threads``: frames compared at once (results do not depend on it)."""
+    ``threads``: frames compared at once (results do not depend on it). ``frame_ids``: the
+    turntable frame number of each camera, as reported (default 0, 1, …)."""
     if len(frames) != len(cameras):
         raise ValueError(f"{len(frames)} frames but {len(cameras)} cameras")
     V, F = repaired
     h = float(grid.voxel_size)
     rng = np.random.default_rng(seed)
     caster = ReferenceCaster(V, F)
+    ids = list(frame_ids) if frame_ids is not None else list(range(len(cameras)))
 
     def one(i: int) -> tuple[dict[str, Any], np.ndarray, Frame]:
-        rays = cameras[i].rays()
+        rays = camera_rays(cameras[i])
         ref = caster.render(cameras[i], rays)
         metrics, diff = compare_frame(frames[i], ref, rays[1], h)
-        return {"frame": i, **metrics}, diff, ref
+        return {"frame": int(ids[i]), **metrics}, diff, ref
 
     per_frame, diffs, refs = [], [], {}
     # Embree, OpenImageIO and most numpy kernels release the GIL: frames overlap in threads
@@ -348,7 +367,7 @@ def validate(
                 refs[i] = ref
     numbers: dict[str, Any] = summarize_frames(per_frame)
     if per_frame:
-        numbers["iou_min_frame"] = int(np.argmin([f["iou"] for f in per_frame]))
+        numbers["iou_min_frame"] = per_frame[int(np.argmin([f["iou"] for f in per_frame]))]["frame"]
     lo = np.asarray(grid.origin, dtype=np.float64)
     hi = lo + h * grid.resolution
     band = float(_band_voxels(grid)) * h
@@ -579,20 +598,22 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
         original = load_mesh(source) if source else None
     except BakeError as exc:  # the source may have moved since the bake: report, don't fail
         log.warning("original mesh unavailable, no Hausdorff distance: %s", exc)
-    cameras = cameras_from_render_json(render)
+    every_camera = cameras_from_render_json(render)
+    ids = compared_frames(len(every_camera), cfg.frames)
+    cameras = [every_camera[i] for i in ids]
     frames = TracedFrames(grid, cameras, render.get("mode", "frustum"))
     pick = sorted(set(np.linspace(0, len(cameras), PANEL_FRAMES, endpoint=False).astype(int).tolist()))
     t_inputs = time.perf_counter() - t0
     numbers, diffs, refs = validate(grid, (V, F), frames, cameras, cfg, original, keep=pick,
-                                    threads=threads)
+                                    threads=threads, frame_ids=ids)
 
     vdir = d / "validation"
-    for i, img in enumerate(diffs):
-        write_png(vdir / f"diff_{i:03d}.png", img)
+    for fi, img in zip(ids, diffs, strict=True):
+        write_png(vdir / f"diff_{fi:03d}.png", img)
     if cameras:
         shading = {"ao": bool(render.get("ambient_occlusion", True)), "samples": int(render.get("samples", 1))}
         ours_imgs = [_to_uint8(frames.shaded(i, **shading)) for i in pick]
-        ref_imgs = [shade(refs[i], cameras[i].rays()[1]) for i in pick]
+        ref_imgs = [shade(refs[i], camera_rays(cameras[i])[1]) for i in pick]
         write_png(vdir / "panel.png", panel_image(ours_imgs, ref_imgs, [diffs[i] for i in pick]))
     seconds = time.perf_counter() - t0
     bake = read_json(d / "bake.json") or {}
@@ -616,6 +637,14 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
              "".join(f"\n  {r}" for r in result["reasons"]))
     return result
 
+
+
+def compared_frames(n_frames: int, wanted: int) -> list[int]:
+    """The turntable frames validation compares: ``wanted`` of ``n_frames`` evenly spaced from
+    frame 0 (all of them when ``wanted`` is 0 or at least ``n_frames``)."""
+    if wanted <= 0 or wanted >= n_frames:
+        return list(range(n_frames))
+    return sorted(set(np.floor(np.arange(wanted) * n_frames / wanted).astype(int).tolist()))
 
 
 def _sum(values: Any) -> float:

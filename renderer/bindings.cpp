@@ -378,6 +378,25 @@ void add_tracer_bindings(nb::module_& m) {
           "(docs/TRACING.md).");
 
     m.def(
+        "camera_rays",
+        [](std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
+           int width, int height, bool orthographic, double ortho_height) {
+            const sdfbake::Camera cam = make_camera(eye, target, up, fov_deg, width, height, orthographic, ortho_height);
+            if (width <= 0 || height <= 0) throw nb::value_error("camera_rays: the image size must be positive");
+            const size_t n = 3 * size_t(width) * size_t(height);
+            std::vector<float> o(n), d(n);
+            {
+                nb::gil_scoped_release release;
+                sdfbake::camera_rays(cam, o.data(), d.data());
+            }
+            const size_t h = size_t(height), w = size_t(width);
+            return nb::make_tuple(to_numpy(std::move(o), {h, w, 3}), to_numpy(std::move(d), {h, w, 3}));
+        },
+        "eye"_a, "target"_a, "up"_a, "fov_deg"_a, "width"_a, "height"_a, "orthographic"_a, "ortho_height"_a,
+        "Every pixel centre's ray of the camera of renderer/camera.py: origins, unit directions,\n"
+        "(H, W, 3) float32 each, world units (computed in double, then rounded).");
+
+    m.def(
         "frustum_cone",
         [](std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
            int width, int height, bool orthographic, double ortho_height, int x0, int y0, int x1, int y1) {

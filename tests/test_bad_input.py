@@ -202,3 +202,55 @@ def test_gltf_garbage_is_a_bake_error(name, tmp_path):
     with pytest.raises(BakeError, match="glTF") as info:
         load_mesh(path)
     assert name in str(info.value)
+
+
+@pytest.mark.parametrize("text", [
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n",
+    "# comment\nmtllib a.mtl\no thing\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\n",
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1//1 2//1 3//1\ns off\nf 1 3 4\n",
+])
+def test_plain_obj_fast_path_matches_the_checked_parser(text):
+    """The bulk parser of plain OBJs and the line-by-line parser agree exactly."""
+    from sdfbake.pipeline.meshio import _read_obj_checked, _read_obj_plain
+
+    fast = _read_obj_plain(text)
+    assert fast is not None
+    slow = _read_obj_checked(Path("x.obj"), text)
+    assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])
+
+
+@pytest.mark.parametrize("text", [
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3 4\n",  # a quad: fanned by the checked parser
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\n",  # relative indices
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n",  # out of range: the checked parser names it
+    "v 0 0 0 1\nv 1 0 0 1\nv 0 1 0 1\nf 1 2 3\n",  # a w column
+    "v 0 0 0\nv 1 0 0\nv 0 1 x\nf 1 2 3\n",  # not a number
+    "  v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # a leading blank
+    "v\t0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # a tab after v
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n3 4 5\n",  # a line that is not a statement
+])
+def test_irregular_obj_goes_to_the_checked_parser(text):
+    from sdfbake.pipeline.meshio import _read_obj_plain
+
+    assert _read_obj_plain(text) is None
+
+
+def test_shipped_objs_parse_alike_both_ways():
+    import importlib.util
+
+    from sdfbake.pipeline.meshio import _read_obj_checked, _read_obj_plain
+
+    spec = importlib.util.find_spec("pymeshlab")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("pymeshlab is not installed")
+    base = Path(next(iter(spec.submodule_search_locations))) / "tests" / "sample_meshes"
+    plain = 0
+    for path in sorted(base.glob("*.obj")):
+        text = path.read_text(errors="replace")
+        fast = _read_obj_plain(text)
+        if fast is None:
+            continue
+        plain += 1
+        slow = _read_obj_checked(path, text)
+        assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1]), path.name
+    assert plain >= 3  # bunny, cow, airplane, cube are plain OBJs

@@ -276,3 +276,34 @@ def test_grid_loader_agrees_with_world_frame(good_dir):
 
     V, _ = load_mesh(good_dir / "repaired.ply")
     assert np.abs(grid.sample(val.to_world(V, grid.world_from_canonical))).max() < 0.2 * grid.voxel_size
+
+
+@pytest.mark.parametrize("orthographic", [False, True])
+def test_camera_rays_are_camera_py_rays(orthographic):
+    """The C++ ray generator (validation's reference rays) is camera.py's, to float32 rounding."""
+    from sdfbake.renderer.camera import Camera
+
+    cam = Camera((3.0, 1.5, -2.0), (0.2, 0.1, 0.3), (0.0, 1.0, 0.0), 40.0, 48, 32, orthographic, 2.5)
+    o, d = val.camera_rays(cam)
+    o_ref, d_ref = cam.rays()
+    assert o.dtype == np.float32 and o.shape == (32, 48, 3) and d.shape == (32, 48, 3)
+    np.testing.assert_allclose(o, o_ref, rtol=0, atol=1e-6 * np.abs(o_ref).max())
+    np.testing.assert_allclose(d, d_ref, rtol=0, atol=1e-6)
+
+
+def test_compared_frames_are_evenly_spaced():
+    assert val.compared_frames(36, 12) == list(range(0, 36, 3))
+    assert val.compared_frames(24, 0) == list(range(24))
+    assert val.compared_frames(5, 12) == list(range(5))
+    assert val.compared_frames(10, 4) == [0, 2, 5, 7]
+
+
+def test_a_subset_of_frames_reports_turntable_frame_numbers(tmp_path):
+    """validate.frames 3 of a 6-frame turntable: frames 0, 2, 4 compared, named by their
+    turntable numbers in validation.json and the diff files."""
+    d = _bake_dir(tmp_path / "sphere", R, R)
+    r = val.main_validate(d, ValidateConfig(samples=2000, frames=3))
+    assert [f["frame"] for f in r["per_frame"]] == [0, 2, 4]
+    assert r["iou_min_frame"] in (0, 2, 4)
+    assert sorted(p.name for p in (d / "validation").glob("diff_*.png")) == [
+        "diff_000.png", "diff_002.png", "diff_004.png"]

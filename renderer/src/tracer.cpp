@@ -244,6 +244,17 @@ Cone cone_of(const RayGen& rg, int x0, int y0, int x1, int y1) {
 
 void pixel_ray(const Camera& c, double xs, double ys, double o[3], double d[3]) { RayGen(c).ray(xs, ys, o, d); }
 
+void camera_rays(const Camera& c, float* origins, float* dirs) {
+    const RayGen rg(c);
+    for (int y = 0; y < c.height; ++y)
+        for (int x = 0; x < c.width; ++x) {
+            double o[3], d[3];
+            rg.ray(x + 0.5, y + 0.5, o, d);
+            const size_t i = 3 * (size_t(y) * c.width + x);
+            for (int a = 0; a < 3; ++a) origins[i + a] = float(o[a]), dirs[i + a] = float(d[a]);
+        }
+}
+
 Cone frustum_cone(const Camera& c, int x0, int y0, int x1, int y1) { return cone_of(RayGen(c), x0, y0, x1, y1); }
 
 namespace {

@@ -201,4 +201,8 @@ Cone frustum_cone(const Camera& camera, int x0, int y0, int x1, int y1);
 /// py + 0.5); camera.py conventions), world units, unit direction.
 void pixel_ray(const Camera& camera, double xs, double ys, double origin[3], double dir[3]);
 
+/// Every pixel centre's ray, row-major (H, W, 3) each, float32 (computed in double as
+/// pixel_ray, then rounded): what a reference ray caster (Embree) takes.
+void camera_rays(const Camera& camera, float* origins, float* dirs);
+
 }  // namespace sdfbake
