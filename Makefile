@@ -8,7 +8,7 @@ APT_PACKAGES := g++ cmake make libopenvdb-dev libtbb-dev libboost-iostreams-dev 
                 libegl1 libgl1-mesa-dri libglx-mesa0 libosmesa6 chromium
 JOBS ?= 2
 
-.PHONY: setup apt venv install demo test bench lint clean dev dev-build
+.PHONY: setup apt venv install demo test bench lint clean dev dev-build docs
 
 setup: apt venv install
 
@@ -48,6 +48,11 @@ test: setup
 bench: setup
 	@$(MAKE) --no-print-directory apt APT_PACKAGES=valgrind
 	$(PY) bench/run_all.py
+
+# The generated pages: the config reference from the schema, BENCHMARKS.md from bench/results/.
+docs:
+	$(PY) -c 'from sdfbake.pipeline.config import reference_markdown; open("configs/README.md", "w").write(reference_markdown())'
+	$(PY) bench/run_all.py --summarise-only
 
 lint:
 	$(VENV)/bin/ruff check pipeline renderer tests bench

@@ -8,8 +8,8 @@ a change that alters the result shows.
 
     .venv/bin/python bench/ab_bake.py OLD.so NEW.so [--resolutions 256 512 1024] [--rounds 2]
 
-(Build an older commit's extension with `git worktree add /tmp/old REV && cmake -S /tmp/old
--B /tmp/old/build -DPython_EXECUTABLE=$PWD/.venv/bin/python && cmake --build /tmp/old/build`.)
+(Build an older commit's extension with `git worktree add ../sdfbake-old REV && cmake -S ../sdfbake-old
+-B ../sdfbake-old/build -DPython_EXECUTABLE=$PWD/.venv/bin/python && cmake --build ../sdfbake-old/build`.)
 """
 
 from __future__ import annotations

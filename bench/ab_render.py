@@ -8,8 +8,8 @@ and depth sum per case, so a change that alters the images shows.
 
     .venv/bin/python bench/ab_render.py OLD.so NEW.so [--rounds 5] [--reps 6] [--out FILE.json]
 
-(Build an older commit's extension with `git worktree add /tmp/old REV && cmake -S /tmp/old
--B /tmp/old/build -DPython_EXECUTABLE=$PWD/.venv/bin/python && cmake --build /tmp/old/build`.)
+(Build an older commit's extension with `git worktree add ../sdfbake-old REV && cmake -S ../sdfbake-old
+-B ../sdfbake-old/build -DPython_EXECUTABLE=$PWD/.venv/bin/python && cmake --build ../sdfbake-old/build`.)
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Render benchmark: frustum vs per-pixel vs plain sphere tracing of the bunny, Embree as anchor.
 
-Bakes pymeshlab's bunny at 256³ and 512³ once (cached under bench/results/tmp/), renders 512²
+Bakes pymeshlab's bunny at 256³ and 512³ once (cached under bench/results/cache/), renders 512²
 and 1024² views (threads 1 and 2) and a 36-frame turntable per mode, and writes
 bench/results/render.json and bench/results/render.md: distance queries per pixel (frustum
 levels, pixel level, total), time (best of --repeats (20) after a warm-up; "call" = the Python call
@@ -37,7 +37,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: no spinning 
 import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-TMP = HERE / "results" / "tmp"
+TMP = HERE / "results" / "cache"
 log = logging.getLogger("bench_render")
 
 

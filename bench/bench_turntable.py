@@ -1,7 +1,7 @@
 """Turntable cost of the shading options: ambient occlusion and anti-aliasing, per mesh.
 
 Bakes four shipped meshes (pymeshlab's bunny, cow, bone; pyvista's nut) at 256³ with the
-product's repair, sdf and tile stages (cached under bench/results/tmp/), then traces a 36-frame
+product's repair, sdf and tile stages (cached under bench/results/cache/), then traces a 36-frame
 512² turntable (the framed cameras of ``render_turntable``) with the frustum tracer, 2 threads,
 in four shadings — AO off/on × samples 1/4 — and, as the peer, the bounding-sphere orbit the
 turntable used before each frame was framed on the surface (``camera.turntable``: the object
@@ -34,7 +34,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-TMP = HERE / "results" / "tmp"
+TMP = HERE / "results" / "cache"
 MESHES = [("pymeshlab", "tests/sample_meshes/bunny.obj"), ("pymeshlab", "tests/sample_meshes/cow.obj"),
           ("pymeshlab", "tests/sample_meshes/bone.ply"), ("pyvista", "examples/nut.ply")]
 STAGE_OUTPUTS = [("no images", ()), ("png", ("png",)), ("exr", ("exr",)), ("sheet", ("sheet",)),

@@ -24,7 +24,7 @@ from pathlib import Path
 log = logging.getLogger("clock_probe")
 
 HERE = Path(__file__).resolve().parent
-BUILD = HERE / "results" / "tmp"
+BUILD = HERE / "results" / "cache"
 
 # Four dependent adds per iteration, each fenced by an empty asm that keeps the compiler from
 # folding them (no instruction of its own): 4 cycles per iteration on any core that issues one

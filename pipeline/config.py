@@ -1,4 +1,4 @@
-"""Configuration: the JSON Schema (configs/schema.yaml) validates, frozen dataclasses carry it.
+"""Configuration: the JSON Schema (pipeline/schema.yaml) validates, frozen dataclasses carry it.
 
 ``load_config`` is the single entry: YAML file (or dict) → schema validation with defaults
 filled in → :class:`Config`. The Snakefile validates with the same schema.
@@ -203,3 +203,53 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
         else:
             out[k] = v
     return out
+
+
+def reference_markdown(schema: dict[str, Any] | None = None) -> str:
+    """configs/README.md: every key of the schema — its type, default and meaning — as tables,
+    one per section (``make docs`` writes it; tests/test_docs.py keeps it equal to this)."""
+    schema = schema or load_schema()
+
+    def kind(sub: dict[str, Any]) -> str:
+        if "enum" in sub:
+            return " \\| ".join(f"`{v}`" for v in sub["enum"])
+        t = sub.get("type", "")
+        if t == "array":
+            items = sub.get("items", {})
+            return f"list of {kind(items) if items else 'values'}"
+        bounds = [f"≥ {sub['minimum']}" if "minimum" in sub else "", f"≤ {sub['maximum']}" if "maximum" in sub else "",
+                  f"> {sub['exclusiveMinimum']}" if "exclusiveMinimum" in sub else "",
+                  f"< {sub['exclusiveMaximum']}" if "exclusiveMaximum" in sub else "",
+                  f"multiple of {sub['multipleOf']}" if "multipleOf" in sub else ""]
+        extra = ", ".join(b for b in bounds if b)
+        return f"{t} ({extra})" if extra else t
+
+    def default(sub: dict[str, Any]) -> str:
+        if "default" not in sub:
+            return ""
+        d = sub["default"]
+        return "`" + (yaml.safe_dump(d, default_flow_style=True).strip().removesuffix("...").strip()
+                      if not isinstance(d, str) else d or '""') + "`"
+
+    def text(sub: dict[str, Any]) -> str:
+        return " ".join(str(sub.get("description", "")).split()).replace("|", "\\|")
+
+    lines = ["# Configuration reference", "",
+             "Generated from `pipeline/schema.yaml` by `make docs` (`sdfbake.pipeline.config.reference_markdown`);",
+             "edit the schema, not this page. A config file is YAML with these keys; every key is optional",
+             "(its default applies) and unknown keys are refused. `configs/default.yaml` is the demo's.", "",
+             "## Top level", "", "| key | type | default | meaning |", "|---|---|---|---|"]
+    sections = []
+    for key, sub in schema["properties"].items():
+        if sub.get("type") == "object":
+            sections.append((key, sub))
+        else:
+            lines.append(f"| `{key}` | {kind(sub)} | {default(sub)} | {text(sub)} |")
+    for name, sec in sections:
+        lines += ["", f"## `{name}`", ""]
+        if sec.get("description"):
+            lines += [text(sec), ""]
+        lines += ["| key | type | default | meaning |", "|---|---|---|---|"]
+        for key, sub in sec.get("properties", {}).items():
+            lines.append(f"| `{name}.{key}` | {kind(sub)} | {default(sub)} | {text(sub)} |")
+    return "\n".join(lines) + "\n"
