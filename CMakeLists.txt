@@ -22,6 +22,10 @@ add_library(sdfbake_core STATIC
   renderer/src/grid.cpp
   renderer/src/vdb_io.cpp
   renderer/src/tracer.cpp
+  renderer/src/brick_map.cpp
+  renderer/src/trace_cache.cpp
+  renderer/src/camera.cpp
+  renderer/src/image_pool.cpp
   renderer/src/bake.cpp
   renderer/src/winding.cpp
   renderer/src/quantize.cpp

@@ -1,10 +1,17 @@
 /// @file tracer.cpp
-/// @brief Per-pixel and recursive frustum sphere tracing of a GridView (docs/TRACING.md).
+/// @brief Per-pixel and recursive frustum sphere tracing of a GridView (docs/TRACING.md):
+///        the clearance queries, the per-pixel walk, the frustum march, shading and render().
+///        The brick map, the per-brick tables, the cell solve, cameras and the image pool
+///        are their own units (brick_map, trace_cache, cell_solve.h, camera, image_pool).
 ///
 /// All marching happens in voxel units (t and distances / voxel_size); the images get world
 /// units. The rendered surface is the zero set of (interpolant − offset) inside stored bricks.
 #include "sdfbake/tracer.h"
-#include "sdfbake/edt.h"
+
+#include "brick_map.h"
+#include "cell_solve.h"
+#include "ray_gen.h"
+#include "trace_cache.h"
 
 #include <tbb/blocked_range.h>
 #include <tbb/enumerable_thread_specific.h>
@@ -30,70 +37,6 @@
 namespace sdfbake {
 
 namespace {
-struct ImagePool {
-    std::mutex mutex;
-    std::unordered_map<void*, size_t> live;      // block → its (rounded) size
-    std::vector<std::pair<void*, size_t>> idle;  // freed blocks kept for reuse
-    size_t idle_bytes = 0;
-};
-ImagePool& image_pool() {
-    static ImagePool* pool = new ImagePool;  // never destroyed: numpy may free blocks at exit
-    return *pool;
-}
-}  // namespace
-
-void* image_alloc(size_t bytes, bool zero_fresh) {
-    constexpr size_t kHuge = size_t(2) << 20;
-    bytes = std::max<size_t>(bytes, 1);
-    const size_t size = bytes >= kHuge ? (bytes + kHuge - 1) / kHuge * kHuge : (bytes + 63) / 64 * 64;
-    ImagePool& pool = image_pool();
-    {
-        std::lock_guard<std::mutex> lock(pool.mutex);
-        for (size_t i = pool.idle.size(); i-- > 0;)
-            if (pool.idle[i].second == size) {
-                void* p = pool.idle[i].first;
-                pool.idle.erase(pool.idle.begin() + std::ptrdiff_t(i));
-                pool.idle_bytes -= size;
-                pool.live.emplace(p, size);
-                return p;
-            }
-    }
-    void* p = std::aligned_alloc(size >= kHuge ? kHuge : 64, size);
-    if (!p) throw std::bad_alloc();
-    if (zero_fresh) std::memset(p, 0, size);
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-    if (size >= kHuge) madvise(p, size, MADV_HUGEPAGE);  // advice only
-#endif
-    std::lock_guard<std::mutex> lock(pool.mutex);
-    pool.live.emplace(p, size);
-    return p;
-}
-
-void image_free(void* p) {
-    if (!p) return;
-    ImagePool& pool = image_pool();
-    std::unique_lock<std::mutex> lock(pool.mutex);
-    const auto it = pool.live.find(p);
-    const size_t size = it == pool.live.end() ? 0 : it->second;
-    if (it != pool.live.end()) pool.live.erase(it);
-    if (size == 0 || size > kImagePoolBytes) {
-        lock.unlock();
-        std::free(p);
-        return;
-    }
-    pool.idle.emplace_back(p, size);
-    pool.idle_bytes += size;
-    std::vector<void*> drop;  // oldest first, until the pool is within its limits
-    while (pool.idle.size() > kImagePoolBlocks || pool.idle_bytes > kImagePoolBytes) {
-        drop.push_back(pool.idle.front().first);
-        pool.idle_bytes -= pool.idle.front().second;
-        pool.idle.erase(pool.idle.begin());
-    }
-    lock.unlock();
-    for (void* q : drop) std::free(q);
-}
-
-namespace {
 
 constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr float kBackground[3] = {0.12f, 0.12f, 0.14f};  // missed pixels' colour
@@ -104,13 +47,10 @@ constexpr float kAoInterpolationError = 0.5f;
 constexpr float kSqrtHalf3 = 0.8660254f;  // √3 / 2: max of corner_spread
 constexpr float kSqrt3 = 1.7320508f;
 constexpr float kSwitch = 0.5f;           // voxels: sphere mode goes cell by cell below this clearance
-constexpr float kBernsteinTol = 1e-5f;   // relative: float error allowance of the Bernstein no-root test
-constexpr float kRootTol = 1e-5f;        // voxels: |interpolant| below this at the hit ends the root search
 constexpr float kNudge = 1e-3f;           // voxels: push past a region face
 constexpr int kMaxSteps = 4096;
 constexpr float kMinAdvance = 0.2f;       // voxels: frustum steps below this split instead
 constexpr float kWalkBelow = 2.5f;        // voxels: ≤ 4×4 frustums narrower than this go to pixels
-constexpr float kInsideSolid = -1.0f;     // clearance marker: a far bound says "inside the solid"
 
 /// The walk's DDA crossings: the ray parameters t where it crosses the next cell face along each
 /// axis, their increments, and the choice of the axis to step along: the smallest crossing, ties
@@ -161,268 +101,6 @@ inline int clamped_cell(float x, int hi) {
     return int(x < h ? x : h);
 }
 
-struct Vec3 {
-    double x, y, z;
-};
-Vec3 sub(const double a[3], const double b[3]) { return {a[0] - b[0], a[1] - b[1], a[2] - b[2]}; }
-Vec3 cross(Vec3 a, Vec3 b) { return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x}; }
-double norm(Vec3 a) { return std::sqrt(a.x * a.x + a.y * a.y + a.z * a.z); }
-Vec3 scale(Vec3 a, double s) { return {a.x * s, a.y * s, a.z * s}; }
-
-/// (forward, right, true_up), exactly as Camera.basis() in camera.py.
-void camera_basis(const Camera& c, Vec3& fwd, Vec3& right, Vec3& up) {
-    fwd = sub(c.target, c.eye);
-    fwd = scale(fwd, 1.0 / norm(fwd));
-    right = cross(fwd, {c.up[0], c.up[1], c.up[2]});
-    double n = norm(right);
-    if (n < 1e-12) {
-        right = cross(fwd, std::fabs(fwd.x) < 0.9 ? Vec3{1, 0, 0} : Vec3{0, 0, 1});
-        n = norm(right);
-    }
-    right = scale(right, 1.0 / n);
-    up = cross(right, fwd);
-}
-
-/// pixel_ray with the camera basis computed once (the per-ray part only).
-struct RayGen {
-    explicit RayGen(const Camera& c) : cam(c) {
-        Vec3 f, r, u;
-        camera_basis(c, f, r, u);
-        fwd[0] = f.x, fwd[1] = f.y, fwd[2] = f.z;
-        right[0] = r.x, right[1] = r.y, right[2] = r.z;
-        up[0] = u.x, up[1] = u.y, up[2] = u.z;
-        aspect = double(c.width) / c.height;
-        half = c.ortho_height / 2;
-        k = std::tan(c.fov_deg * M_PI / 360.0);
-    }
-    void ray(double xs, double ys, double o[3], double d[3]) const {
-        const double sx = (2.0 * xs / cam.width - 1.0) * aspect, sy = 1.0 - 2.0 * ys / cam.height;
-        if (cam.orthographic) {
-            for (int a = 0; a < 3; ++a) o[a] = cam.eye[a] + half * (sx * right[a] + sy * up[a]), d[a] = fwd[a];
-        } else {
-            double v[3];
-            for (int a = 0; a < 3; ++a) v[a] = fwd[a] + k * (sx * right[a] + sy * up[a]);
-            const double inv = 1.0 / std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
-            for (int a = 0; a < 3; ++a) o[a] = cam.eye[a], d[a] = v[a] * inv;
-        }
-    }
-    const Camera& cam;
-    double fwd[3], right[3], up[3];
-    double aspect, half, k;
-};
-
-Cone cone_of(const RayGen& rg, int x0, int y0, int x1, int y1) {
-    const Camera& c = rg.cam;
-    Cone cone;
-    rg.ray(0.5 * (x0 + x1), 0.5 * (y0 + y1), cone.origin, cone.dir);
-    const double xs[2] = {x0 + 0.5, x1 - 0.5}, ys[2] = {y0 + 0.5, y1 - 0.5};
-    cone.a = 0;
-    cone.k = 0;
-    double min_cos = 1;
-    for (double x : xs)
-        for (double y : ys) {
-            double o[3], d[3];
-            rg.ray(x, y, o, d);
-            if (c.orthographic) {  // parallel rays: a cylinder of the corners' distance
-                const double e[3] = {o[0] - cone.origin[0], o[1] - cone.origin[1], o[2] - cone.origin[2]};
-                cone.a = std::max(cone.a, std::sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]));
-            } else {
-                min_cos = std::min(min_cos, d[0] * cone.dir[0] + d[1] * cone.dir[1] + d[2] * cone.dir[2]);
-            }
-        }
-    if (!c.orthographic) {
-        min_cos = std::min(std::max(min_cos, 1e-6), 1.0);
-        cone.k = std::sqrt(std::max(0.0, 1 - min_cos * min_cos)) / min_cos;
-    }
-    // Round the bounds up a little: float marching must never see a tighter cone than this.
-    cone.a = cone.a * (1 + 1e-6) + 1e-9;
-    cone.k = cone.k * (1 + 1e-6) + 1e-9;
-    return cone;
-}
-
-}  // namespace
-
-void pixel_ray(const Camera& c, double xs, double ys, double o[3], double d[3]) { RayGen(c).ray(xs, ys, o, d); }
-
-void camera_rays(const Camera& c, float* origins, float* dirs) {
-    const RayGen rg(c);
-    for (int y = 0; y < c.height; ++y)
-        for (int x = 0; x < c.width; ++x) {
-            double o[3], d[3];
-            rg.ray(x + 0.5, y + 0.5, o, d);
-            const size_t i = 3 * (size_t(y) * c.width + x);
-            for (int a = 0; a < 3; ++a) origins[i + a] = float(o[a]), dirs[i + a] = float(d[a]);
-        }
-}
-
-Cone frustum_cone(const Camera& c, int x0, int y0, int x1, int y1) { return cone_of(RayGen(c), x0, y0, x1, y1); }
-
-namespace {
-
-/// Tables at brick resolution, built once per grid and offset (docs/TRACING.md "Brick map"):
-/// which stored brick holds each brick cell, and for cells without one a clearance valid on the
-/// whole closed cell box. They replace the tile → node → brick walk in the hot loop.
-struct BrickMap {
-    int nb = 0, nt = 0;
-    std::vector<int32_t> brick;    // (nb, nb, nb) stored brick index, −1: none, −2 − b: stored
-                                   //   brick b with every sample above the surface (empty)
-    std::vector<float> clear;      // (nb, nb, nb) no brick or empty: clearance on the closed cell
-                                   //   box; kInsideSolid where the far bound says "inside the solid"
-    std::vector<float> tile_clear; // (T, T, T) far tiles: the same on the tile box; −1: not far
-    std::vector<int32_t> brick_cell; // (n_bricks) the cell holding each stored brick; −1: none,
-                                     //   −2: more than one
-    float boundary = 0;              // clearance of every point of the domain's boundary
-};
-
-/// A brick map entry's stored brick (empty or not), −1 where there is none.
-inline int stored_brick(int32_t entry) { return entry <= -2 ? -2 - entry : entry; }
-
-
-/// offset, e_max: voxel units (the render offset, and E of docs/TRACING.md).
-std::shared_ptr<const BrickMap> build_brick_map(const GridView& g, float offset, float e_max) {
-    auto m = std::make_shared<BrickMap>();
-    const int nb = g.resolution / kBrickCells, nt = g.tiles;
-    m->nb = nb, m->nt = nt;
-    const size_t cells = size_t(nb) * nb * nb;
-    m->brick.assign(cells, -1);
-    m->clear.assign(cells, 0.0f);
-    m->tile_clear.assign(size_t(nt) * nt * nt, -1.0f);
-    m->brick_cell.assign(size_t(std::max(g.n_bricks, 0)), -1);
-    const float inv_h = float(1.0 / g.voxel_size);
-    auto far_clear = [&](float value_voxels) {  // the far bound's own clearance
-        const float v = value_voxels - offset;
-        return v > 0 ? std::max(v - e_max, 0.0f) : kInsideSolid;
-    };
-    auto index = [nb](int x, int y, int z) { return (size_t(x) * nb + y) * nb + z; };
-    for (int tx = 0; tx < nt; ++tx)
-        for (int ty = 0; ty < nt; ++ty)
-            for (int tz = 0; tz < nt; ++tz) {
-                const size_t tile = (size_t(tx) * nt + ty) * nt + tz;
-                const int node = g.tile_child[tile];
-                const float tile_c = node < 0 ? far_clear(g.tile_value[tile] * inv_h) : 0.0f;
-                for (int i = 0; i < 8 && 8 * tx + i < nb; ++i)
-                    for (int j = 0; j < 8 && 8 * ty + j < nb; ++j)
-                        for (int k = 0; k < 8 && 8 * tz + k < nb; ++k) {
-                            const size_t cell = index(8 * tx + i, 8 * ty + j, 8 * tz + k);
-                            if (node < 0) {
-                                m->clear[cell] = tile_c;
-                                continue;
-                            }
-                            const size_t slot = size_t(node) * 512 + (i * 8 + j) * 8 + k;
-                            const int b = g.node_child[slot];
-                            m->brick[cell] = b;
-                            if (b >= 0) m->brick_cell[b] = m->brick_cell[b] == -1 ? int32_t(cell) : -2;
-                            m->clear[cell] = b >= 0 ? 0.0f : far_clear(half_to_float(g.node_value[slot]) * inv_h);
-                        }
-            }
-    // Empty stored bricks: no sample may be ≤ 0 (Sampler::surface_codes, the surface-cell masks'
-    // test), so neither interpolant reaches zero in them — they hold no rendered surface and the
-    // walk leaves them like far cells. Their box's clearance from the samples' minimum V (offset
-    // subtracted): d(x) ≥ I(x) − e − spread(x) ≥ V − e − √3/2 on the box, d(q) ≤ offset + E on
-    // the surface (docs/TRACING.md "Brick map").
-    const Sampler sampler(g);
-    for (size_t c = 0; c < cells; ++c) {
-        const int b = m->brick[c];
-        if (b < 0) continue;
-        const float off = sampler.brick_offset_voxels(b) - offset;
-        int lo, hi, cmin, cmax;
-        sampler.surface_codes(b, off, lo, hi);
-        sampler.code_range(b, cmin, cmax);
-        if (hi >= lo && cmax >= lo && cmin <= hi) continue;  // a sample may be ≤ 0
-        const double sc = sampler.brick_scale_voxels(b);
-        const double v = double(off) + sc * (sc > 0 ? cmin : cmax);
-        const double bound = v * (1 - 1e-6) - 1e-6 - sampler.brick_quant_error(b) - kSqrtHalf3 - e_max;
-        m->brick[c] = -2 - b;
-        m->clear[c] = float(std::max(bound, 0.0));
-    }
-    // Distance from each cell's box to the nearest box that can hold a hit (a stored brick that is
-    // not empty, or a far cell inside the solid), in cells (edt.h: exact, integer-valued).
-    std::vector<uint8_t> can_hit(cells);
-    for (size_t c = 0; c < cells; ++c) can_hit[c] = m->brick[c] >= 0 || (m->brick[c] == -1 && m->clear[c] < 0);
-    const std::vector<double> f = squared_box_gaps(can_hit, nb);
-    for (size_t c = 0; c < cells; ++c)
-        if (m->brick[c] < 0 && m->clear[c] >= 0)
-            m->clear[c] = std::max(m->clear[c], float(kBrickCells * std::sqrt(f[c]) * (1 - 1e-6)));
-    for (int tx = 0; tx < nt; ++tx)
-        for (int ty = 0; ty < nt; ++ty)
-            for (int tz = 0; tz < nt; ++tz) {
-                const size_t tile = (size_t(tx) * nt + ty) * nt + tz;
-                if (g.tile_child[tile] >= 0) continue;
-                float lo = kInf;  // the tile box is the union of its cell boxes
-                for (int i = 0; i < 8 && 8 * tx + i < nb; ++i)
-                    for (int j = 0; j < 8 && 8 * ty + j < nb; ++j)
-                        for (int k = 0; k < 8 && 8 * tz + k < nb; ++k)
-                            lo = std::min(lo, m->clear[index(8 * tx + i, 8 * ty + j, 8 * tz + k)]);
-                m->tile_clear[tile] = lo < 0 ? -1.0f : lo;
-            }
-    // the boundary's clearance: the minimum over the boundary cells
-    float best = kInf;
-    for (int face = 0; face < 6 && best > 0; ++face) {
-        const int axis = face / 2, side = face % 2;
-        for (int i = 0; i < nb && best > 0; ++i)
-            for (int j = 0; j < nb && best > 0; ++j) {
-                int bc[3];
-                bc[axis] = side ? nb - 1 : 0;
-                bc[(axis + 1) % 3] = i;
-                bc[(axis + 2) % 3] = j;
-                const size_t c = index(bc[0], bc[1], bc[2]);
-                best = std::min(best, m->brick[c] >= 0 ? 0.0f : std::max(m->clear[c], 0.0f));
-            }
-    }
-    m->boundary = best;
-    return m;
-}
-
-/// 64-bit hash of a byte range (word-wise multiply–xorshift; a cache key, not cryptographic).
-uint64_t hash_bytes(const void* data, size_t n, uint64_t h) {
-    const unsigned char* p = static_cast<const unsigned char*>(data);
-    auto mix = [](uint64_t x) {
-        x ^= x >> 33;
-        x *= 0xff51afd7ed558ccdULL;
-        x ^= x >> 33;
-        return x;
-    };
-    size_t i = 0;
-    for (; i + 8 <= n; i += 8) {
-        uint64_t w;
-        std::memcpy(&w, p + i, 8);
-        h = (h ^ mix(w)) * 0x9e3779b97f4a7c15ULL;
-    }
-    uint64_t tail = 0;
-    std::memcpy(&tail, p + i, n - i);
-    return mix((h ^ mix(tail ^ n)) * 0x9e3779b97f4a7c15ULL);
-}
-
-/// The brick map of (grid, offset, e_max), re-used while the arrays it depends on hold the same
-/// bytes (turntables render one grid many times). The key hashes their contents, not their
-/// addresses, so arrays edited in place get a fresh map.
-std::shared_ptr<const BrickMap> cached_brick_map(const GridView& g, float offset, float e_max) {
-    const size_t nt3 = size_t(g.tiles) * g.tiles * g.tiles, slots = size_t(g.n_nodes) * 512;
-    uint64_t key = hash_bytes(g.tile_child, nt3 * sizeof(int32_t), 0x1234567);
-    key = hash_bytes(g.tile_value, nt3 * sizeof(float), key);
-    key = hash_bytes(g.node_child, slots * sizeof(int32_t), key);
-    key = hash_bytes(g.node_value, slots * sizeof(uint16_t), key);
-    // the bricks too: which of them are empty depends on their codes, offsets and scales
-    key = hash_bytes(g.brick_data, size_t(g.n_bricks) * 729 * size_t(g.bits / 8), key);
-    key = hash_bytes(g.brick_offset, size_t(g.n_bricks) * sizeof(float), key);
-    key = hash_bytes(g.brick_scale, size_t(g.n_bricks) * sizeof(float), key);
-    const float params[3] = {offset, e_max, float(g.voxel_size)};
-    const int dims[3] = {g.resolution, g.tiles, g.bits};
-    key = hash_bytes(params, sizeof(params), key);
-    key = hash_bytes(dims, sizeof(dims), key);
-    static std::mutex mutex;
-    static uint64_t cached_key = 0;
-    static std::shared_ptr<const BrickMap> cached;
-    {
-        std::lock_guard<std::mutex> lock(mutex);
-        if (cached && cached_key == key) return cached;
-    }
-    auto m = build_brick_map(g, offset, e_max);
-    std::lock_guard<std::mutex> lock(mutex);
-    cached_key = key, cached = m;
-    return m;
-}
-
 /// A ball free of the rendered surface (a frustum query's, one that reached back to the
 /// proven t): centre p, radius r (r ≤ 0: none). Every ball inside it is free too, which lets a frustum's children and pixels start
 /// past the parent's stop without a query of their own.
@@ -448,12 +126,6 @@ struct Ball {
         const float b = e0 * d[0] + e1 * d[1] + e2 * d[2];
         return -b + std::sqrt(b * b - c);  // the larger root of s² + 2 b s + c = 0
     }
-};
-
-struct Hit {
-    bool hit = false;
-    float t = kInf;   // voxel units
-    float n[3] = {0, 0, 0};  // voxel-space gradient direction (unnormalised)
 };
 
 /// The five images of some pixels (a staging tile, or one background row).
@@ -516,136 +188,14 @@ struct TileCounters {
     }
 };
 
-/// A float kept in an atomic word (relaxed: the entry's stamp, stored last with release,
-/// orders the entry's words).
-float load_float(const std::atomic<uint32_t>& a) {
-    const uint32_t u = a.load(std::memory_order_relaxed);
-    float v;
-    std::memcpy(&v, &u, 4);
-    return v;
-}
-void store_float(std::atomic<uint32_t>& a, float v) {
-    uint32_t u;
-    std::memcpy(&u, &v, 4);
-    a.store(u, std::memory_order_relaxed);
-}
-
-/// Per stored brick, computed on first use by whichever thread needs it (the values are pure
-/// functions of the bricks' codes, scales and the render offset, so the images do not depend
-/// on the thread): the Lipschitz bound of its interpolant and its surface-cell mask
-/// (Sampler::surface_cells), and for frustum queries the neighbourhood bounds (BrickExt), each
-/// valid when its stamp is the table's. Separate arrays, so that frustum queries (BrickExt) and
-/// the walk (mask, BrickInfo) each read densely packed entries.
-struct BrickInfo {  // 8 bytes (8 bricks to a cache line): the walk's fill check
-    std::atomic<uint32_t> lip_bits;
-    std::atomic<uint32_t> stamp;  // the table's stamp once lip and mask are filled
-};
-struct BrickExt {  // 16 bytes: what frustum queries read (brick_clearance)
-    std::atomic<uint32_t> inv_lip_bits;  // 1 / L_b (L_b as in BrickInfo; a product is shorter than a division)
-    std::atomic<uint32_t> inv_l_bits;  // 1 / L_ext: L_ext the largest L_b of b and its stored neighbours
-    std::atomic<uint32_t> reach_bits;  // M: the least clearance of its neighbours without a brick (≤ 8)
-    std::atomic<uint32_t> stamp;       // the table's stamp once the three are filled
-};
-struct BrickMask {  // what the walk reads
-    std::atomic<uint64_t> word[8];
-};
-struct PoolDeleter {
-    void operator()(void* p) const { image_free(p); }
-};
-/// Tables get distinct stamps (never 0): a pooled block (zeroed when fresh, then reused as it
-/// is) only ever holds other tables' stamps, so it needs no clearing. (32 bits: a block would
-/// have to outlive 4 billion tables for a stamp to come round again.)
-std::atomic<uint32_t> g_table_stamp{0};
-uint32_t next_stamp() {
-    uint32_t s;
-    do s = g_table_stamp.fetch_add(1) + 1;
-    while (s == 0);
-    return s;
-}
-
-/// One BrickInfo table: for one grid's bricks and one render offset.
-struct BrickTable {
-    std::shared_ptr<const BrickMap> map;       // a TraceCache's: built once with the table
-    std::unique_ptr<void, PoolDeleter> block;  // the masks, then the infos
-    BrickMask* mask = nullptr;
-    BrickInfo* info = nullptr;
-    BrickExt* ext = nullptr;
-    uint32_t stamp = 0;
-    float offset = 0;  // voxel units
-    explicit BrickTable(int n_bricks, float off) : stamp(next_stamp()), offset(off) {
-        const size_t n = size_t(std::max(n_bricks, 1));
-        block.reset(image_alloc(n * (sizeof(BrickMask) + sizeof(BrickExt) + sizeof(BrickInfo)), true));
-        mask = static_cast<BrickMask*>(block.get());
-        ext = reinterpret_cast<BrickExt*>(mask + n);
-        info = reinterpret_cast<BrickInfo*>(ext + n);
-    }
-};
 }  // namespace
-
-struct TraceCacheState {
-    std::mutex mutex;
-    const void* brick_data = nullptr;
-    const float *brick_offset = nullptr, *brick_scale = nullptr;
-    const void *tile_child = nullptr, *tile_value = nullptr, *node_child = nullptr, *node_value = nullptr;
-    int n_bricks = -1, n_nodes = -1, bits = 0, resolution = 0, tiles = 0;
-    double voxel_size = 0, origin[3] = {0, 0, 0};
-    std::vector<std::shared_ptr<BrickTable>> tables;  // most recent last, a few offsets
-    bool valid = false;                               // the grid passed GridView::validate
-
-    /// Starts over (no tables, not validated) when g is not the grid these are for.
-    void adopt(const GridView& g) {
-        if (brick_data == g.brick_data && brick_offset == g.brick_offset && brick_scale == g.brick_scale &&
-            tile_child == g.tile_child && tile_value == g.tile_value && node_child == g.node_child &&
-            node_value == g.node_value && n_bricks == g.n_bricks && n_nodes == g.n_nodes && bits == g.bits &&
-            resolution == g.resolution && tiles == g.tiles && voxel_size == g.voxel_size &&
-            std::memcmp(origin, g.origin, sizeof origin) == 0)
-            return;
-        tables.clear();
-        valid = false;
-        brick_data = g.brick_data, brick_offset = g.brick_offset, brick_scale = g.brick_scale;
-        tile_child = g.tile_child, tile_value = g.tile_value, node_child = g.node_child, node_value = g.node_value;
-        n_bricks = g.n_bricks, n_nodes = g.n_nodes, bits = g.bits, resolution = g.resolution, tiles = g.tiles;
-        voxel_size = g.voxel_size;
-        std::memcpy(origin, g.origin, sizeof origin);
-    }
-
-    /// GridView::validate of grid g, run once: its arrays do not change while the cache lives.
-    std::string validate(const GridView& g) {
-        std::lock_guard<std::mutex> lock(mutex);
-        adopt(g);
-        if (valid) return {};
-        std::string err = g.validate();
-        valid = err.empty();
-        return err;
-    }
-
-    /// The tables (and brick map) of grid g at this offset; e_max: E of docs/TRACING.md.
-    std::shared_ptr<BrickTable> table(const GridView& g, float offset, float e_max) {
-        std::lock_guard<std::mutex> lock(mutex);
-        adopt(g);
-        for (size_t i = 0; i < tables.size(); ++i)
-            if (tables[i]->offset == offset) {
-                auto t = tables[i];
-                tables.erase(tables.begin() + std::ptrdiff_t(i));
-                tables.push_back(t);
-                return t;
-            }
-        tables.push_back(std::make_shared<BrickTable>(g.n_bricks, offset));
-        tables.back()->map = build_brick_map(g, offset, e_max);
-        if (tables.size() > 4) tables.erase(tables.begin());
-        return tables.back();
-    }
-};
-
-TraceCache::TraceCache() : state_(new TraceCacheState) {}
-TraceCache::~TraceCache() { delete state_; }
 
 namespace {
 
 class Tracer {
 public:
     Tracer(const GridView& g, const Camera& cam, const RenderOptions& opt, TraceCache* cache)
-        : s_(g), g_(g), cam_(cam), rg_(cam), opt_(opt), n_(float(g.resolution)) {
+        : s_(g), g_(g), cam_(cam), rg_(cam), opt_(opt), n_(float(g.resolution)), cells_(opt.interpolation) {
         h_ = g.voxel_size;
         offset_ = float(opt.offset / h_);
         // A point q of the rendered surface has d(q) − offset ≤ spread + quantization error.
@@ -1214,11 +764,11 @@ private:
 #if defined(__SSE2__)
                 __m128 lo, hi;  // the corners in registers
                 s_.corners_affine(b, lx, ly, lz, off, sc, lo, hi);
-                const bool found = solve_cell(o, d, here, lo, hi, t_in, t_out, hit);
+                const bool found = cells_.solve_cell(o, d, here, lo, hi, t_in, t_out, hit);
 #else
                 float c[8];
                 s_.corners_affine(b, lx, ly, lz, off, sc, c);
-                const bool found = solve_cell(o, d, here, c, t_in, t_out, hit);
+                const bool found = cells_.solve_cell(o, d, here, c, t_in, t_out, hit);
 #endif
                 if (found) {
                     status = kHit;
@@ -1305,7 +855,7 @@ private:
             s_.corners_affine(b, cell[0] & 7, cell[1] & 7, cell[2] & 7, off, sc, c);
             const float cmin = std::min(std::min(std::min(c[0], c[1]), std::min(c[2], c[3])),
                                         std::min(std::min(c[4], c[5]), std::min(c[6], c[7])));
-            if (cmin <= 0 && solve_cell(o, d, cell, c, t_in, t_out, hit)) return kHit;
+            if (cmin <= 0 && cells_.solve_cell(o, d, cell, c, t_in, t_out, hit)) return kHit;
             if (t_out >= t_end) {
                 t = t_end;
                 return kMiss;
@@ -1327,232 +877,6 @@ private:
         return kResume;
     }
 
-    /// The ray's segment in a cell: its entry point x0 in cell coordinates, its length and
-    /// (trilinear) the interpolant along it, the cubic k0 + k1 s + k2 s² + k3 s³.
-    struct CellSegment {
-        float x0[3], len;
-        float k0 = 0, k1 = 0, k2 = 0, k3 = 0;
-    };
-
-    /// First root of the interpolant (corners c, offset applied) along the ray in
-    /// [t_in, t_out] inside `cell`. Fills hit and returns true when there is one. Inline: the
-    /// cubic and its Bernstein no-root test, which settles two of three surface cells the walk
-    /// reads (its state stays in registers); the rest out of line (solve_segment).
-    bool solve_cell(const float o[3], const float d[3], const int cell[3], const float c[8], float t_in,
-                    float t_out, Hit& hit) const {
-#if defined(__SSE2__)
-        return solve_cell(o, d, cell, _mm_loadu_ps(c), _mm_loadu_ps(c + 4), t_in, t_out, hit);
-#else
-        CellSegment g;
-        for (int a = 0; a < 3; ++a) g.x0[a] = o[a] + t_in * d[a] - float(cell[a]);
-        g.len = std::max(t_out - t_in, 0.0f);
-        if (opt_.interpolation == Interpolation::Trilinear) {
-            // The trilinear interpolant along p(s) = x0 + s d as nested lerps, one axis at a time:
-            // along x each edge is linear in s, along y each face quadratic, along z the cubic
-            // (about half the operations of its expanded monomials).
-            const float dx = d[0], dy = d[1], dz = d[2], x = g.x0[0], y = g.x0[1], z = g.x0[2];
-            float ea[4], eb[4];  // x-edges (y, z) = (j >> 1, j & 1): ea + eb s
-            for (int j = 0; j < 4; ++j) {
-                const float delta = c[4 + j] - c[j];
-                ea[j] = c[j] + delta * x, eb[j] = delta * dx;
-            }
-            float f[2][3];  // z = 0, 1 faces: f0 + f1 s + f2 s²
-            for (int zz = 0; zz < 2; ++zz) {
-                const float ga = ea[2 + zz] - ea[zz], gb = eb[2 + zz] - eb[zz];
-                f[zz][0] = ea[zz] + y * ga;
-                f[zz][1] = eb[zz] + y * gb + dy * ga;
-                f[zz][2] = dy * gb;
-            }
-            const float w0 = f[1][0] - f[0][0], w1 = f[1][1] - f[0][1], w2 = f[1][2] - f[0][2];
-            g.k0 = f[0][0] + z * w0;
-            g.k1 = f[0][1] + z * w1 + dz * w0;
-            g.k2 = f[0][2] + z * w2 + dz * w1;
-            g.k3 = dz * w2;
-            const float len = g.len;
-            if (no_root(g.k0, g.k1 * len, g.k2 * len * len, g.k3 * len * len * len)) return false;
-        }
-        return solve_segment(o, d, cell, c, g, t_in, hit);
-#endif
-    }
-
-    /// Bernstein form on [0, len] of the cubic k0 + a1 u + a2 u² + a3 u³ (u = s / len): the cubic
-    /// lies in the hull of its control values, so all of them clearly positive means no root.
-    static bool no_root(float k0, float a1, float a2, float a3) {
-        const float b1 = k0 + a1 * (1.0f / 3), b2 = k0 + (2 * a1 + a2) * (1.0f / 3), b3 = k0 + a1 + a2 + a3;
-        const float tol = kBernsteinTol * (1 + std::fabs(k0) + std::fabs(a1) + std::fabs(a2) + std::fabs(a3));
-        return std::min(std::min(k0, b1), std::min(b2, b3)) > tol;
-    }
-
-#if defined(__SSE2__)
-    /// solve_cell with the corners in two registers (Sampler::corners_affine): the same nested
-    /// lerps four lanes at a time, lane j of an edge vector the x-edge (y, z) = (j >> 1, j & 1).
-    /// The operations and their order are the scalar form's, so the coefficients are the same
-    /// floats (but for the sign of a zero, where a lane adds a product with 0).
-    bool solve_cell(const float o[3], const float d[3], const int cell[3], __m128 lo, __m128 hi, float t_in,
-                    float t_out, Hit& hit) const {
-        CellSegment g;
-        for (int a = 0; a < 3; ++a) g.x0[a] = o[a] + t_in * d[a] - float(cell[a]);
-        g.len = std::max(t_out - t_in, 0.0f);
-        if (opt_.interpolation == Interpolation::Trilinear) {
-            const __m128 zero = _mm_setzero_ps(), dy = _mm_set1_ps(d[1]);
-            const __m128 delta = _mm_sub_ps(hi, lo);
-            const __m128 ea = _mm_add_ps(lo, _mm_mul_ps(delta, _mm_set1_ps(g.x0[0])));  // edges: ea + eb s
-            const __m128 eb = _mm_mul_ps(delta, _mm_set1_ps(d[0]));
-            const __m128 e0 = _mm_movelh_ps(ea, eb);               // (ea, eb) of the y = 0 edges, z = 0, 1
-            const __m128 gab = _mm_sub_ps(_mm_movehl_ps(eb, ea), e0);  // (ga, gb): y = 1 edges less y = 0
-            // faces z = 0, 1: (f00, f10, f01, f11) and (f02, f12, 0, 0)
-            const __m128 f01 = _mm_add_ps(_mm_add_ps(e0, _mm_mul_ps(_mm_set1_ps(g.x0[1]), gab)),
-                                          _mm_mul_ps(dy, _mm_movelh_ps(zero, gab)));
-            const __m128 f2 = _mm_mul_ps(dy, _mm_movehl_ps(zero, gab));
-            const __m128 p = _mm_shuffle_ps(f01, f2, _MM_SHUFFLE(2, 0, 2, 0));  // face z = 0: (f0, f1, f2, 0)
-            const __m128 q = _mm_shuffle_ps(f01, f2, _MM_SHUFFLE(3, 1, 3, 1));  // face z = 1
-            const __m128 w = _mm_sub_ps(q, p);
-            const __m128 w_up = _mm_castsi128_ps(_mm_slli_si128(_mm_castps_si128(w), 4));  // (0, w0, w1, w2)
-            const __m128 k = _mm_add_ps(_mm_add_ps(p, _mm_mul_ps(_mm_set1_ps(g.x0[2]), w)), _mm_mul_ps(_mm_set1_ps(d[2]), w_up));
-            // (k0, k1 len, k2 len len, k3 len len len), the products in the scalar form's order
-            const __m128 len1 = _mm_move_ss(_mm_set1_ps(g.len), _mm_set1_ps(1.0f));  // (1, len, len, len)
-            const __m128 ones = _mm_set1_ps(1.0f);
-            __m128 a = _mm_mul_ps(k, len1);
-            a = _mm_mul_ps(a, _mm_shuffle_ps(ones, len1, _MM_SHUFFLE(1, 1, 0, 0)));  // (1, 1, len, len)
-            a = _mm_mul_ps(a, _mm_shuffle_ps(ones, len1, _MM_SHUFFLE(1, 0, 0, 0)));  // (1, 1, 1, len)
-            alignas(16) float kk[4], aa[4];
-            _mm_store_ps(kk, k);
-            _mm_store_ps(aa, a);
-            g.k0 = kk[0], g.k1 = kk[1], g.k2 = kk[2], g.k3 = kk[3];
-            if (no_root(aa[0], aa[1], aa[2], aa[3])) return false;
-        }
-        alignas(16) float c[8];
-        _mm_store_ps(c, lo);
-        _mm_store_ps(c + 4, hi);
-        return solve_segment(o, d, cell, c, g, t_in, hit);
-    }
-#endif
-
-    /// solve_cell past the Bernstein test: the first sign change of the interpolant on the
-    /// segment, bracketed exactly between breakpoints where it is monotonic (trilinear: the
-    /// roots of the cubic's derivative) or linear (tetrahedral: the Kuhn planes x = y, y = z,
-    /// x = z).
-    __attribute__((noinline)) bool solve_segment(const float o[3], const float d[3], const int cell[3],
-                                                 const float c[8], const CellSegment& g, float t_in,
-                                                 Hit& hit) const {
-        const float* x0 = g.x0;
-        const float len = g.len, k0 = g.k0, k1 = g.k1, k2 = g.k2, k3 = g.k3;
-        auto at = [&](float s, float f[3]) {
-            for (int a = 0; a < 3; ++a) f[a] = std::min(std::max(x0[a] + s * d[a], 0.0f), 1.0f);
-        };
-        float bp[5];
-        int nb = 0;
-        bp[nb++] = 0;
-        if (opt_.interpolation == Interpolation::Trilinear) {
-            // The derivative's Bernstein coefficients (u = s / len) of one sign: the cubic is
-            // monotonic on the whole segment, so no breakpoints are needed.
-            const float a1 = k1 * len, a2 = k2 * len * len, a3 = k3 * len * len * len;
-            const float d0 = a1, d1 = a1 + a2, d2 = a1 + 2 * a2 + 3 * a3;
-            if ((d0 >= 0 && d1 >= 0 && d2 >= 0) || (d0 <= 0 && d1 <= 0 && d2 <= 0)) {
-                if (k0 <= 0) return finish(o, d, cell, c, x0, 0.0f, t_in, hit);
-                const float f_len = ((k3 * len + k2) * len + k1) * len + k0;
-                if (f_len > 0) return false;
-                return finish(o, d, cell, c, x0, newton(k0, k1, k2, k3, 0.0f, len, k0, f_len), t_in, hit);
-            }
-            // f'(s) = 3 k3 s² + 2 k2 s + k1
-            const float qa = 3 * k3, qb = 2 * k2, qc = k1;
-            float r[2];
-            int nr = 0;
-            if (std::fabs(qa) > 1e-12f) {
-                const float disc = qb * qb - 4 * qa * qc;
-                if (disc >= 0) {
-                    const float sq = std::sqrt(disc);
-                    const float q = -0.5f * (qb + std::copysign(sq, qb));  // stable quadratic
-                    r[nr++] = q / qa;
-                    if (q != 0) r[nr++] = qc / q;
-                }
-            } else if (std::fabs(qb) > 1e-12f) {
-                r[nr++] = -qc / qb;
-            }
-            if (nr == 2 && r[0] > r[1]) std::swap(r[0], r[1]);
-            for (int i = 0; i < nr; ++i)
-                if (r[i] > 0 && r[i] < len) bp[nb++] = r[i];
-        } else {
-            float r[3];
-            int nr = 0;
-            const int pairs[3][2] = {{0, 1}, {1, 2}, {0, 2}};
-            for (auto& pr : pairs) {
-                const float dd = d[pr[0]] - d[pr[1]];
-                if (std::fabs(dd) > 1e-12f) {
-                    const float s = (x0[pr[1]] - x0[pr[0]]) / dd;
-                    if (s > 0 && s < len) r[nr++] = s;
-                }
-            }
-            for (int i = 1; i < nr; ++i)  // at most 3: insertion sort
-                for (int j = i; j > 0 && r[j - 1] > r[j]; --j) std::swap(r[j - 1], r[j]);
-            for (int i = 0; i < nr; ++i) bp[nb++] = r[i];
-        }
-        bp[nb++] = len;
-        auto eval = [&](float s) {
-            if (opt_.interpolation == Interpolation::Trilinear) return ((k3 * s + k2) * s + k1) * s + k0;
-            float f[3];
-            at(s, f);
-            return interp(c, f);
-        };
-        float sa = bp[0], fa = eval(sa);
-        if (fa <= 0) return finish(o, d, cell, c, x0, 0.0f, t_in, hit);
-        for (int i = 1; i < nb; ++i) {
-            const float sb = bp[i], fb = eval(sb);
-            if (fb <= 0) {
-                float s;
-                if (opt_.interpolation == Interpolation::Tetrahedral) {
-                    s = sa + (sb - sa) * (fa / (fa - fb));  // linear on this piece: exact
-                } else {
-                    s = newton(k0, k1, k2, k3, sa, sb, fa, fb);
-                }
-                return finish(o, d, cell, c, x0, s, t_in, hit);
-            }
-            sa = sb, fa = fb;
-        }
-        return false;
-    }
-
-    /// The root of the cubic k0 + k1 s + k2 s² + k3 s³ (the trilinear interpolant along the ray)
-    /// in [sa, sb], where it is monotonic and brackets one (fa > 0 ≥ fb): safeguarded Newton
-    /// (Horner), regula falsi to start and bisection when a step leaves the bracket. Stops at
-    /// |f| < kRootTol or a step below 1e-4 voxels: 1–2 steps for 99 % of the hits of the 512³
-    /// bench frame, at most 5 (the step test alone took 4–15 steps at grazing hits).
-    static float newton(float k0, float k1, float k2, float k3, float sa, float sb, float fa, float fb) {
-        float lo = sa, hi = sb;
-        float s = sa + (sb - sa) * (fa / (fa - fb));
-        if (!(s > lo && s < hi)) s = 0.5f * (lo + hi);
-        for (int it = 0; it < 24; ++it) {
-            const float p = ((k3 * s + k2) * s + k1) * s + k0;
-            if (p > 0) lo = s;
-            else hi = s;
-            // On the zero set to 1e-5 voxels (|∇f| ≈ 1): done. Where the ray grazes the surface
-            // (f' ≈ 0 at the root, a near-double root) Newton converges only linearly and the
-            // step test below would take 4–15 more steps to pin down an ill-conditioned t.
-            if (std::fabs(p) < kRootTol) break;
-            const float dp = (3 * k3 * s + 2 * k2) * s + k1;
-            float sn = dp != 0 ? s - p / dp : 0.5f * (lo + hi);
-            if (!(sn > lo && sn < hi)) sn = 0.5f * (lo + hi);
-            const float step = std::fabs(sn - s);
-            s = sn;
-            if (step < 1e-4f || hi - lo < 1e-4f) break;
-        }
-        return std::min(std::max(s, lo), hi);
-    }
-
-    bool finish(const float[3], const float d[3], const int[3], const float c[8], const float x0[3], float s,
-                float t_in, Hit& hit) const {
-        float f[3];
-        for (int a = 0; a < 3; ++a) f[a] = std::min(std::max(x0[a] + s * d[a], 0.0f), 1.0f);
-        float g[3];
-        if (opt_.interpolation == Interpolation::Trilinear)
-            trilinear_gradient(c, f[0], f[1], f[2], g);
-        else
-            tetrahedral(c, f[0], f[1], f[2], g);
-        hit.hit = true;
-        hit.t = t_in + s;
-        for (int a = 0; a < 3; ++a) hit.n[a] = g[a];
-        return true;
-    }
 
     // ---- shading ----------------------------------------------------------------------
     /// Pixel (px, py) traced from t_start, or further where `free_ball` holds the ray's point
@@ -1805,6 +1129,7 @@ private:
     const RayGen rg_;
     const RenderOptions& opt_;
     float n_;
+    CellSolver cells_;               // the exact cell solve (cell_solve.h)
     double h_;
     float offset_, e_max_;
     float ao_range_, ao_noise_;      // shade_hit: voxels

@@ -1,6 +1,8 @@
 /// @file tracer.h
 /// @brief Sphere tracer for GridView: per-pixel tracing and recursive frustum tracing
-///        (docs/TRACING.md has the maths), multi-threaded over screen tiles with TBB.
+///        (docs/TRACING.md has the maths), multi-threaded over screen tiles with TBB: the render
+///        API (options, statistics, images, the trace cache). Cameras are camera.h's, frustum
+///        geometry frustum.h's, output blocks image.h's.
 ///
 /// Cameras follow renderer/camera.py exactly (pixel centres, py down, depth = t along the unit
 /// ray direction, world units). Images are row-major (H, W[, 3]), row 0 at the top.
@@ -15,22 +17,13 @@
 #include <utility>
 #include <vector>
 
+#include "sdfbake/camera.h"
+#include "sdfbake/frustum.h"
 #include "sdfbake/grid.h"
+#include "sdfbake/image.h"
 #include "sdfbake/sampler.h"
 
 namespace sdfbake {
-
-/// The camera of renderer/camera.py, world units.
-struct Camera {
-    double eye[3] = {0, 0, 1};
-    double target[3] = {0, 0, 0};
-    double up[3] = {0, 1, 0};
-    double fov_deg = 35;  ///< vertical field of view (perspective)
-    int width = 512;
-    int height = 512;
-    bool orthographic = false;
-    double ortho_height = 1;  ///< world height of the view (orthographic)
-};
 
 /// Frustum: recursive frustum tracing, per-pixel tracing below; Pixel: per-pixel tracing with
 /// region-exit jumps through the brick map and, inside stored bricks, a cell walk over the
@@ -73,55 +66,6 @@ struct RenderStats {
     std::vector<uint64_t> histogram = std::vector<uint64_t>(kQueryHistogramBins, 0);  ///< pixel-level queries per pixel
 };
 
-/// Blocks for output images. Freed blocks go back to a small pool (at most kImagePoolBlocks
-/// blocks, kImagePoolBytes in all) and are handed out again for the same size: a turntable
-/// renders the same image sizes frame after frame, and a fresh block costs a page fault and a
-/// zeroed page per 4 KiB (or 2 MiB huge page) on first touch, as much as a few percent of a
-/// frame. Blocks of 2 MiB or more are 2 MiB-aligned and advised for transparent huge pages.
-/// Thread-safe. image_free(nullptr) does nothing. zero_fresh: a block that is not reused is
-/// zero-filled (a reused one holds what its last owner left).
-void* image_alloc(size_t bytes, bool zero_fresh = false);
-void image_free(void* p);
-constexpr size_t kImagePoolBlocks = 16;
-constexpr size_t kImagePoolBytes = size_t(512) << 20;
-
-/// An output image: allocated once, **uninitialised** (the tracer writes every element exactly
-/// once), freed with image_free (release() hands the block to e.g. a numpy capsule).
-template <class T>
-class ImageBuffer {
-public:
-    ImageBuffer() = default;
-    ImageBuffer(const ImageBuffer&) = delete;
-    ImageBuffer& operator=(const ImageBuffer&) = delete;
-    ImageBuffer(ImageBuffer&& o) noexcept : p_(std::exchange(o.p_, nullptr)), n_(std::exchange(o.n_, 0)) {}
-    ImageBuffer& operator=(ImageBuffer&& o) noexcept {
-        std::swap(p_, o.p_), std::swap(n_, o.n_);
-        return *this;
-    }
-    ~ImageBuffer() { image_free(p_); }
-
-    void allocate(size_t n) {
-        image_free(p_);
-        p_ = nullptr, n_ = 0;
-        p_ = static_cast<T*>(image_alloc(std::max<size_t>(n, 1) * sizeof(T)));
-        n_ = n;
-    }
-    T* data() { return p_; }
-    const T* data() const { return p_; }
-    size_t size() const { return n_; }
-    T& operator[](size_t i) { return p_[i]; }
-    const T& operator[](size_t i) const { return p_[i]; }
-    /// Gives up ownership (free the result with image_free).
-    T* release() {
-        n_ = 0;
-        return std::exchange(p_, nullptr);
-    }
-
-private:
-    T* p_ = nullptr;
-    size_t n_ = 0;
-};
-
 struct RenderImages {
     int width = 0, height = 0;
     ImageBuffer<float> rgb;          ///< (H, W, 3) headlight Lambert (× AO), display [0, 1]
@@ -157,52 +101,5 @@ private:
 /// while the cache lives.
 std::string render(const GridView& grid, const Camera& camera, const RenderOptions& options,
                    RenderImages& images, RenderStats& stats, TraceCache* cache = nullptr);
-
-/// The frustum step: a frustum whose cross-section at centre-ray parameter t is a disk of radius
-/// ρ(t) = a + k t (k = tan of the bounding cone's half-angle, a = its radius at t = 0, both ≥ 0)
-/// may advance by Δ = (R − ρ(t)) / (1 + k) when the ball of radius R around the centre point is
-/// empty: the slab [t, t + Δ] of the frustum then lies inside that ball. Negative: do not step.
-inline float frustum_step(float R, float a, float k, float t) { return (R - (a + k * t)) / (1 + k); }
-
-/// The backward reach of the same ball: the slab [t − s, t] of the frustum lies inside the empty
-/// ball of radius R around the centre point at t when s ≤ R − ρ(t) (a point of the slab is at
-/// most s along the centre ray and ρ(t − s) ≤ ρ(t) across it). Over-relaxed steps use it to
-/// check that a long step left no gap behind.
-inline float frustum_back_cover(float R, float a, float k, float t) { return R - (a + k * t); }
-
-/// Where a perspective child frustum (cone slope k) starts when its parent proved its own
-/// frustum free up to centre parameter t. A pixel ray at angles α_c, α_p to the child's and the
-/// parent's centre rays is at parent parameter s cos α_p / cos α_c where it is at child
-/// parameter s — beyond t for s = t when α_c > α_p (a pixel near the parent's centre). From
-/// t (1 − k² / 2) ≤ t cos α_c ≤ t cos α_c / cos α_p on, no part of its pixel rays lies between
-/// the parent's proof and the child's (2e-7 t more for float rounding).
-inline float frustum_child_start(float t, float k) { return t - t * (0.5f * k * k + 2e-7f); }
-
-/// A bound on the cone slope of a perspective frustum, from its size alone: in the camera's
-/// orthonormal frame a ray is (1, a, b); every ray (1, a, b) with |(a, b) − (ca, cb)| ≤ δ makes
-/// an angle with c = (1, ca, cb) whose tangent is at most δ / (|c| − δ). (With v = c + e,
-/// e = (0, Δa, Δb), |e| ≤ δ: |v × c| = |e × c| ≤ δ |c| and v · c ≥ |c|² − δ |c|.) Nearly tight:
-/// within a factor |c| / (|c| − δ) of the largest tangent for e across c. Takes c_len = |c| (the
-/// caller has it: the centre ray's length before normalising). Negative (no bound) unless
-/// δ < |c| / 2.
-inline double cone_slope_bound(double c_len, double delta) {
-    return delta < 0.5 * c_len ? delta / (c_len - delta) : -1.0;
-}
-
-/// The bounding cone of the pixel-centre rays of pixels [x0, x1) × [y0, y1), world units:
-/// centre ray origin + t dir (unit), cross-section radius a + k t at centre parameter t.
-struct Cone {
-    double origin[3], dir[3];
-    double a, k;
-};
-Cone frustum_cone(const Camera& camera, int x0, int y0, int x1, int y1);
-
-/// The ray through continuous image position (xs, ys) (pixel (px, py)'s centre is (px + 0.5,
-/// py + 0.5); camera.py conventions), world units, unit direction.
-void pixel_ray(const Camera& camera, double xs, double ys, double origin[3], double dir[3]);
-
-/// Every pixel centre's ray, row-major (H, W, 3) each, float32 (computed in double as
-/// pixel_ray, then rounded): what a reference ray caster (Embree) takes.
-void camera_rays(const Camera& camera, float* origins, float* dirs);
 
 }  // namespace sdfbake
