@@ -51,6 +51,10 @@ class RepairConfig:
     tetwild: bool = True
     tetwild_timeout_s: float = 300
     tetwild_edge_length: float = 0.02
+    winding: bool = True
+    winding_min_clear: float = 0.99
+    winding_probe_distance: float = 0.01
+    winding_probes: int = 20000
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,8 @@ class SdfConfig:
     engine: str = "native"
     workers: int = 0
     mem_budget_mb: int = 8192
+    open_surfaces: str = "refuse"
+    shell_thickness_voxels: float = 1.5
 
 
 @dataclass(frozen=True)

@@ -1,11 +1,26 @@
-"""Stage 1, repair: any triangle mesh → a watertight, manifold, outward-oriented surface in the
-canonical frame (the unit cube, with a margin).
+"""Stage 1, repair: any triangle mesh → a surface in the canonical frame (the unit cube, with a
+margin) whose inside the sdf stage can tell from its outside.
 
-Pure core: :func:`mesh_stats`, :func:`canonical_transform`, :func:`repair` (arrays + config →
-arrays + :class:`RepairReport`). Thin adapter: :func:`repair_file` (file → ``repaired.ply`` +
-``repair.json``). The cheap path cleans with pymeshlab; when that does not give a closed
-manifold, fTetWild (pytetwild) wraps the mesh in a separate process that a wall-clock limit
-can kill, and the boundary of its tet mesh is cleaned again.
+Pure core: :func:`mesh_stats`, :func:`canonical_transform`, :func:`winding_ambiguity`,
+:func:`repair` (arrays + config → arrays + :class:`RepairReport`). Thin adapter:
+:func:`repair_file` (file → ``repaired.ply`` + ``repair.json``). The paths, cheapest first
+(``RepairReport.path``):
+
+- ``clean``: pymeshlab cleaning gives a watertight, manifold, outward-oriented surface.
+- ``winding``: cleaning leaves boundary edges (holes, rims, non-manifold cuts), but the
+  generalized winding number of the cleaned mesh separates inside from outside clearly: at
+  least ``repair.winding_min_clear`` of the probe points ``repair.winding_probe_distance`` off
+  the surface have ``w < 0.2`` or ``w > 0.8``. The cleaned mesh is the output, every triangle
+  of it kept; the sdf stage signs it by the winding number (docs/BAKE.md), which closes small
+  holes where a person would.
+- ``tetwild``: the winding number is ambiguous (an open sheet, a mesh that is mostly holes):
+  fTetWild (pytetwild) wraps the mesh in a separate process that a wall-clock limit can kill,
+  and the boundary of its tet mesh is cleaned again. Slow (tens of seconds), and it coarsens.
+- ``open``: with ``sdf.open_surfaces: shell``, a mesh that encloses no volume (flat, or open
+  with an ambiguous winding number) is kept as cleaned; the sdf stage bakes it as a thin shell.
+
+Self-intersections are not searched for: the winding-number sign of the bake is right on
+them (2 inside two overlapping shells counts as inside), so none needs a wrap.
 """
 
 from __future__ import annotations
@@ -30,6 +45,7 @@ from sdfbake.pipeline.meshio import load_mesh, save_ply
 log = logging.getLogger(__name__)
 
 STAGE = "repair"
+CLEAR_LOW, CLEAR_HIGH = 0.2, 0.8  # a winding number outside [0.2, 0.8] says the side clearly
 FLAT_RATIO = 1e-9  # smallest / largest principal extent below this: the mesh lies in a plane
 MIN_VOLUME = 1e-9  # canonical units³ (the unit cube has volume 1)
 
@@ -158,7 +174,7 @@ def world_from_canonical(scale: float, translation: np.ndarray) -> np.ndarray:
 
 @dataclass
 class RepairReport:
-    path: str  # "clean" or "tetwild": which route produced the output
+    path: str  # "clean", "winding", "tetwild" or "open": which route produced the output
     reason: str  # why that route
     before: dict[str, Any]  # mesh_stats of the input, world frame
     after: dict[str, Any]  # mesh_stats of the output, canonical frame
@@ -168,6 +184,7 @@ class RepairReport:
     after_clean: dict[str, Any] | None = None  # when tetwild ran: what cleaning alone gave
     flipped_components: int = 0
     timings: dict[str, float] = field(default_factory=dict)  # seconds
+    winding: dict[str, Any] | None = None  # the ambiguity measured (winding_ambiguity), if it ran
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -226,6 +243,54 @@ def orient_outward(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, int]:
     F = F.copy()
     F[flip] = F[flip][:, ::-1]
     return F, int(np.sum(comp_vol < 0))
+
+
+# --- winding-number ambiguity -------------------------------------------------------------------
+
+
+def winding_ambiguity(
+    V: np.ndarray, F: np.ndarray, distance: float, probes: int, seed: int = 0
+) -> dict[str, Any]:
+    """How clearly the generalized winding number of V (n, 3), F (m, 3) tells inside from
+    outside a few voxels off the surface.
+
+    ``probes`` points area-uniform on the mesh, half moved ``distance`` (the mesh's units) along
+    their face's unit normal and half against it, are asked for the winding number (the bake's
+    tree, ``_core.winding_number`` at β = 2: error ≲ 0.06, far below the thresholds). A probe is
+    *ambiguous* when ``0.2 ≤ w ≤ 0.8``: near a hole wider than the probe distance, on either
+    side of an open sheet (w ≈ ½), or next to a patch that cleaning could not orient. Seeded:
+    the same mesh gives the same answer.
+
+    Returns ``{"probes", "probe_distance", "ambiguous", "ambiguous_fraction", "clear_fraction",
+    "seconds"}``.
+    """
+    from sdfbake.renderer import _core
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    tri = V[F]  # (m, 3, 3)
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (m, 3)
+    area = np.linalg.norm(cross, axis=1)
+    if not area.sum() > 0:
+        return {"probes": 0, "probe_distance": float(distance), "ambiguous": 0,
+                "ambiguous_fraction": 1.0, "clear_fraction": 0.0, "seconds": 0.0}  # fmt: skip
+    face = rng.choice(len(F), size=probes, p=area / area.sum())
+    r1, r2 = rng.random(probes), rng.random(probes)
+    s = np.sqrt(r1)
+    t = tri[face]
+    on = (1 - s)[:, None] * t[:, 0] + (s * (1 - r2))[:, None] * t[:, 1] + (s * r2)[:, None] * t[:, 2]
+    normal = cross[face] / np.maximum(area[face], 1e-300)[:, None]
+    side = np.where(np.arange(probes) % 2 == 0, 1.0, -1.0)[:, None]
+    P = np.ascontiguousarray(on + side * distance * normal)  # (probes, 3)
+    w = _core.winding_number(
+        np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64), P, 2.0
+    )
+    ambiguous = int(np.sum((w >= CLEAR_LOW) & (w <= CLEAR_HIGH)))
+    return {
+        "probes": int(probes), "probe_distance": float(distance), "ambiguous": ambiguous,
+        "ambiguous_fraction": ambiguous / probes, "clear_fraction": 1.0 - ambiguous / probes,
+        "seconds": time.perf_counter() - t0,
+    }  # fmt: skip
 
 
 # --- tetwild, in a child process ----------------------------------------------------------------
@@ -314,12 +379,14 @@ def run_tetwild(
 # --- the stage ----------------------------------------------------------------------------------
 
 
-def _check_solid(path: str, V: np.ndarray) -> None:
+SHELL_HINT = "set sdf.open_surfaces: shell to bake it as a thin solid"
+
+
+def _is_flat(V: np.ndarray) -> bool:
     """A mesh without thickness in some direction cannot enclose a volume."""
     centred = V - V.mean(axis=0)
     sv = np.linalg.svd(centred, compute_uv=False) if len(V) >= 3 else np.zeros(3)
-    if len(sv) < 3 or not sv[0] > 0 or sv[2] <= FLAT_RATIO * sv[0]:
-        raise BakeError(path, STAGE, "flat: zero volume (all vertices lie in one plane or line)")
+    return bool(len(sv) < 3 or not sv[0] > 0 or sv[2] <= FLAT_RATIO * sv[0])
 
 
 def _clean_and_orient(
@@ -344,15 +411,29 @@ def _tetwild_route(
 
 
 def repair(
-    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str = "<mesh>"
+    V: np.ndarray,
+    F: np.ndarray,
+    cfg: RepairConfig,
+    path: str = "<mesh>",
+    open_surfaces: str = "refuse",
 ) -> tuple[np.ndarray, np.ndarray, RepairReport]:
     """Repair V (n, 3) float64, F (m, 3) int64 into the canonical frame. Returns the repaired
-    V2 (k, 3) float64 (canonical), F2 (l, 3) int64 and a :class:`RepairReport`."""
+    V2 (k, 3) float64 (canonical), F2 (l, 3) int64 and a :class:`RepairReport` whose ``path``
+    says which route produced them (module docstring).
+
+    ``open_surfaces`` is ``sdf.open_surfaces``: ``"refuse"`` raises :class:`BakeError` for a
+    mesh that encloses no volume (fTetWild first, where it is on and the mesh is not flat);
+    ``"shell"`` returns such a mesh as cleaned, with ``path == "open"``.
+    """
     t0 = time.perf_counter()
     V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
     F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
+    shell = open_surfaces == "shell"
     before = mesh_stats(V, F)
-    _check_solid(path, V[np.unique(F)] if len(F) else V)
+    flat = _is_flat(V[np.unique(F)] if len(F) else V)
+    if flat and not shell:
+        raise BakeError(path, STAGE, "flat: zero volume (all vertices lie in one plane or line)",
+                        SHELL_HINT)  # fmt: skip
     scale, translation = canonical_transform(V, cfg.padding)
     Vc = V * scale + translation  # (n, 3) canonical
     timings: dict[str, float] = {"stats_s": time.perf_counter() - t0}
@@ -361,34 +442,50 @@ def repair(
     V2, F2, flipped = _clean_and_orient(Vc, F, cfg)
     timings["clean_s"] = time.perf_counter() - t
     after = mesh_stats(V2, F2)
-    route, reason, after_clean = (
-        "clean",
-        "pymeshlab cleaning gave a closed, oriented manifold",
-        None,
-    )
-    if not is_closed_manifold(after):
+    route, reason, after_clean, winding = (
+        "clean", "pymeshlab cleaning gave a closed, oriented manifold", None, None,
+    )  # fmt: skip
+    if flat:
+        route, reason = "open", "flat: all vertices lie in one plane or line; baked as a shell"
+    elif not is_closed_manifold(after):
         problem = _describe(after)
-        if not cfg.tetwild:
-            hint = "enable repair.tetwild"
-            raise BakeError(path, STAGE, f"not watertight after cleaning ({problem})", hint)
-        log.info("%s: cleaning left %s; wrapping with tetwild", path, problem)
-        route, reason, after_clean = "tetwild", f"cleaning left {problem}", after
-        # wrap the cleaned mesh unless cleaning removed everything
-        src_V, src_F = (V2, F2) if len(F2) else (Vc, F)
-        V2, F2, flipped = _tetwild_route(src_V, src_F, cfg, path, timings)
-        after = mesh_stats(V2, F2)
-        if len(F2) and not is_closed_manifold(after):
-            raise BakeError(path, STAGE, f"not watertight even after tetwild ({_describe(after)})")
+        if cfg.winding and len(F2):
+            winding = winding_ambiguity(V2, F2, cfg.winding_probe_distance, cfg.winding_probes)
+            winding["min_clear"] = float(cfg.winding_min_clear)
+            timings["winding_s"] = winding["seconds"]
+        measured = (
+            f"; the winding number is clear at {100 * winding['clear_fraction']:.2f} % of "
+            f"{winding['probes']} probes {cfg.winding_probe_distance:g} off the surface "
+            f"(needs {100 * cfg.winding_min_clear:g} %)" if winding else ""
+        )
+        if winding and winding["clear_fraction"] >= cfg.winding_min_clear:
+            route, reason = "winding", f"cleaning left {problem}{measured}"
+        elif shell:
+            route, reason = "open", f"cleaning left {problem}{measured}; baked as a shell"
+        elif not cfg.tetwild:
+            raise BakeError(path, STAGE, f"not watertight after cleaning ({problem}{measured})",
+                            f"enable repair.tetwild, or {SHELL_HINT}")  # fmt: skip
+        else:
+            log.info("%s: cleaning left %s%s; wrapping with tetwild", path, problem, measured)
+            route, reason, after_clean = "tetwild", f"cleaning left {problem}{measured}", after
+            # wrap the cleaned mesh unless cleaning removed everything
+            src_V, src_F = (V2, F2) if len(F2) else (Vc, F)
+            V2, F2, flipped = _tetwild_route(src_V, src_F, cfg, path, timings)
+            after = mesh_stats(V2, F2)
+            if len(F2) and not is_closed_manifold(after):
+                raise BakeError(path, STAGE,
+                                f"not watertight even after tetwild ({_describe(after)})")  # fmt: skip
     if len(F2) == 0:
         raise BakeError(path, STAGE, "repair removed every face (nothing solid left)")
-    if after["volume"] < MIN_VOLUME:
-        raise BakeError(path, STAGE, f"flat: zero volume after repair ({after['volume']:.3g})")
+    if route != "open" and after["volume"] < MIN_VOLUME:
+        raise BakeError(path, STAGE, f"flat: zero volume after repair ({after['volume']:.3g})",
+                        SHELL_HINT)  # fmt: skip
     timings["total_s"] = time.perf_counter() - t0
     report = RepairReport(
         path=route, reason=reason, before=before, after=after, after_clean=after_clean,
         scale=float(scale), translation=[float(x) for x in translation],
         world_from_canonical=world_from_canonical(scale, translation).tolist(),
-        flipped_components=flipped, timings=timings,
+        flipped_components=flipped, timings=timings, winding=winding,
     )  # fmt: skip
     log.info("%s: repaired via %s in %.2fs: %d → %d faces", path, route, timings["total_s"],
              len(F), len(F2))  # fmt: skip
@@ -410,15 +507,20 @@ def _describe(stats: dict[str, Any]) -> str:
 
 
 def repair_file(
-    src: str | Path, out_ply: str | Path, out_json: str | Path, cfg: RepairConfig
+    src: str | Path,
+    out_ply: str | Path,
+    out_json: str | Path,
+    cfg: RepairConfig,
+    open_surfaces: str = "refuse",
 ) -> RepairReport:
-    """Load ``src``, repair it, write ``out_ply`` (canonical frame) and ``out_json``, both
-    atomically. On :class:`BakeError` nothing is written."""
+    """Load ``src``, repair it (``open_surfaces``: see :func:`repair`), write ``out_ply``
+    (canonical frame) and ``out_json``, both atomically. On :class:`BakeError` nothing is
+    written."""
     src = Path(src)
     log.info("repair %s", src)
     V, F = load_mesh(src)
     source_sha256 = sha256_file(src)
-    V2, F2, report = repair(V, F, cfg, path=str(src))
+    V2, F2, report = repair(V, F, cfg, path=str(src), open_surfaces=open_surfaces)
     save_ply(out_ply, V2, F2)
     write_json(
         out_json,

@@ -107,6 +107,31 @@ properties:
         type: number
         exclusiveMinimum: 0
         default: 0.02
+      winding:
+        description: >-
+          When cleaning leaves boundary edges, bake straight from the cleaned mesh (every
+          triangle kept, winding-number sign) if the winding number separates inside from
+          outside clearly (winding_min_clear); fTetWild only when it is ambiguous.
+        type: boolean
+        default: true
+      winding_min_clear:
+        description: >-
+          Fraction of probe points (winding_probe_distance off the cleaned surface, both sides)
+          whose generalized winding number is below 0.2 or above 0.8 that the winding path needs.
+        type: number
+        minimum: 0.0
+        maximum: 1.0
+        default: 0.99
+      winding_probe_distance:
+        description: Distance of the winding-number probes from the surface, canonical units (the unit cube; 0.01 is 2.6 voxels at 256³).
+        type: number
+        exclusiveMinimum: 0
+        default: 0.01
+      winding_probes:
+        description: Number of winding-number probe points (area-uniform on the cleaned mesh, half on each side).
+        type: integer
+        minimum: 100
+        default: 20000
   sdf:
     type: object
     additionalProperties: false
@@ -146,6 +171,19 @@ properties:
         type: integer
         minimum: 16
         default: 8192
+      open_surfaces:
+        description: >-
+          What to do with a mesh that encloses no volume (flat, or open with an ambiguous
+          winding number): refuse = a repair error (fTetWild still wraps ambiguous open meshes
+          when repair.tetwild is on); shell = keep the cleaned surface and bake it as a thin
+          solid, |unsigned distance| − shell_thickness_voxels / 2.
+        enum: [refuse, shell]
+        default: refuse
+      shell_thickness_voxels:
+        description: Thickness of the solid an open surface becomes with open_surfaces = shell, voxels.
+        type: number
+        exclusiveMinimum: 0
+        default: 1.5
   tile:
     type: object
     additionalProperties: false
