@@ -397,6 +397,17 @@ def _clean_and_orient(
     return V2, F2, flipped
 
 
+def _clean_open(
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, timings: dict[str, float]
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Cleaning for a shell bake: no hole is closed (a sheet's rim is not a hole; a cap over it
+    would double the sheet)."""
+    t = time.perf_counter()
+    out = _clean_and_orient(V, F, dataclasses.replace(cfg, max_hole_edges=0))
+    timings["clean_open_s"] = time.perf_counter() - t
+    return out
+
+
 def _tetwild_route(
     V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str, timings: dict[str, float]
 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -447,6 +458,8 @@ def repair(
     )  # fmt: skip
     if flat:
         route, reason = "open", "flat: all vertices lie in one plane or line; baked as a shell"
+        V2, F2, flipped = _clean_open(Vc, F, cfg, timings)
+        after = mesh_stats(V2, F2)
     elif not is_closed_manifold(after):
         problem = _describe(after)
         if cfg.winding and len(F2):
@@ -462,6 +475,8 @@ def repair(
             route, reason = "winding", f"cleaning left {problem}{measured}"
         elif shell:
             route, reason = "open", f"cleaning left {problem}{measured}; baked as a shell"
+            V2, F2, flipped = _clean_open(Vc, F, cfg, timings)
+            after = mesh_stats(V2, F2)
         elif not cfg.tetwild:
             raise BakeError(path, STAGE, f"not watertight after cleaning ({problem}{measured})",
                             f"enable repair.tetwild, or {SHELL_HINT}")  # fmt: skip

@@ -46,6 +46,7 @@ COLUMNS: list[tuple[str, str, str]] = [
     ("iou_min", "IoU min", "num"),
     ("depth_p99_voxels", "depth p99 (vox)", "num"),
     ("field_max_error_voxels", "field err (vox)", "num"),
+    ("original_hausdorff_voxels", "to original (vox)", "num"),
     ("validation", "validation", "text"),
     ("reason", "reason", "text"),
 ]

@@ -20,6 +20,11 @@ stage converts to world units, float16 node values and quantized bricks):
 - ``libigl``: the generic builder (:func:`build_sparse`) over the mesh oracle (libigl's exact
   point–triangle distance, sign from the fast winding number) in worker processes. It is the
   slow, independent reference; the builder also bakes analytic oracles in tests.
+
+With ``shell_thickness_voxels = t > 0`` (``sdf.open_surfaces: shell`` on a mesh that repair
+kept open) the field is ``|unsigned distance| − t/2``: the surface, sheet or not, becomes a
+solid ``t`` voxels thick. The native engine bakes with the band widened by ``t/2`` and takes
+``|v| − t/2`` of every value it returns (:func:`shell_of`).
 """
 
 from __future__ import annotations
@@ -530,12 +535,46 @@ def estimate_memory_mb(n_faces: int, resolution: int, area: float = 6.0, band_vo
     return (nb * per_brick + nodes + mesh + base) / 1e6
 
 
+def shell_of(sparse: SparseSdf, half_voxels: float, band_voxels: float) -> SparseSdf:
+    """The shell ``|d| − t/2`` (``half_voxels`` = t/2) of a grid baked with the band widened by
+    ``half_voxels``; ``band_voxels`` is the shell's own band (the baked one less ``half_voxels``).
+
+    Stored samples become ``|v| − t/2``: exact where ``|v|`` was (up to ``band + t/2 + √3``
+    from the mesh, i.e. ``|v| − t/2 ≤ band + √3``), and the clamped ones ``band + √3``, still a
+    lower bound and 1-Lipschitz. Far values become ``|b| − t/2``, positive and above
+    ``band``, since ``|b|`` exceeded ``band + t/2``: still lower bounds of ``|d| − t/2``, rounded
+    toward zero. A brick the shell's rule stores (``min |d_s| − √3/2 ≤ band``, FORMAT.md) has
+    ``min |d| − √3/2 ≤ band + t/2``: the widened bake stored it. Units: canonical (``h = 1/N``).
+    """
+    h = sparse.voxel_size
+    half = half_voxels * h
+
+    def far(v: np.ndarray, stored: np.ndarray) -> np.ndarray:
+        v = v.astype(np.float64)
+        out = np.where(stored | ~np.isfinite(v), v, np.abs(v) - half)
+        return round_toward_zero(out, np.float32)
+
+    report = {**sparse.report, "shell_thickness_voxels": 2.0 * half_voxels,
+              "band_voxels_baked": sparse.band_voxels, "band_voxels": float(band_voxels)}
+    return SparseSdf(
+        resolution=sparse.resolution, voxel_size=h, band_voxels=float(band_voxels),
+        tile_child=sparse.tile_child, tile_value=far(sparse.tile_value, sparse.tile_child >= 0),
+        node_coord=sparse.node_coord, node_child=sparse.node_child,
+        node_value=far(sparse.node_value, sparse.node_child >= 0),
+        brick_coord=sparse.brick_coord,
+        brick_values=(np.abs(sparse.brick_values.astype(np.float64)) - half).astype(np.float32),
+        report=report,
+    )
+
+
 def compute_sdf(V: np.ndarray, F: np.ndarray, cfg: Any, progress: Progress | None = None,
-                path: object = "<mesh>") -> SparseSdf:
+                path: object = "<mesh>", shell_thickness_voxels: float = 0.0) -> SparseSdf:
     """Stage 2: sparse exact SDF of a mesh in the canonical frame.
 
     ``V`` (n,3) float64 canonical positions (inside the unit cube), ``F`` (m,3) int64;
     ``cfg`` an :class:`~sdfbake.pipeline.config.SdfConfig` (``engine`` picks the kernel).
+    ``shell_thickness_voxels`` > 0 bakes the shell ``|unsigned distance| − t/2`` instead of
+    the signed distance (an open surface as a thin solid; :func:`shell_of`).
     Raises :class:`BakeError` before any work when the estimated peak memory exceeds
     ``cfg.mem_budget_mb``.
     """
@@ -552,8 +591,10 @@ def compute_sdf(V: np.ndarray, F: np.ndarray, cfg: Any, progress: Progress | Non
         raise BakeError(path, "sdf", f"unknown engine {engine!r}", hint="sdf.engine: native or libigl")
     N = int(cfg.resolution)
     workers = int(cfg.workers) or (os.cpu_count() or 1)
+    half = 0.5 * float(shell_thickness_voxels)
+    band = float(cfg.band_voxels) + half  # the band baked: a shell's band widened by t/2
     area = surface_area(V, F)
-    est = estimate_memory_mb(len(F), N, area, cfg.band_voxels, workers, engine)
+    est = estimate_memory_mb(len(F), N, area, band, workers, engine)
     if est > cfg.mem_budget_mb:
         raise BakeError(path, "sdf",
                         f"estimated {est:.0f} MB exceeds the memory budget {cfg.mem_budget_mb} MB "
@@ -563,32 +604,40 @@ def compute_sdf(V: np.ndarray, F: np.ndarray, cfg: Any, progress: Progress | Non
              path, len(F), N, engine, workers, est)
     t0 = time.perf_counter()
     if engine == "native":
-        sparse = _bake_native(V, F, cfg, workers, progress, path)
+        sparse = _bake_native(V, F, cfg, workers, progress, path, band)
+        if half > 0:
+            sparse = shell_of(sparse, half, cfg.band_voxels)
     else:
         with MeshOracle(V, F, workers=workers, progress=progress) as oracle:
-            sparse = build_sparse(oracle, N, cfg.band_voxels, cfg.far_min_step_voxels, progress=progress)
+            field: Callable[[np.ndarray], np.ndarray] = oracle
+            if half > 0:  # a 1-Lipschitz oracle of its own: the builder needs nothing else
+                def field(p: np.ndarray) -> np.ndarray:
+                    return oracle.unsigned_distance(p) - half / N
+            sparse = build_sparse(field, N, cfg.band_voxels, cfg.far_min_step_voxels, progress=progress)
+        if half > 0:
+            sparse.report["shell_thickness_voxels"] = 2.0 * half
     sparse.report.update(seconds=round(time.perf_counter() - t0, 3), workers=workers, engine=engine,
-                         estimated_mb=round(est, 1), estimated_bricks=estimate_bricks(N, area, cfg.band_voxels),
+                         estimated_mb=round(est, 1), estimated_bricks=estimate_bricks(N, area, band),
                          faces=int(len(F)))
     return sparse
 
 
 def _bake_native(V: np.ndarray, F: np.ndarray, cfg: Any, workers: int,
-                 progress: Progress | None, path: object) -> SparseSdf:
-    """The compiled kernel (GIL released) → :class:`SparseSdf`; ``report`` holds its phases."""
+                 progress: Progress | None, path: object, band: float) -> SparseSdf:
+    """The compiled kernel (GIL released) at half-width ``band`` voxels → :class:`SparseSdf`;
+    ``report`` holds its phases."""
     from sdfbake.renderer import _core
 
     N = int(cfg.resolution)
     if progress is not None:
         progress(0, 1, "native")
     try:
-        out = _core.bake_sdf(V, F, N, float(cfg.band_voxels), float(cfg.far_min_step_voxels), workers)
+        out = _core.bake_sdf(V, F, N, band, float(cfg.far_min_step_voxels), workers)
     except ValueError as e:  # the kernel's own input checks, in words
         raise BakeError(path, "sdf", str(e)) from None
     stats = out.pop("stats")
     if progress is not None:
         progress(1, 1, "native")
-    report: dict[str, Any] = {"resolution": N, "band_voxels": float(cfg.band_voxels), **stats,
+    report: dict[str, Any] = {"resolution": N, "band_voxels": band, **stats,
                               "samples_stored": int(out["brick_values"].shape[0]) * 729}
-    return SparseSdf(resolution=N, voxel_size=1.0 / N, band_voxels=float(cfg.band_voxels),
-                     report=report, **out)
+    return SparseSdf(resolution=N, voxel_size=1.0 / N, band_voxels=band, report=report, **out)

@@ -146,11 +146,22 @@ def load_sparse(path: Path) -> Any:
 
 # ---- stages: each takes (src, mesh_dir, config section, threads) ------------------------------
 
+def section_config(config: dict, section: str) -> dict:
+    """What a stage's ``--cfg`` holds: its config section, and for repair ``open_surfaces``
+    from the sdf section too (repair keeps an open surface for a shell bake, or refuses it)."""
+    out = dict(config.get(section) or {})
+    if section == "repair":
+        out["open_surfaces"] = (config.get("sdf") or {}).get("open_surfaces", "refuse")
+    return out
+
+
 def stage_repair(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import RepairConfig
     from sdfbake.pipeline.repair import repair_file
 
-    repair_file(src, d / "repaired.ply", d / "repair.json", RepairConfig(**section))
+    section = dict(section)
+    open_surfaces = section.pop("open_surfaces", "refuse")
+    repair_file(src, d / "repaired.ply", d / "repair.json", RepairConfig(**section), open_surfaces)
 
 
 def stage_sdf(src: str, d: Path, section: dict, threads: int) -> None:
@@ -161,7 +172,13 @@ def stage_sdf(src: str, d: Path, section: dict, threads: int) -> None:
     cfg = dataclasses.replace(SdfConfig(**section), workers=threads)
     t0 = time.perf_counter()
     V, F = load_mesh(d / "repaired.ply")
-    sparse = compute_sdf(V, F, cfg, path=src, progress=_progress("sdf"))
+    shell = 0.0
+    if json.loads((d / "repair.json").read_text()).get("report", {}).get("path") == "open":
+        if cfg.open_surfaces != "shell":
+            raise BakeError(src, "sdf", "repair kept an open surface, but sdf.open_surfaces is refuse",
+                            "re-run the repair stage with this config")
+        shell = cfg.shell_thickness_voxels
+    sparse = compute_sdf(V, F, cfg, path=src, progress=_progress("sdf"), shell_thickness_voxels=shell)
     seconds = time.perf_counter() - t0
     save_sparse(d / "sdf_exact.npz", sparse)
     write_json(d / "sdf.json", {"seconds": seconds, "config": dataclasses.asdict(cfg),
@@ -258,7 +275,7 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
                 (stamps / "tile.key").read_text() == key
         if done:
             continue
-        rc = run_supervised(stage, src, d, config.get(section, {}), threads,
+        rc = run_supervised(stage, src, d, section_config(config, section), threads,
                             *cfg.stage_limits(stage), log_file=log_dir / f"{stage}.log")
         if rc != 0:
             return {"name": name, "status": "failed", "stage": stage}

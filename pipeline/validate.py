@@ -11,10 +11,16 @@ Two families of checks, both in **world units** (reported in voxels = world / ``
   libigl's exact signed distance of the repaired mesh: error inside the stored band,
   conservativeness (``|stored| ≤ |true| + tol``) outside it, sign errors beyond one voxel; and the
   sampled symmetric Hausdorff distance between the repaired and the original surface (what repair
-  moved; reported, not judged).
+  moved; reported, not judged), and between the grid's zero set and the original triangles
+  (``original_hausdorff``: what a broken mesh became, holes closed by the winding number
+  included; reported, not judged).
+- *Shells* (``sdf.open_surfaces: shell``; ``sdf.json`` says ``shell_thickness_voxels`` = t): the
+  field is compared with ``|unsigned distance| − t/2``, and the renders with the exact offset
+  surface of the mesh at ``t/2`` as triangles (:func:`offset_surface`: the union of each face's
+  prism, each edge's cylinder and each vertex's ball).
 
 Pure core: :func:`reference_frame`, :func:`compare_frame`, :func:`field_check`,
-:func:`sampled_hausdorff`, :func:`judge`. Thin adapter: :func:`main_validate` (result folder →
+:func:`sampled_hausdorff`, :func:`zero_set_hausdorff`, :func:`offset_surface`, :func:`judge`. Thin adapter: :func:`main_validate` (result folder →
 ``validation.json`` + ``validation/diff_%03d.png`` + ``validation/panel.png``). A grid that fails
 its thresholds is *not* a stage error: the file says ``passed: false`` and why, and the batch
 summary flags the mesh ``invalid``.
@@ -191,10 +197,12 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generato
     return p, normal
 
 
-def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
+def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray,
+                          shell_half: float = 0.0) -> np.ndarray:
     """Signed distance (n,) of points (n, 3) to the mesh V (m, 3), F: the magnitude is libigl's
     exact point–triangle distance, the sign the exact generalized winding number (inside where
-    w > 1/2), negative inside.
+    w > 1/2), negative inside. With ``shell_half`` > 0 (world units), the shell's field instead:
+    ``|unsigned distance| − shell_half`` (what a ``sdf.open_surfaces: shell`` bake stores).
 
     Not ``igl.signed_distance``: with winding-number signs it returns ``w · |d|`` (w unclamped:
     3 where a repaired mesh overlaps itself three times), and its pseudonormal sign assumes a
@@ -206,6 +214,8 @@ def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> n
     F = np.ascontiguousarray(F, np.int64)
     P = np.ascontiguousarray(points, np.float64)
     d2, _, _ = igl.point_mesh_squared_distance(P, V, F)
+    if shell_half > 0:
+        return np.sqrt(np.maximum(d2, 0.0)) - shell_half
     w = igl.winding_number(V, F, P)
     return np.where(w > 0.5, -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0))
 
@@ -220,26 +230,37 @@ def field_check(
     band: float,
     cfg: ValidateConfig,
     rng: np.random.Generator,
+    shell_half: float = 0.0,
 ) -> dict[str, Any]:
     """Compare ``sample(points (n, 3) world) -> (n,)`` with the exact signed distance
-    (:func:`exact_signed_distance`) of the closed mesh V (world), F.
+    (:func:`exact_signed_distance`) of the mesh V (world), F — of its shell
+    ``|d| − shell_half`` when ``shell_half`` (world) > 0.
 
     Half of ``cfg.samples`` points are uniform in the box ``[box_lo, box_hi]``, half on the surface
-    offset along the face normal by U(−band, band). All distances world units; errors reported
-    in voxels. Conservativeness tolerance: ``cfg.max_field_error_voxels`` voxels.
+    offset along the face normal by U(−band − shell_half, band + shell_half). All distances
+    world units; errors reported in voxels. Conservativeness tolerance:
+    ``cfg.max_field_error_voxels`` voxels.
     """
 
     n_uniform = cfg.samples // 2
     n_near = cfg.samples - n_uniform
     uniform = box_lo + rng.random((n_uniform, 3)) * (box_hi - box_lo)
     on, normal = sample_surface(V, F, n_near, rng)
-    near = np.clip(on + normal * rng.uniform(-band, band, n_near)[:, None], box_lo, box_hi)
+    reach = band + shell_half
+    near = np.clip(on + normal * rng.uniform(-reach, reach, n_near)[:, None], box_lo, box_hi)
     points = np.vstack([uniform, near])
-    true = exact_signed_distance(points, V, F)
+    true = exact_signed_distance(points, V, F, shell_half)
     stored = np.asarray(sample(points), dtype=np.float64)
     h = voxel_size
-    in_band = np.abs(true) <= band
+    # Where the winding number is neither clearly 0 nor 1 (next to a hole's rim, across the cap
+    # the sign closes it with), the signed field jumps from +d to −d: trilinear samples cannot
+    # follow a jump, so those points are reported apart. A closed mesh has none.
+    w = np.zeros(len(points)) if shell_half > 0 else _winding(points, V, F)
+    open_ = (w > 0.2) & (w < 0.8)
+    in_band = (np.abs(true) <= band) & ~open_
     err = np.abs(stored[in_band] - true[in_band]) / h
+    open_band = (np.abs(true) <= band) & open_
+    err_open = np.abs(stored[open_band] - true[open_band]) / h
     outside = ~in_band
     tol = cfg.max_field_error_voxels * h
     excess = (np.abs(stored[outside]) - np.abs(true[outside])) / h  # > 0: overestimates |d|
@@ -252,12 +273,22 @@ def field_check(
         "band_voxels": band / h,
         "field_max_error_voxels": _stat(err, np.max),
         "field_rms_error_voxels": _stat(err, lambda a: np.sqrt(np.mean(a * a))),
+        "samples_in_band_open": int(open_band.sum()),
+        "field_max_error_open_voxels": _stat(err_open, np.max),
         "conservative_tolerance_voxels": tol / h,
         "conservative_violations": int(violations.sum()),
         "conservative_max_excess_voxels": _stat(excess, np.max),
         "sign_error_rate": float(sign_wrong.mean()) if sign_wrong.size else 0.0,
         "sign_errors": int(sign_wrong.sum()),
     }
+
+
+def _winding(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Exact generalized winding number (n,) of the mesh V, F at points (n, 3) (libigl)."""
+    import igl
+
+    return igl.winding_number(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64),
+                              np.ascontiguousarray(points, np.float64))
 
 
 def sampled_hausdorff(
@@ -278,6 +309,182 @@ def sampled_hausdorff(
     b_max, b_mean = one_way(Vb, Fb, Va, Fa)
     return {"hausdorff": max(a_max, b_max), "a_to_b": a_max, "b_to_a": b_max,
             "mean_a_to_b": a_mean, "mean_b_to_a": b_mean}
+
+
+# ---- the grid's zero set against the original surface ---------------------------------------------
+
+
+def zero_set_points(grid: Any, chunk: int = 4096) -> np.ndarray:
+    """Points (n, 3) world of the grid's zero set: on every cell edge of every stored brick whose
+    end samples differ in sign, the linear zero crossing. The trilinear field is linear along a
+    cell edge, so each point lies exactly on the zero set the tracer renders; there is at least
+    one in every cell the zero set crosses (spacing ≤ 1 voxel). Dequantized in chunks of
+    ``chunk`` bricks; a brick face's points appear once per brick that holds it."""
+    t = grid.tensors
+    coords = np.asarray(grid.brick_coords, dtype=np.float64)  # (nb, 3) brick coords
+    origin, h = np.asarray(grid.origin, dtype=np.float64), float(grid.voxel_size)
+    out = []
+    for start in range(0, grid.n_bricks, chunk):
+        sl = slice(start, start + chunk)
+        v = (t["brick_offset"][sl].astype(np.float64)[:, None, None, None]
+             + t["brick_scale"][sl].astype(np.float64)[:, None, None, None]
+             * t["brick_data"][sl].astype(np.float64))  # (b, 9, 9, 9) world units
+        for axis in range(3):
+            lo = [slice(None)] * 4
+            hi = [slice(None)] * 4
+            lo[axis + 1], hi[axis + 1] = slice(None, -1), slice(1, None)
+            a, b = v[tuple(lo)], v[tuple(hi)]
+            idx = np.argwhere((a < 0) != (b < 0))  # (k, 4): brick, i, j, k of the edge's start
+            fa, fb = a[tuple(idx.T)], b[tuple(idx.T)]
+            local = idx[:, 1:].astype(np.float64)
+            local[:, axis] += fa / (fa - fb)
+            out.append(origin + h * (8.0 * coords[start + idx[:, 0]] + local))
+    return np.vstack(out) if out else np.empty((0, 3))
+
+
+def distance_to_zero_set(grid: Any, zero: np.ndarray, points: np.ndarray, steps: int = 6) -> np.ndarray:
+    """Distance (n,) world from ``points`` (n, 3) world to the grid's zero set.
+
+    Each point is moved by Newton steps ``q ← q − φ ∇φ / |∇φ|²`` on the trilinear field; where
+    that lands on the zero set (``|φ| < 0.01`` voxel) ``|p − q|`` bounds the distance from
+    above, and so does the nearest of the ``zero`` points (:func:`zero_set_points`, within a
+    voxel of every zero-set point); the smaller of the two. Newton fails where the field has
+    no zero nearby (a face inside the solid: the grid's zero set is not there), and the
+    nearest zero point answers."""
+    from scipy.spatial import cKDTree
+
+    h = float(grid.voxel_size)
+    nearest = cKDTree(zero).query(points)[0] if len(zero) else np.full(len(points), np.inf)
+    q = np.array(points, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for _ in range(steps):
+            phi, g = grid.sample(q), grid.gradient(q)
+            step = phi[:, None] * g / np.sum(g * g, axis=1, keepdims=True)
+            q = np.where(np.isfinite(step), q - step, q)
+        landed = np.abs(grid.sample(q)) < 0.01 * h
+    newton = np.where(landed, np.linalg.norm(q - points, axis=1), np.inf)
+    return np.minimum(nearest, newton)
+
+
+def zero_set_hausdorff(grid: Any, V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator,
+                       zero: np.ndarray | None = None) -> dict[str, Any]:
+    """Sampled two-sided Hausdorff distance between the grid's zero set and the surface V
+    (world), F — the original triangles, before repair. ``zero_to_mesh``: over ``n`` of the
+    zero-set points (:func:`zero_set_points`), libigl's exact distance to the mesh;
+    ``mesh_to_zero``: over ``n`` area-uniform points of the mesh, :func:`distance_to_zero_set`.
+    World units, and ``*_voxels``. A hole that the winding number closes adds about its radius
+    to ``zero_to_mesh`` (the cap lies across the hole); a face inside the solid (an internal
+    wall) adds its distance to the zero set to ``mesh_to_zero``; a shell's zero set lies
+    ``t/2`` off the mesh."""
+    import igl
+
+    h = float(grid.voxel_size)
+    zero = zero_set_points(grid) if zero is None else zero
+    if len(zero) == 0:
+        return {"zero_set_points": 0, "hausdorff": None, "hausdorff_voxels": None}
+    pick = zero if len(zero) <= n else zero[rng.choice(len(zero), n, replace=False)]
+    d2, _, _ = igl.point_mesh_squared_distance(pick, np.ascontiguousarray(V, np.float64),
+                                               np.ascontiguousarray(F, np.int64))
+    z2m = np.sqrt(np.maximum(d2, 0.0))
+    m2z = distance_to_zero_set(grid, zero, sample_surface(V, F, n, rng)[0])
+    out = {"zero_set_points": int(len(zero)),
+           "zero_to_mesh": float(z2m.max()), "mesh_to_zero": float(m2z.max()),
+           "mean_zero_to_mesh": float(z2m.mean()), "mean_mesh_to_zero": float(m2z.mean())}
+    out["hausdorff"] = max(out["zero_to_mesh"], out["mesh_to_zero"])
+    out.update({f"{k}_voxels": v / h for k, v in list(out.items()) if k != "zero_set_points"})
+    return out
+
+
+# ---- the reference of a shell ---------------------------------------------------------------------
+
+
+def offset_surface(V: np.ndarray, F: np.ndarray, radius: float, sides: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The reference surface of a shell bake: the boundary of ``{p : dist(p, mesh) ≤ radius}``
+    (world units) as triangles Embree can cast. It is the union of closed solids — each face's
+    prism (the face moved ``± radius`` along its normal), each edge's cylinder (``sides``-gon,
+    capped) and each vertex's ball (an icosphere): a ray's first hit over all of their triangles
+    is its first hit of the union (a triangle hit earlier would lie outside every solid).
+    Inscribed polygons sit inside the round parts by at most ``radius (1 − cos(π/sides))``
+    (0.08 radius at 8 sides). → V' (k, 3), F' (l, 3), about 90 triangles a face of the mesh."""
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    parts_v: list[np.ndarray] = []
+    parts_f: list[np.ndarray] = []
+
+    def add(Vs: np.ndarray, Fs: np.ndarray) -> None:  # Vs (s, p, 3), Fs (q, 3) per solid
+        base = sum(len(v) for v in parts_v) + np.arange(len(Vs))[:, None, None] * Vs.shape[1]
+        parts_v.append(Vs.reshape(-1, 3))
+        parts_f.append((Fs[None] + base).reshape(-1, 3))
+
+    tri = V[F]  # (m, 3, 3)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(normal, axis=1)
+    ok = length > 0
+    nrm = normal[ok] / length[ok, None]
+    # prisms: top 0 1 2, bottom 3 4 5
+    prism = np.concatenate([tri[ok] + radius * nrm[:, None], tri[ok] - radius * nrm[:, None]], axis=1)
+    walls = [[i, (i + 1) % 3, (i + 1) % 3 + 3] for i in range(3)] + [[i, (i + 1) % 3 + 3, i + 3] for i in range(3)]
+    add(prism, np.array([[0, 1, 2], [3, 5, 4], *walls], np.int64))
+    # cylinders around the edges: a ring at each end, its sides, and both ends capped by fans
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    a, b = V[E[:, 0]], V[E[:, 1]]
+    e = b - a
+    keep = np.linalg.norm(e, axis=1) > 0
+    a, b, e = a[keep], b[keep], e[keep] / np.linalg.norm(e[keep], axis=1, keepdims=True)
+    helper = np.where((np.abs(e[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    u = np.cross(e, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w = np.cross(e, u)
+    ang = 2 * np.pi * np.arange(sides) / sides
+    ring = radius * (np.cos(ang)[None, :, None] * u[:, None] + np.sin(ang)[None, :, None] * w[:, None])
+    cyl = np.concatenate([a[:, None] + ring, b[:, None] + ring], axis=1)  # (e, 2 sides, 3)
+    k = np.arange(sides)
+    side = np.concatenate([np.stack([k, (k + 1) % sides, (k + 1) % sides + sides], 1),
+                           np.stack([k, (k + 1) % sides + sides, k + sides], 1)])
+    fan = np.stack([np.zeros(sides - 2, np.int64), np.arange(2, sides), np.arange(1, sides - 1)], 1)
+    add(cyl, np.concatenate([side, fan, fan[:, ::-1] + sides]))
+    # balls at the vertices
+    ball_v, ball_f = _unit_ball()
+    used = V[np.unique(F)]
+    add(used[:, None] + radius * ball_v[None], ball_f)
+    return np.vstack(parts_v), np.vstack(parts_f)
+
+
+def _unit_ball(subdivisions: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """An icosphere of radius 1: (42, 3) vertices and (80, 3) faces at one subdivision."""
+    t = (1.0 + 5**0.5) / 2.0
+    V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+                  [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], np.float64)
+    F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], np.int64)
+    for _ in range(subdivisions):
+        edges = np.sort(F[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+        uniq, inverse = np.unique(edges, axis=0, return_inverse=True)
+        mid = len(V) + inverse.reshape(-1, 3)
+        V = np.vstack([V, (V[uniq[:, 0]] + V[uniq[:, 1]]) / 2.0])
+        (p, q, r), (pq, qr, rp) = F.T, mid.T
+        F = np.concatenate([np.stack(f, 1) for f in ([p, pq, rp], [q, qr, pq], [r, rp, qr], [pq, qr, rp])])
+    return V / np.linalg.norm(V, axis=1, keepdims=True), F
+
+
+def close_holes(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The reference render of a mesh repaired by the winding path: V (n, 3), F (m, 3) with
+    every hole capped by pymeshlab (any size), where the bake's winding-number sign closes it
+    too; for holes a few voxels wide the cap lies within a fraction of a voxel of the ``w = ½``
+    surface. A rim pymeshlab cannot close (non-manifold) stays open."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(V, np.float64),
+                               face_matrix=np.asarray(F, np.int32)))
+    try:
+        ms.meshing_close_holes(maxholesize=max(3, 3 * len(F)), selfintersection=False)
+    except pymeshlab.PyMeshLabException as exc:
+        log.info("reference: holes left open: %s", exc)
+        return V, F
+    m = ms.current_mesh()
+    return m.vertex_matrix().copy(), m.face_matrix().astype(np.int64)
 
 
 # ---- verdict ------------------------------------------------------------------------------------
@@ -318,18 +525,30 @@ def validate(
     seed: int = 0,
     keep: Sequence[int] = (),
     threads: int = 1,
+    shell_thickness_voxels: float = 0.0,
+    render_reference: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[dict[str, Any], list[np.ndarray], dict[int, Frame]]:
     """The pure core: grid (``.sample``, ``.voxel_size``, ``.resolution``, ``.origin``,
     ``.metadata['band_voxels']``), the repaired mesh in **world** coordinates, our frames (read
     one at a time, so a lazy sequence keeps memory flat) and their cameras. Returns the numbers
     (with ``passed``/``reasons``), the diff heatmaps and the reference frames listed in ``keep``.
-    ``threads``: frames compared at once (results do not depend on it)."""
+    ``threads``: frames compared at once (results do not depend on it).
+
+    ``shell_thickness_voxels`` > 0: the grid is a shell bake of the mesh; the references are
+    its offset (the field check against ``|d| − t/2``, the renders against :func:`offset_surface`).
+    ``render_reference`` (world): the mesh Embree renders instead of ``repaired`` (for a mesh
+    of the winding path, :func:`close_holes` of it).
+    With ``original`` (world), the zero set is also measured against the original triangles
+    (:func:`zero_set_hausdorff`: ``original_hausdorff``, reported, not judged)."""
     if len(frames) != len(cameras):
         raise ValueError(f"{len(frames)} frames but {len(cameras)} cameras")
     V, F = repaired
     h = float(grid.voxel_size)
+    shell_half = 0.5 * shell_thickness_voxels * h
     rng = np.random.default_rng(seed)
-    caster = ReferenceCaster(V, F)
+    if render_reference is None:
+        render_reference = offset_surface(V, F, shell_half) if shell_half > 0 else (V, F)
+    caster = ReferenceCaster(*render_reference)
 
     def one(i: int) -> tuple[dict[str, Any], np.ndarray, Frame]:
         rays = cameras[i].rays()
@@ -351,11 +570,16 @@ def validate(
     lo = np.asarray(grid.origin, dtype=np.float64)
     hi = lo + h * grid.resolution
     band = float(_band_voxels(grid)) * h
-    numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng))
+    numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
+    numbers["shell_thickness_voxels"] = float(shell_thickness_voxels)
     if original is not None:
-        hd = sampled_hausdorff(V, F, original[0], original[1], max(1000, cfg.samples // 2), rng)
+        n = max(1000, cfg.samples // 2)
+        hd = sampled_hausdorff(V, F, original[0], original[1], n, rng)
         numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items()}}
         numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
+        zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
+        numbers["original_hausdorff"] = zh
+        numbers["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
     numbers["voxel_size"] = h
     numbers["resolution"] = int(grid.resolution)
     numbers["per_frame"] = per_frame
@@ -571,9 +795,12 @@ def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
         if not f.exists():
             raise BakeError(f, STAGE, "missing turntable frame", "re-run the turntable stage")
     pick = sorted(set(np.linspace(0, len(cameras), PANEL_FRAMES, endpoint=False).astype(int).tolist()))
+    shell = float((read_json(d / "sdf.json") or {}).get("shell_thickness_voxels") or 0.0)
     t_inputs = time.perf_counter() - t0
+    reference = close_holes(V, F) if repair.get("report", {}).get("path") == "winding" else None
     numbers, diffs, refs = validate(grid, (V, F), frames, cameras, cfg, original, keep=pick,
-                                    threads=threads)
+                                    threads=threads, shell_thickness_voxels=shell,
+                                    render_reference=reference)
 
     vdir = d / "validation"
     for i, img in enumerate(diffs):

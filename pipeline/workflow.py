@@ -25,7 +25,7 @@ SUMMARY_COLUMNS = [
     "resolution", "bricks", "grid_bytes", "bytes_per_brick_voxel", "bytes_per_dense_voxel",
     "quant_max_error_voxels", "quant_rms_error_voxels",
     "repair_s", "sdf_s", "tile_s", "render_s", "validate_s",
-    "iou_min", "depth_p99_voxels", "field_max_error_voxels", "validation",
+    "iou_min", "depth_p99_voxels", "field_max_error_voxels", "original_hausdorff_voxels", "validation",
 ]
 
 
@@ -115,6 +115,7 @@ def summary_row(name: str, source: str | Path, mesh_dir: Path,
             iou_min=_fmt(validation.get("iou_min")),
             depth_p99_voxels=_fmt(validation.get("depth_p99_voxels")),
             field_max_error_voxels=_fmt(validation.get("field_max_error_voxels")),
+            original_hausdorff_voxels=_fmt(validation.get("original_hausdorff_voxels")),
             validation="pass" if validation.get("passed") else "fail",
             validate_s=_fmt(validation.get("seconds")),
         )

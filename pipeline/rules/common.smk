@@ -37,7 +37,9 @@ def source_input(wildcards):
 
 
 def stage_cfg(section):
-    return json.dumps(config.get(section, {}), sort_keys=True)
+    from sdfbake.pipeline.stages import section_config
+
+    return json.dumps(section_config(config, section), sort_keys=True)
 
 
 def runtime_min(stage):
