@@ -45,7 +45,7 @@ from sdfbake.pipeline.meshio import load_mesh, save_ply
 log = logging.getLogger(__name__)
 
 STAGE = "repair"
-CLEAR_LOW, CLEAR_HIGH = 0.2, 0.8  # a winding number outside [0.2, 0.8] says the side clearly
+CLEAR_LOW, CLEAR_HIGH = 0.2, 0.8  # a winding number whose fraction is outside [0.2, 0.8] is clear
 FLAT_RATIO = 1e-9  # smallest / largest principal extent below this: the mesh lies in a plane
 MIN_VOLUME = 1e-9  # canonical units³ (the unit cube has volume 1)
 
@@ -257,9 +257,10 @@ def winding_ambiguity(
     ``probes`` points area-uniform on the mesh, half moved ``distance`` (the mesh's units) along
     their face's unit normal and half against it, are asked for the winding number (the bake's
     tree, ``_core.winding_number`` at β = 2: error ≲ 0.06, far below the thresholds). A probe is
-    *ambiguous* when ``0.2 ≤ w ≤ 0.8``: near a hole wider than the probe distance, on either
-    side of an open sheet (w ≈ ½), or next to a patch that cleaning could not orient. Seeded:
-    the same mesh gives the same answer.
+    *ambiguous* when the fractional part of ``w`` is in ``[0.2, 0.8]`` (``0.2 ≤ w ≤ 0.8`` on a
+    mesh that bounds one solid; w = 2 where two shells overlap is clear, and so is −1): near a
+    hole wider than the probe distance, on either side of an open sheet (w ≈ ±½), or next to a
+    patch that cleaning could not orient. Seeded: the same mesh gives the same answer.
 
     Returns ``{"probes", "probe_distance", "ambiguous", "ambiguous_fraction", "clear_fraction",
     "seconds"}``.
@@ -285,7 +286,8 @@ def winding_ambiguity(
     w = _core.winding_number(
         np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64), P, 2.0
     )
-    ambiguous = int(np.sum((w >= CLEAR_LOW) & (w <= CLEAR_HIGH)))
+    frac = w - np.floor(w)  # 2 inside two overlapping shells, −1 behind an inverted one: clear
+    ambiguous = int(np.sum((frac >= CLEAR_LOW) & (frac <= CLEAR_HIGH)))
     return {
         "probes": int(probes), "probe_distance": float(distance), "ambiguous": ambiguous,
         "ambiguous_fraction": ambiguous / probes, "clear_fraction": 1.0 - ambiguous / probes,

@@ -117,7 +117,8 @@ properties:
       winding_min_clear:
         description: >-
           Fraction of probe points (winding_probe_distance off the cleaned surface, both sides)
-          whose generalized winding number is below 0.2 or above 0.8 that the winding path needs.
+          whose generalized winding number is clear (its fractional part below 0.2 or above 0.8)
+          that the winding path needs.
         type: number
         minimum: 0.0
         maximum: 1.0

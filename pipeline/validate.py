@@ -254,7 +254,8 @@ def field_check(
     h = voxel_size
     # Where the winding number is neither clearly 0 nor 1 (next to a hole's rim, across the cap
     # the sign closes it with), the signed field jumps from +d to −d: trilinear samples cannot
-    # follow a jump, so those points are reported apart. A closed mesh has none.
+    # follow a jump, and the interpolated sign flips within a voxel of the cap, not on it. Those
+    # points are reported apart (``*_open``), not judged. A closed mesh has none.
     w = np.zeros(len(points)) if shell_half > 0 else _winding(points, V, F)
     open_ = (w > 0.2) & (w < 0.8)
     in_band = (np.abs(true) <= band) & ~open_
@@ -265,8 +266,10 @@ def field_check(
     tol = cfg.max_field_error_voxels * h
     excess = (np.abs(stored[outside]) - np.abs(true[outside])) / h  # > 0: overestimates |d|
     violations = excess > cfg.max_field_error_voxels
-    beyond = np.abs(true) > h
+    beyond = (np.abs(true) > h) & ~open_
     sign_wrong = (stored[beyond] < 0) != (true[beyond] < 0)
+    beyond_open = (np.abs(true) > h) & open_
+    sign_wrong_open = (stored[beyond_open] < 0) != (true[beyond_open] < 0)
     return {
         "samples": len(points),
         "samples_in_band": int(in_band.sum()),
@@ -280,6 +283,7 @@ def field_check(
         "conservative_max_excess_voxels": _stat(excess, np.max),
         "sign_error_rate": float(sign_wrong.mean()) if sign_wrong.size else 0.0,
         "sign_errors": int(sign_wrong.sum()),
+        "sign_errors_open": int(sign_wrong_open.sum()),
     }
 
 

@@ -177,7 +177,9 @@ def test_repair_without_tetwild_refuses_a_big_hole():
 
 
 def test_repair_tetwild_wraps_a_big_hole():
-    cfg = RepairConfig(max_hole_edges=4, tetwild_edge_length=0.05)
+    # winding off: this hole is wide enough (the winding number is clear at 98.9 % of the
+    # probes) that the winding path's threshold is too close to call
+    cfg = RepairConfig(max_hole_edges=4, tetwild_edge_length=0.05, winding=False)
     V2, F2, rep = repair(*sphere_with_hole(3, 0.7), cfg, "holey.obj")
     assert rep.path == "tetwild" and "boundary edges" in rep.reason
     assert not rep.after_clean["watertight"] and "tetwild_s" in rep.timings
@@ -214,7 +216,7 @@ def test_repair_file_sample_meshes(fixture, request, tmp_path):
     meta = json.loads(out_json.read_text())
     assert meta["source"] == str(src) and len(meta["source_sha256"]) == 64
     assert np.array(meta["world_from_canonical"]).shape == (4, 4)
-    assert meta["report"]["path"] in ("clean", "tetwild")
+    assert meta["report"]["path"] in ("clean", "tetwild")  # both close after cleaning or wrapping
     assert sorted(p.name for p in tmp_path.iterdir()) == ["repair.json", "repaired.ply"]
 
 
