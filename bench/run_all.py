@@ -26,6 +26,7 @@ BENCHES = [
     ("bench_dag.py", "dag", "Time to DAG for large manifests (issue 5)"),
     ("bench_hostile.py", "hostile", "Hostile inputs and how each ended (issue 5)"),
     ("bench_resume.py", "resume", "Kill and resume (issue 5)"),
+    ("bench_repair.py", "repair", "Broken meshes: the winding path, shells, fTetWild (issue 18)"),
 ]
 
 

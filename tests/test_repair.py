@@ -187,7 +187,7 @@ def test_repair_tetwild_wraps_a_big_hole():
 
 
 def test_repair_tetwild_timeout_is_a_bake_error():
-    cfg = RepairConfig(max_hole_edges=4, tetwild_timeout_s=0.2)
+    cfg = RepairConfig(max_hole_edges=4, tetwild_timeout_s=0.2, winding=False)
     with pytest.raises(BakeError, match="timed out"):
         repair(*sphere_with_hole(3, 0.7), cfg, "holey.obj")
 

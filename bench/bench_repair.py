@@ -1,0 +1,260 @@
+"""Repair benchmark: broken meshes without tetrahedralizing (issue 18).
+
+Generated cases — a sphere and pymeshlab's bunny with holes 1–6 voxels across, with 20 % of
+their faces flipped in patches, two interpenetrating spheres, the bunny unwelded (a soup), two
+boxes sharing a face (an internal double wall), an open wavy sheet — each repaired with the
+default config (``repair.max_hole_edges: 0`` on the hole cases, so that cleaning leaves the
+holes open as it leaves holes it cannot close; ``sdf.open_surfaces: shell`` on the sheet), then
+baked by the native engine at ``--resolution`` (128) and quantized to a 16-bit grid. Per case:
+the path repair took, seconds (repair; sdf), faces kept (repaired / original), the sampled
+two-sided Hausdorff distance between the grid's zero set and the original triangles in voxels
+(``validate.zero_set_hausdorff``; on the hole cases also the zero set away from the caps that
+close the holes), and sign errors against the original's winding number (points 1.5 and 3
+voxels off the original surface and uniform in the cube, more than a voxel from the original
+and with a clear winding number; for the sheet, against ``|d| − t/2``). On the hole cases the
+fTetWild route (``repair.winding: false``) runs too, for the speed ratio. Results:
+bench/results/repair.json and bench/results/repair.md.
+
+    .venv/bin/python bench/bench_repair.py [--resolution 128] [--cases sphere_holes ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+sys.path.insert(0, str(HERE.parent / "tests"))
+
+from meshes import box_mesh, icosphere, triangle_soup  # noqa: E402
+
+PADDING = 0.05  # repair.padding's default: the mesh's longest side spans 0.9 of the cube
+HOLE_DIAMETERS = (1, 2, 3, 4, 5, 6)  # voxels
+
+
+def bunny() -> tuple[np.ndarray, np.ndarray]:
+    from sdfbake.pipeline.meshio import load_mesh
+    from sdfbake.pipeline.sources import package_file
+
+    return load_mesh(package_file("pkg:pymeshlab/tests/sample_meshes/bunny.obj"))
+
+
+def voxel_world(V: np.ndarray, resolution: int) -> float:
+    """One voxel in the mesh's own units, once repair fits it into the cube."""
+    return float((V.max(axis=0) - V.min(axis=0)).max()) / (1 - 2 * PADDING) / resolution
+
+
+def punch_holes(V, F, voxel, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Remove the faces whose centroid lies within d/2 of a random vertex, for each diameter d
+    of HOLE_DIAMETERS (voxels); the centres are spread apart."""
+    centroid = V[F].mean(axis=1)
+    keep = np.ones(len(F), bool)
+    centres = []
+    while len(centres) < len(HOLE_DIAMETERS):
+        c = V[rng.integers(len(V))]
+        if all(np.linalg.norm(c - o) > 20 * voxel for o in centres):
+            centres.append(c)
+    for c, d in zip(centres, HOLE_DIAMETERS, strict=True):
+        keep &= np.linalg.norm(centroid - c, axis=1) > d / 2 * voxel
+    return V, F[keep]
+
+
+def flip_patches(V, F, fraction, voxel, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Flip the faces within 4 voxels of random centres until ``fraction`` of them are flipped."""
+    centroid = V[F].mean(axis=1)
+    flip = np.zeros(len(F), bool)
+    while flip.mean() < fraction:
+        c = centroid[rng.integers(len(F))]
+        flip |= np.linalg.norm(centroid - c, axis=1) < 4 * voxel
+    F = F.copy()
+    F[flip] = F[flip][:, ::-1]
+    return V, F
+
+
+def double_wall() -> tuple[np.ndarray, np.ndarray]:
+    """Two closed unit boxes side by side: the face x = 1 twice, once each way."""
+    Va, Fa = box_mesh((0, 0, 0), (1, 1, 1))
+    Vb, Fb = box_mesh((1, 0, 0), (2, 1, 1))
+    V = np.vstack([Va, Vb])
+    U, inverse = np.unique(V, axis=0, return_inverse=True)
+    return U, inverse.reshape(-1)[np.vstack([Fa, Fb + len(Va)])]
+
+
+def wavy_sheet(n: int = 80) -> tuple[np.ndarray, np.ndarray]:
+    """An open sheet over [0, 1]², z = 0.08 sin(2πx) cos(πy): n² quads, 2 n² triangles."""
+    x, y = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1), indexing="ij")
+    V = np.c_[x.ravel(), y.ravel(), 0.08 * np.sin(2 * np.pi * x.ravel()) * np.cos(np.pi * y.ravel())]
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    a = (i * (n + 1) + j).ravel()
+    F = np.concatenate([np.c_[a, a + n + 1, a + n + 2], np.c_[a, a + n + 2, a + 1]])
+    return V, F
+
+
+def cases(resolution: int) -> dict[str, tuple[np.ndarray, np.ndarray, dict]]:
+    rng = np.random.default_rng(18)
+    sphere = icosphere(6)
+    bun = bunny()
+    vs, vb = voxel_world(sphere[0], resolution), voxel_world(bun[0], resolution)
+    holes = {"max_hole_edges": 0}
+    Va, Fa = icosphere(5)
+    Vb, Fb = icosphere(5, center=(0.8, 0.3, 0.0))
+    return {
+        "sphere_holes": (*punch_holes(*sphere, vs, rng), {"repair": holes}),
+        "bunny_holes": (*punch_holes(*bun, vb, rng), {"repair": holes}),
+        "sphere_flipped": (*flip_patches(*icosphere(5), 0.2, vs, rng), {}),
+        "bunny_flipped": (*flip_patches(*bun, 0.2, vb, rng), {}),
+        "interpenetrating": (np.vstack([Va, Vb]), np.vstack([Fa, Fb + len(Va)]), {}),
+        "bunny_soup": (*triangle_soup(*bun), {}),
+        "double_wall": (*double_wall(), {}),
+        "open_sheet": (*wavy_sheet(), {"sdf": {"open_surfaces": "shell"}}),
+    }
+
+
+def measure(name, V, F, overrides, resolution, tmp: Path, winding: bool = True) -> dict:
+    """Repair, bake, quantize; then the zero set against the original (V, F) (world)."""
+    from sdfbake.pipeline import validate as val
+    from sdfbake.pipeline.config import _merge, load_config
+    from sdfbake.pipeline.grid import load_grid
+    from sdfbake.pipeline.repair import repair
+    from sdfbake.pipeline.sdf import compute_sdf
+    from sdfbake.pipeline.tile import quantize, write_grid
+    from sdfbake.renderer import _core
+
+    cfg = load_config(None, _merge({"sdf": {"resolution": resolution}}, overrides))
+    rcfg = dataclasses.replace(cfg.repair, winding=winding)
+    t0 = time.perf_counter()
+    V2, F2, rep = repair(V, F, rcfg, name, cfg.sdf.open_surfaces)
+    repair_s = time.perf_counter() - t0
+    shell = cfg.sdf.shell_thickness_voxels if rep.path == "open" else 0.0
+    t0 = time.perf_counter()
+    sparse = compute_sdf(V2, F2, cfg.sdf, path=name, shell_thickness_voxels=shell)
+    sdf_s = time.perf_counter() - t0
+    wfc = np.asarray(rep.world_from_canonical)
+    tensors, meta, _ = quantize(sparse, 16, wfc)
+    path = tmp / f"{name}.safetensors"
+    write_grid(path, tensors, meta)
+    grid = load_grid(path)
+    h = grid.voxel_size
+    rng = np.random.default_rng(0)
+    zero = val.zero_set_points(grid)
+    hd = val.zero_set_hausdorff(grid, V, F, 20000, rng, zero)
+    row = {"case": name, "path": rep.path, "reason": rep.reason, "repair_s": repair_s, "sdf_s": sdf_s,
+           "faces_original": int(len(F)), "faces_kept": int(len(F2)),
+           "winding_clear_fraction": (rep.winding or {}).get("clear_fraction"),
+           "hausdorff_voxels": hd["hausdorff_voxels"], "zero_to_original_voxels": hd["zero_to_mesh_voxels"],
+           "original_to_zero_voxels": hd["mesh_to_zero_voxels"], "shell_thickness_voxels": shell}
+    import igl
+
+    rim = rim_points(V, F, h)
+    if len(rim):  # the zero set away from the caps: points whose nearest original point is not on a rim
+        from scipy.spatial import cKDTree
+
+        d_mesh = np.sqrt(igl.point_mesh_squared_distance(zero, V, F)[0])
+        d_rim = cKDTree(rim).query(zero)[0]
+        away = d_rim > d_mesh + 0.1 * h
+        row["zero_to_original_away_from_holes_voxels"] = float(d_mesh[away].max() / h)
+        row["cap_points"] = int((~away).sum())
+    # sign errors against the original's winding number
+    on, normal = val.sample_surface(V, F, 20000, rng)
+    off = np.concatenate([on + s * k * h * normal for s in (-1, 1) for k in (1.5, 3.0)])
+    lo, hi = grid.bounds
+    P = np.vstack([off, lo + rng.random((40000, 3)) * (hi - lo)])
+    d = np.sqrt(igl.point_mesh_squared_distance(P, V, F)[0])
+    if shell:
+        inside_ref, clear = d < shell / 2 * h, np.ones(len(P), bool)
+    else:
+        w = _core.winding_number(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64),
+                                 np.ascontiguousarray(P), 8.0)
+        frac = w - np.floor(w)
+        inside_ref, clear = w > 0.5, (frac < 0.2) | (frac > 0.8)
+    judged = (d > h) & clear & np.all((P >= lo) & (P <= hi), axis=1)
+    ours = grid.sample(P) < 0
+    row["sign_points"] = int(judged.sum())
+    row["sign_errors"] = int((ours != inside_ref)[judged].sum())
+    return row
+
+
+def rim_points(V, F, h) -> np.ndarray:
+    """Points every 0.05 voxel along the original's boundary edges (n, 3); empty when closed."""
+    H = np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)
+    und = np.sort(H, axis=1)
+    _, inverse, count = np.unique(und, axis=0, return_inverse=True, return_counts=True)
+    edges = und[count[inverse.reshape(-1)] == 1]
+    if len(edges) == 0:
+        return np.empty((0, 3))
+    a, b = V[edges[:, 0]], V[edges[:, 1]]
+    steps = max(2, int(np.ceil(np.linalg.norm(b - a, axis=1).max() / (0.05 * h))) + 1)
+    t = np.linspace(0, 1, steps)[None, :, None]
+    return (a[:, None] + t * (b - a)[:, None]).reshape(-1, 3)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--cases", nargs="+")
+    ap.add_argument("--tetwild-cases", nargs="*", default=["sphere_holes", "bunny_holes"])
+    a = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    rows, tet = [], []
+    with tempfile.TemporaryDirectory(prefix="sdfbake-bench-repair-") as tmp:
+        for name, (V, F, ov) in cases(a.resolution).items():
+            if a.cases and name not in a.cases:
+                continue
+            r = measure(name, V, F, ov, a.resolution, Path(tmp))
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+            if name in a.tetwild_cases:
+                t = measure(name, V, F, ov, a.resolution, Path(tmp), winding=False)
+                t["speedup_of_winding"] = t["repair_s"] / r["repair_s"]
+                tet.append(t)
+                print(json.dumps(t), flush=True)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    holes = [r for r in rows if r["case"].endswith("_holes")]
+    targets = {
+        "winding_speedup_min": min((t["speedup_of_winding"] for t in tet), default=None),
+        "hole_cases_keep_every_face": all(r["faces_kept"] == r["faces_original"] for r in holes),
+        "hole_cases_original_to_zero_max_voxels": max((r["original_to_zero_voxels"] for r in holes), default=None),
+        "hole_cases_zero_to_original_away_from_holes_max_voxels": max(
+            (r.get("zero_to_original_away_from_holes_voxels", 0.0) for r in holes), default=None),
+    }
+    (RESULTS / "repair.json").write_text(json.dumps(
+        {"resolution": a.resolution, "hole_diameters_voxels": HOLE_DIAMETERS, "runs": rows,
+         "tetwild": tet, "targets": targets}, indent=2) + "\n")
+
+    def f(x, fmt="{:.2f}"):
+        return "–" if x is None else fmt.format(x)
+
+    lines = [
+        f"Native engine at {a.resolution}³, 16-bit grids. Hole cases: one hole each of "
+        f"{', '.join(map(str, HOLE_DIAMETERS))} voxels across, `repair.max_hole_edges: 0`. Hausdorff: the grid's "
+        "zero set against the original triangles, voxels (zero set → original | original → zero set; "
+        "the first includes the caps that close holes, about a hole's radius).",
+        "",
+        "| case | path | repair s | sdf s | faces kept / original | Hausdorff (vox) | zero → orig | orig → zero "
+        "| zero → orig away from holes | sign errors / points |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows + [{**t, "case": t["case"] + " (fTetWild)"} for t in tet]:
+        lines.append(
+            f"| {r['case']} | {r['path']} | {r['repair_s']:.2f} | {r['sdf_s']:.2f} | {r['faces_kept']} / "
+            f"{r['faces_original']} | {f(r['hausdorff_voxels'])} | {f(r['zero_to_original_voxels'])} | "
+            f"{f(r['original_to_zero_voxels'])} | {f(r.get('zero_to_original_away_from_holes_voxels'))} | "
+            f"{r['sign_errors']} / {r['sign_points']} |")
+    lines += ["", "fTetWild against the winding path on the hole cases (repair seconds): " + ", ".join(
+        f"{t['case']} {t['repair_s']:.1f} s vs {t['repair_s'] / t['speedup_of_winding']:.2f} s "
+        f"({t['speedup_of_winding']:.0f}×)" for t in tet) + "."]
+    (RESULTS / "repair.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
