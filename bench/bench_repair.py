@@ -213,7 +213,17 @@ def main() -> None:
             rows.append(r)
             print(json.dumps(r), flush=True)
             if name in a.tetwild_cases:
-                t = measure(name, V, F, ov, a.resolution, Path(tmp), winding=False)
+                from sdfbake.pipeline.config import RepairConfig
+                from sdfbake.pipeline.errors import BakeError
+
+                try:
+                    t = measure(name, V, F, ov, a.resolution, Path(tmp), winding=False)
+                except BakeError as exc:  # a timeout is a lower bound of fTetWild's time
+                    limit = RepairConfig().tetwild_timeout_s
+                    t = {**r, "path": f"tetwild: {exc.problem}", "repair_s": limit, "sdf_s": None,
+                         "faces_kept": None, "hausdorff_voxels": None, "zero_to_original_voxels": None,
+                         "original_to_zero_voxels": None, "sign_errors": None, "sign_points": None}
+                    t.pop("zero_to_original_away_from_holes_voxels", None)
                 t["speedup_of_winding"] = t["repair_s"] / r["repair_s"]
                 tet.append(t)
                 print(json.dumps(t), flush=True)
@@ -245,13 +255,14 @@ def main() -> None:
     ]
     for r in rows + [{**t, "case": t["case"] + " (fTetWild)"} for t in tet]:
         lines.append(
-            f"| {r['case']} | {r['path']} | {r['repair_s']:.2f} | {r['sdf_s']:.2f} | {r['faces_kept']} / "
+            f"| {r['case']} | {r['path']} | {r['repair_s']:.2f} | {f(r['sdf_s'])} | {r['faces_kept']} / "
             f"{r['faces_original']} | {f(r['hausdorff_voxels'])} | {f(r['zero_to_original_voxels'])} | "
             f"{f(r['original_to_zero_voxels'])} | {f(r.get('zero_to_original_away_from_holes_voxels'))} | "
             f"{r['sign_errors']} / {r['sign_points']} |")
     lines += ["", "fTetWild against the winding path on the hole cases (repair seconds): " + ", ".join(
         f"{t['case']} {t['repair_s']:.1f} s vs {t['repair_s'] / t['speedup_of_winding']:.2f} s "
-        f"({t['speedup_of_winding']:.0f}×)" for t in tet) + "."]
+        f"({t['speedup_of_winding']:.0f}×{', a lower bound: fTetWild timed out' if 'timed out' in t['path'] else ''})"
+        for t in tet) + "."]
     (RESULTS / "repair.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
