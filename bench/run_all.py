@@ -28,6 +28,7 @@ BENCHES = [
     ("bench_dag.py", "dag", "Workflow: time to DAG for large manifests"),
     ("bench_hostile.py", "hostile", "Workflow: hostile inputs and how each ended"),
     ("bench_resume.py", "resume", "Workflow: kill and resume"),
+    ("bench_repair.py", "repair", "Broken meshes: the winding path, shells, fTetWild"),
 ]
 
 

@@ -113,11 +113,21 @@ def is_current(mesh_dir: Path, stage: str, section: dict[str, Any], source: str 
     return up is not None and _canonical(rec.get("upstream")) == _canonical(up)
 
 
+def stage_section(config: dict[str, Any], section: str) -> dict[str, Any]:
+    """What a stage reads of ``config``: its section, and for repair ``open_surfaces`` from the
+    sdf section too (repair keeps an open surface for a shell bake, or refuses it). What the
+    stage ran with is what its record holds, so freshness compares the same thing."""
+    out = dict(config.get(section) or {})
+    if section == "repair":
+        out["open_surfaces"] = (config.get("sdf") or {}).get("open_surfaces", "refuse")
+    return out
+
+
 def current_stages(mesh_dir: Path, config: dict[str, Any], source: str | Path) -> list[str]:
     """The leading stages (in ``ORDER``) whose outputs are current for ``config``."""
     out: list[str] = []
     for stage in ORDER:
-        if not is_current(mesh_dir, stage, config.get(SECTIONS[stage], {}), source):
+        if not is_current(mesh_dir, stage, stage_section(config, SECTIONS[stage]), source):
             break
         out.append(stage)
     return out

@@ -215,11 +215,20 @@ def load_sparse(path: Path) -> Any:
 
 # ---- stages: each takes (src, mesh_dir, config section, threads) ------------------------------
 
+def section_config(config: dict, section: str) -> dict:
+    """What a stage's ``--cfg`` holds (:func:`sdfbake.pipeline.freshness.stage_section`)."""
+    from sdfbake.pipeline.freshness import stage_section
+
+    return stage_section(config, section)
+
+
 def stage_repair(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import RepairConfig
     from sdfbake.pipeline.repair import repair_file
 
-    repair_file(src, d / "repaired.ply", d / "repair.json", RepairConfig(**section))
+    section = dict(section)
+    open_surfaces = section.pop("open_surfaces", "refuse")
+    repair_file(src, d / "repaired.ply", d / "repair.json", RepairConfig(**section), open_surfaces)
 
 
 def stage_sdf(src: str, d: Path, section: dict, threads: int) -> None:
@@ -230,7 +239,13 @@ def stage_sdf(src: str, d: Path, section: dict, threads: int) -> None:
     cfg = dataclasses.replace(SdfConfig(**section), workers=threads)
     t0 = time.perf_counter()
     V, F = load_mesh(d / "repaired.ply")
-    sparse = compute_sdf(V, F, cfg, path=src, progress=_progress("sdf"))
+    shell = 0.0
+    if json.loads((d / "repair.json").read_text()).get("report", {}).get("path") == "open":
+        if cfg.open_surfaces != "shell":
+            raise BakeError(src, "sdf", "repair kept an open surface, but sdf.open_surfaces is refuse",
+                            "re-run the repair stage with this config")
+        shell = cfg.shell_thickness_voxels
+    sparse = compute_sdf(V, F, cfg, path=src, progress=_progress("sdf"), shell_thickness_voxels=shell)
     seconds = time.perf_counter() - t0
     save_sparse(d / "sdf_exact.npz", sparse)
     write_json(d / "sdf.json", {"seconds": seconds, "config": dataclasses.asdict(cfg),
@@ -324,7 +339,6 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
     log_dir.mkdir(parents=True, exist_ok=True)
     freshness.prune_stale(d, config, src, stop_after)
     for stage in ORDER[: ORDER.index(stop_after) + 1]:
-        section = config.get(STAGES[stage][1], {})
         current = freshness.current_stages(d, config, src)
         done = stage in current
         # the sdf → tile hand-over is temporary: a current tile needs no sdf_exact.npz
@@ -332,7 +346,7 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
             done = "tile" in current
         if done:
             continue
-        rc = run_supervised(stage, src, d, section, threads,
+        rc = run_supervised(stage, src, d, section_config(config, STAGES[stage][1]), threads,
                             *cfg.stage_limits(stage), log_file=log_dir / f"{stage}.log")
         if rc >= 128:
             raise SystemExit(rc)
