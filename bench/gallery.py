@@ -13,7 +13,7 @@ gets a row saying so. Per mesh, one row:
   :func:`sdfbake.renderer.turntable.render` with AO off, and the same with AO on;
 - the validation panel's first view with its column titles and colour bar
   (``validation/panel.png``);
-- the inspector's screenshot (:func:`sdfbake.pipeline.inspect.inspect`, rendered off-screen).
+- the inspector's screenshot (:func:`sdfbake.pipeline.inspector.inspect`, rendered off-screen).
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def panel_first_view(path: Path) -> Image.Image:
 
 
 def inspector_shot(mesh_dir: Path, tmp: Path) -> Image.Image:
-    from sdfbake.pipeline.inspect import inspect
+    from sdfbake.pipeline.inspector import inspect
 
     return fit_height(Image.open(inspect(mesh_dir, screenshot=tmp / f"{mesh_dir.name}.png")))
 

@@ -211,7 +211,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     from sdfbake.pipeline.config import load_config
-    from sdfbake.pipeline.validate import main_validate
+    from sdfbake.pipeline.validate import validate_result_dir
 
     cfg = load_config(args.config).validate if args.config else None
     for d in args.result_dirs:
@@ -223,7 +223,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
                              "name an OUT/<name> folder written by sdfbake bake")
     worst = 0
     for d in args.result_dirs:
-        v = main_validate(d, cfg, threads=args.threads)
+        v = validate_result_dir(d, cfg, threads=args.threads)
         verdict = "pass" if v["passed"] else "FAIL: " + "; ".join(v.get("reasons", []))
         print(f"{d}: {verdict}")
         worst = max(worst, 0 if v["passed"] else 1)
@@ -231,7 +231,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from sdfbake.pipeline.inspect import inspect
+    from sdfbake.pipeline.inspector import inspect
 
     shot = inspect(args.path, screenshot=args.screenshot, show_far=args.far)
     if shot:

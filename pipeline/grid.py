@@ -126,7 +126,7 @@ def _load_vdb(path: Path, bits: int = 16) -> Grid:
         node_coord=ls["node_coord"],
         node_child=ls["node_child"],
         node_value=round_toward_zero(ls["node_value"].astype(np.float64) / scale, np.float32),
-        brick_coord=_brick_coords(ls["node_coord"], ls["node_child"], n_bricks).astype(np.int32),
+        brick_coord=brick_coords_of(ls["node_coord"], ls["node_child"], n_bricks).astype(np.int32),
         brick_values=(ls["brick_values"] / scale).astype(np.float32),
     )
     digest = sha256_file(path)
@@ -445,7 +445,7 @@ def _check_structure(path: Path, meta: dict[str, Any], tensors: dict[str, np.nda
     if stored.size != n_bricks or (n_bricks and np.bincount(stored, minlength=n_bricks).max() != 1):
         raise GridFormatError(path, "node_child must reference every brick exactly once")
     if n_bricks:
-        coords = _brick_coords(node_coord, node_child, n_bricks)
+        coords = brick_coords_of(node_coord, node_child, n_bricks)
         if coords.max() >= blocks:
             raise GridFormatError(
                 path, f"a stored brick lies outside the {blocks}³ bricks of the domain"
@@ -458,7 +458,15 @@ def _check_structure(path: Path, meta: dict[str, Any], tensors: dict[str, np.nda
         raise GridFormatError(path, "brick_scale has negative entries")
 
 
-def _brick_coords(node_coord: np.ndarray, node_child: np.ndarray, n_bricks: int) -> np.ndarray:
+def band_voxels(grid: Any, default: float = 3.0) -> float:
+    """The half-width of the band where a grid's values are distances (``band_voxels`` of its
+    metadata, a number or its JSON text), voxels; ``default`` for a grid-like without one."""
+    v = (getattr(grid, "metadata", None) or {}).get("band_voxels", default)
+    v = float(json.loads(v) if isinstance(v, str) else v)
+    return v if v > 0 else default
+
+
+def brick_coords_of(node_coord: np.ndarray, node_child: np.ndarray, n_bricks: int) -> np.ndarray:
     """(n_bricks, 3) int64 brick coordinates (x, y, z), from the node each brick hangs under."""
     node, lx, ly, lz = np.nonzero(node_child >= 0)
     index = node_child[node, lx, ly, lz]
@@ -525,7 +533,7 @@ class Grid:
         """(n_bricks, 3) int64: brick ``b`` covers samples ``8 * brick_coords[b] + 0 … 8``."""
         if self._coords is None:
             t = self.tensors
-            self._coords = _brick_coords(t["node_coord"], t["node_child"], self.n_bricks)
+            self._coords = brick_coords_of(t["node_coord"], t["node_child"], self.n_bricks)
             self._coords.setflags(write=False)
         return self._coords
 

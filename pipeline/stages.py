@@ -310,10 +310,10 @@ def stage_validate(src: str, d: Path, section: dict, threads: int) -> None:
     import shutil
 
     from sdfbake.pipeline.config import ValidateConfig
-    from sdfbake.pipeline.validate import main_validate
+    from sdfbake.pipeline.validate import validate_result_dir
 
     shutil.rmtree(d / "validation", ignore_errors=True)  # no diff images of an older turntable
-    main_validate(d, ValidateConfig(**section), source=src, threads=threads)
+    validate_result_dir(d, ValidateConfig(**section), source=src, threads=threads)
 
 
 # stage → (function, config section, the file that marks it complete)

@@ -22,7 +22,7 @@ Two families of checks, both in **world units** (reported in voxels = world / ``
   prism, each edge's cylinder and each vertex's ball).
 
 Pure core: :func:`reference_frame`, :func:`compare_frame`, :func:`field_check`,
-:func:`sampled_hausdorff`, :func:`zero_set_hausdorff`, :func:`offset_surface`, :func:`judge`. Thin adapter: :func:`main_validate` (result folder →
+:func:`sampled_hausdorff`, :func:`zero_set_hausdorff`, :func:`offset_surface`, :func:`judge`. Thin adapter: :func:`validate_result_dir` (result folder →
 ``validation.json`` + ``validation/diff_%03d.png`` + ``validation/panel.png``). A grid that fails
 its thresholds is *not* a stage error: the file says ``passed: false`` and why, and the batch
 summary flags the mesh ``invalid``.
@@ -30,12 +30,10 @@ summary flags the mesh ``invalid``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -48,6 +46,7 @@ import numpy as np
 from sdfbake.pipeline.atomic import atomic_path, write_json
 from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.grid import band_voxels
 from sdfbake.pipeline.workflow import read_json
 
 log = logging.getLogger("sdfbake.validate")
@@ -594,7 +593,7 @@ def validate(
         numbers["iou_min_frame"] = per_frame[int(np.argmin([f["iou"] for f in per_frame]))]["frame"]
     lo = np.asarray(grid.origin, dtype=np.float64)
     hi = lo + h * grid.resolution
-    band = float(_band_voxels(grid)) * h
+    band = float(band_voxels(grid)) * h
     numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
     numbers["shell_thickness_voxels"] = float(shell_thickness_voxels)
     if original is not None:
@@ -612,12 +611,6 @@ def validate(
     numbers["passed"] = not reasons
     numbers["reasons"] = reasons
     return numbers, diffs, refs
-
-
-def _band_voxels(grid: Any) -> float:
-    md = getattr(grid, "metadata", {}) or {}
-    v = md.get("band_voxels", 3.0)
-    return float(json.loads(v) if isinstance(v, str) else v)
 
 
 def _stat(a: np.ndarray, fn: Callable[[np.ndarray], Any]) -> float | None:
@@ -799,7 +792,7 @@ def panel_image(ours: list[np.ndarray], refs: list[np.ndarray], diffs: list[np.n
     return out
 
 
-def main_validate(result_dir: str | Path, cfg: ValidateConfig | None = None,
+def validate_result_dir(result_dir: str | Path, cfg: ValidateConfig | None = None,
                   source: str | Path | None = None, threads: int = 1) -> dict[str, Any]:
     """Validate ``result_dir`` (= ``results/<name>``): read the grid, the repaired mesh, the
     original (``source``, default: the one repair.json names) and the turntable; write
@@ -881,22 +874,3 @@ def compared_frames(n_frames: int, wanted: int) -> list[int]:
 
 def _sum(values: Any) -> float:
     return float(sum(v for v in values if isinstance(v, (int, float))))
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m sdfbake.pipeline.validate --src SRC --out-dir results/<name> --cfg JSON``."""
-    from sdfbake.pipeline.stages import run_guarded
-
-    p = argparse.ArgumentParser(prog="python -m sdfbake.pipeline.validate", description=__doc__.split("\n")[0])
-    p.add_argument("--src", default="", help="the original mesh file (for messages)")
-    p.add_argument("--out-dir", type=Path, required=True, help="results/<name>")
-    p.add_argument("--cfg", default="{}", help="the validate config section, JSON")
-    p.add_argument("--threads", type=int, default=1)
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    cfg = ValidateConfig(**json.loads(args.cfg))
-    return run_guarded(STAGE, args.out_dir, args.src or str(args.out_dir), lambda: main_validate(args.out_dir, cfg, args.src or None, args.threads))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -99,7 +99,7 @@ def render(
         height=int(camera.height), orthographic=bool(camera.orthographic),
         ortho_height=float(camera.ortho_height), mode=mode, interpolation=interpolation,
         threads=int(threads), offset=float(offset), ao=bool(ao),
-        ao_range_voxels=_band_voxels(grid), samples=int(samples), tile_size=int(tile_size),
+        ao_range_voxels=_grid_band(grid), samples=int(samples), tile_size=int(tile_size),
         over_relaxation=float(over_relaxation), cache=_trace_cache(grid),
     )
     pixels = camera.width * camera.height
@@ -127,10 +127,10 @@ def render(
     return RenderResult(out["rgb"], out["depth"], out["normal"], out["mask"], out["queries"], stats)
 
 
-def _band_voxels(grid: Any) -> float:
-    """The half-width of the band where ``grid``'s values are distances, voxels."""
-    band = float(getattr(grid, "metadata", {}).get("band_voxels", 0.0) or 0.0)
-    return band if band > 0 else 3.0
+def _grid_band(grid: Any) -> float:
+    from sdfbake.pipeline.grid import band_voxels
+
+    return band_voxels(grid)
 
 
 def stored_bounds(grid: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +154,7 @@ def surface_hull(grid: Any) -> np.ndarray:
     stored brick). The stored bricks' box corners when there are too few such samples."""
     from scipy.spatial import ConvexHull, QhullError
 
-    from sdfbake.pipeline.grid import _brick_coords
+    from sdfbake.pipeline.grid import brick_coords_of
 
     h, origin = float(grid.voxel_size), np.asarray(grid.origin, np.float64)
     t = grid.tensors
@@ -169,7 +169,7 @@ def surface_hull(grid: Any) -> np.ndarray:
         lo, hi = stored_bounds(grid)
         return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     local = np.stack(np.unravel_index(si, (9, 9, 9)), axis=1)
-    coords = _brick_coords(t["node_coord"], t["node_child"], len(scale)).astype(np.float64)
+    coords = brick_coords_of(t["node_coord"], t["node_child"], len(scale)).astype(np.float64)
     pts = origin + h * (8.0 * coords[bi] + local)
     try:
         return pts[ConvexHull(pts).vertices]

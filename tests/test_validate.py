@@ -18,6 +18,7 @@ from sdfbake.pipeline.config import RenderConfig, ValidateConfig
 from sdfbake.pipeline.grid import load_grid
 from sdfbake.pipeline.meshio import save_ply
 from sdfbake.pipeline.sdf import build_sparse
+from sdfbake.pipeline.stages import main as stage_main
 from sdfbake.pipeline.tile import quantize, write_grid
 from sdfbake.pipeline.workflow import summary_row
 from sdfbake.renderer.camera import turntable
@@ -226,7 +227,7 @@ def test_traced_frames_are_the_turntables_exr_frames(tmp_path):
 
 
 def test_good_grid_passes(good_dir):
-    r = val.main_validate(good_dir, ValidateConfig(samples=6000))
+    r = val.validate_result_dir(good_dir, ValidateConfig(samples=6000))
     assert r["passed"], r["reasons"]
     assert r["iou_min"] > 0.98 and r["depth_p99_voxels"] < 1.0 and r["field_max_error_voxels"] < 0.5
     assert r["repair_hausdorff_voxels"] < 1e-6  # original = repaired mesh here
@@ -248,7 +249,7 @@ def test_good_grid_passes(good_dir):
 
 def test_wrong_grid_fails_and_is_flagged_invalid(wrong_dir):
     """Grid of radius r, mesh of radius 1.2 r: validation fails, the stage itself succeeds."""
-    rc = val.main(["--out-dir", str(wrong_dir), "--src", str(wrong_dir / "original.ply"),
+    rc = stage_main(["validate", "--out-dir", str(wrong_dir), "--src", str(wrong_dir / "original.ply"),
                    "--cfg", json.dumps({"samples": 6000})])
     assert rc == 0 and not (wrong_dir / "error.json").exists()
     r = json.loads((wrong_dir / "validation.json").read_text())
@@ -264,7 +265,7 @@ def test_wrong_grid_fails_and_is_flagged_invalid(wrong_dir):
 def test_missing_input_is_a_stage_error(tmp_path):
     d = tmp_path / "empty"
     d.mkdir()
-    assert val.main(["--out-dir", str(d), "--src", "x.obj"]) == 1
+    assert stage_main(["validate", "--out-dir", str(d), "--src", "x.obj"]) == 1
     err = json.loads((d / "error.json").read_text())
     assert err["stage"] == "validate" and "missing input" in err["message"]
 
@@ -302,7 +303,7 @@ def test_a_subset_of_frames_reports_turntable_frame_numbers(tmp_path):
     """validate.frames 3 of a 6-frame turntable: frames 0, 2, 4 compared, named by their
     turntable numbers in validation.json and the diff files."""
     d = _bake_dir(tmp_path / "sphere", R, R)
-    r = val.main_validate(d, ValidateConfig(samples=2000, frames=3))
+    r = val.validate_result_dir(d, ValidateConfig(samples=2000, frames=3))
     assert [f["frame"] for f in r["per_frame"]] == [0, 2, 4]
     assert r["iou_min_frame"] in (0, 2, 4)
     assert sorted(p.name for p in (d / "validation").glob("diff_*.png")) == [

@@ -13,7 +13,7 @@ import pytest
 import pyvista as pv
 from meshes import icosphere
 
-from sdfbake.pipeline import inspect as insp
+from sdfbake.pipeline import inspector as insp
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.grid import load_grid
 from sdfbake.pipeline.meshio import save_ply

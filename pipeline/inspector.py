@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from sdfbake.pipeline.grid import band_voxels
+
 log = logging.getLogger("sdfbake.inspect")
 
 DENSE_MAX_N = 256  # up to this resolution the isosurface and slices use the full dense field
@@ -208,7 +210,7 @@ def build_scene(plotter: Any, inputs: SceneInputs, show_far: bool = False, inter
     values = np.asarray(vol.point_data["distance"])
     finite = values[np.isfinite(values)]
     deepest = float(-finite.min()) if finite.size and finite.min() < 0 else 0.0
-    c = max(deepest, 4.0 * _band_voxels(grid) * grid.voxel_size)
+    c = max(deepest, 4.0 * band_voxels(grid) * grid.voxel_size)
     # mostly ambient: a slice's colours stay close to the colour bar's at any angle to the
     # light, with enough shading left to read the cutaway's faces as a corner
     slice_kw = {"scalars": "distance", "cmap": "RdBu", "clim": (-c, c), "show_scalar_bar": True,
@@ -220,7 +222,7 @@ def build_scene(plotter: Any, inputs: SceneInputs, show_far: bool = False, inter
             actors["isosurface"] = plotter.add_mesh(iso, color=COLORS["isosurface"], smooth_shading=True)
         actors["slices"] = plotter.add_mesh_slice_orthogonal(vol, opacity=SLICE_OPACITY, **slice_kw)
     else:
-        inner, outer = cutaway(vol, iso, pad=2.0 * _band_voxels(grid) * grid.voxel_size)
+        inner, outer = cutaway(vol, iso, pad=2.0 * band_voxels(grid) * grid.voxel_size)
         corner = np.asarray(vol.origin) + inner * np.asarray(vol.spacing)
         if iso.n_points:
             iso = iso.clip_box((corner[0], hi[0], corner[1], hi[1], corner[2], hi[2]),
@@ -275,11 +277,6 @@ def cutaway_faces(volume: Any, inner: np.ndarray, outer: np.ndarray) -> list[Any
         voi[2 * axis + 1] = int(inner[axis])  # one sample thick along this axis
         faces.append(volume.extract_subset(voi))
     return faces
-
-
-def _band_voxels(grid: Any) -> float:
-    v = grid.metadata.get("band_voxels", 3.0)
-    return float(json.loads(v) if isinstance(v, str) else v)
 
 
 def _describe(grid: Any, inputs: SceneInputs) -> str:

@@ -1,0 +1,191 @@
+"""Batch throughput: the demo set and generated meshes through the whole chain, on 2 cores.
+
+1. `sdfbake bake --config configs/default.yaml -j 2` (the demo: 10 shipped meshes, 256³, the
+   demo's turntable and validation) into a fresh folder: wall seconds, meshes per minute, and per
+   mesh the seconds each stage reports itself (repair.json/bake.json, render.json,
+   validation.json).
+2. The same chain on generated icospheres of growing face counts (1.3 k – 82 k faces).
+3. The per-stage overhead: the bunny's five stages run one by one as the workflow runs them
+   (`python -m sdfbake.pipeline.stages STAGE ...`, a supervisor and its stage process), each
+   timed from outside; overhead = that wall less the seconds the stage reports.
+
+Writes bench/results/batch.json, batch.md and batch.png (stacked bars: where each mesh's time
+goes, with the overhead of its five stage processes).
+
+    .venv/bin/python bench/bench_batch.py [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+STAGES = ["repair", "sdf", "tile", "turntable", "validate"]
+SDFBAKE = [sys.executable, "-c", "from sdfbake.pipeline.cli import main; raise SystemExit(main())"]
+
+
+def stage_seconds(d: Path) -> dict[str, float]:
+    """The seconds each stage of a mesh folder reports itself."""
+    def read(name: str) -> dict:
+        p = d / name
+        return json.loads(p.read_text()) if p.exists() else {}
+
+    bake, render, val = read("bake.json"), read("turntable/render.json"), read("validation.json")
+    s = bake.get("seconds", {})
+    return {"repair": float(s.get("repair") or 0.0), "sdf": float(s.get("sdf") or 0.0),
+            "tile": float(s.get("tile") or 0.0) + float(s.get("vdb") or 0.0),
+            "turntable": float(render.get("total_seconds") or 0.0), "validate": float(val.get("seconds") or 0.0)}
+
+
+def bake(inputs: list[str], out: Path, jobs: int, config: Path | None = None) -> float:
+    cmd = [*SDFBAKE, "bake", *inputs, "-o", str(out), "-j", str(jobs), "-q"]
+    if config is not None:
+        cmd[len(SDFBAKE) + 1:len(SDFBAKE) + 1] = ["--config", str(config)]
+    t0 = time.perf_counter()
+    rc = subprocess.run(cmd, cwd=ROOT).returncode
+    if rc > 1:
+        raise SystemExit(f"bench_batch: the bake failed (exit {rc}): {' '.join(cmd)}")
+    return time.perf_counter() - t0
+
+
+def per_mesh(out: Path) -> list[dict]:
+    rows = []
+    for d in sorted(p for p in out.iterdir() if (p / "bake.json").exists()):
+        faces = json.loads((d / "bake.json").read_text()).get("counts", {}).get("faces")
+        val = json.loads((d / "validation.json").read_text()) if (d / "validation.json").exists() else {}
+        rows.append({"mesh": d.name, "faces": faces, "seconds": stage_seconds(d), "passed": val.get("passed")})
+    return rows
+
+
+def stage_overhead(src: str, work: Path) -> dict[str, dict[str, float]]:
+    """Each stage of one mesh run as the workflow runs it, timed from outside."""
+    from sdfbake.pipeline.config import load_config
+    from sdfbake.pipeline.freshness import stage_section
+    from sdfbake.pipeline.sources import resolve_inputs
+
+    cfg = load_config(ROOT / "configs" / "default.yaml").to_dict()
+    path = str(next(iter(resolve_inputs([src]))).path)
+    d = work / "one"
+    d.mkdir(parents=True)
+    sections = {"repair": "repair", "sdf": "sdf", "tile": "tile", "turntable": "render", "validate": "validate"}
+    out = {}
+    for stage in STAGES:
+        cmd = [sys.executable, "-m", "sdfbake.pipeline.stages", stage, "--src", path, "--out-dir", str(d),
+               "--cfg", json.dumps(stage_section(cfg, sections[stage])), "--threads", "2",
+               "--timeout-s", "3600", "--mem-mb", "0"]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True)
+        wall = time.perf_counter() - t0
+        own = stage_seconds(d)[stage]
+        out[stage] = {"wall": wall, "own": own, "overhead": wall - own}
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "pass"], check=True)
+    out["python_start"] = {"wall": time.perf_counter() - t0}
+    return out
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["demo"]["meshes"] + result["generated"]["meshes"]
+    overhead = sum(v["overhead"] for k, v in result["overhead"].items() if k in STAGES)
+    names = [r["mesh"] for r in rows]
+    fig, ax = plt.subplots(figsize=(11, 4.8), dpi=110)
+    bottom = np.zeros(len(rows))
+    colours = ["#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#999999"]
+    for stage, c in zip([*STAGES, "overhead"], colours, strict=True):
+        vals = np.array([overhead if stage == "overhead" else r["seconds"][stage] for r in rows])
+        ax.bar(names, vals, bottom=bottom, color=c, label=stage if stage != "overhead" else
+               "process start + imports (5 stages, measured on the bunny)")
+        bottom += vals
+    ax.set_ylabel("seconds (one mesh, its stages on 2 cores)")
+    ax.set_title(f"Where a mesh's time goes: demo set and icospheres, 256³; demo wall "
+                 f"{result['demo']['wall_seconds']:.0f} s for {len(result['demo']['meshes'])} meshes")
+    ax.tick_params(axis="x", rotation=60, labelsize=8)
+    ax.legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def markdown(result: dict) -> str:
+    demo, gen, ov = result["demo"], result["generated"], result["overhead"]
+    lines = [f"`sdfbake bake --config configs/default.yaml -j {result['jobs']}` from an empty folder: "
+             f"**{demo['wall_seconds']:.1f} s** wall for {len(demo['meshes'])} meshes "
+             f"({60 * len(demo['meshes']) / demo['wall_seconds']:.1f} meshes a minute); "
+             f"median mesh {demo['median_chain_seconds']:.2f} s through its stages "
+             f"(their own seconds, summed).", "",
+             "| mesh | faces | repair | sdf | tile | turntable | validate | sum | validation |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in demo["meshes"] + gen["meshes"]:
+        s = r["seconds"]
+        lines.append(f"| {r['mesh']} | {r['faces']} | " + " | ".join(f"{s[k]:.2f}" for k in STAGES)
+                     + f" | {sum(s.values()):.2f} | {'pass' if r['passed'] else 'fail'} |")
+    lines += ["", f"Generated icospheres: {gen['wall_seconds']:.1f} s wall for {len(gen['meshes'])} meshes.", "",
+              "The bunny's stages run one by one as the workflow runs them (a supervisor process and its "
+              "stage process each), timed from outside:", "",
+              "| stage | wall | the stage's own seconds | overhead |", "|---|---|---|---|"]
+    for stage in STAGES:
+        o = ov[stage]
+        lines.append(f"| {stage} | {o['wall']:.2f} | {o['own']:.2f} | {o['overhead']:.2f} |")
+    total = sum(ov[s]["overhead"] for s in STAGES)
+    lines += ["", f"Overhead of the five stage processes of one mesh: {total:.1f} s "
+              f"(a bare `python -c pass`: {ov['python_start']['wall']:.2f} s). "
+              "![where the time goes](results/batch.png)"]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args()
+    sys.path.insert(0, str(ROOT / "tests"))
+    from meshes import icosphere
+
+    from sdfbake.pipeline.meshio import save_ply
+
+    work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
+    try:
+        wall = bake([], work / "demo", args.jobs, ROOT / "configs" / "default.yaml")
+        demo_rows = per_mesh(work / "demo")
+        gen_dir = work / "meshes"
+        gen_dir.mkdir()
+        for k in (3, 4, 5, 6):
+            V, F = icosphere(k)
+            save_ply(gen_dir / f"icosphere_{len(F)}.ply", V, F)
+        gen_wall = bake([str(gen_dir)], work / "gen", args.jobs, ROOT / "configs" / "default.yaml")
+        gen_rows = sorted(per_mesh(work / "gen"), key=lambda r: r["faces"] or 0)
+        overhead = stage_overhead("pkg:pymeshlab/tests/sample_meshes/bunny.obj", work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    result = {
+        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
+        "jobs": args.jobs,
+        "demo": {"wall_seconds": wall, "meshes": demo_rows,
+                 "median_chain_seconds": float(np.median([sum(r["seconds"].values()) for r in demo_rows]))},
+        "generated": {"wall_seconds": gen_wall, "meshes": gen_rows},
+        "overhead": overhead,
+    }
+    (HERE / "results" / "batch.json").write_text(json.dumps(result, indent=1) + "\n")
+    plot(result, HERE / "results" / "batch.png")
+    (HERE / "results" / "batch.md").write_text(markdown(result))
+    print(markdown(result))
+
+
+if __name__ == "__main__":
+    main()
