@@ -75,11 +75,11 @@ def use_extension(path: str) -> None:
 
 def turntable_views(grid, frames: int, size: int) -> list:
     """A turntable around the grid's stored bounds: 20° elevation, 35° field of view, size²."""
-    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.camera import orbit
     from sdfbake.renderer.turntable import stored_bounds
 
     lo, hi = stored_bounds(grid)
-    return turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), frames, 20.0, 35.0, size)
+    return orbit(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), frames, 20.0, 35.0, size)
 
 
 def bench_camera(grid, size: int):

@@ -4,7 +4,7 @@ Bakes four shipped meshes (pymeshlab's bunny, cow, bone; pyvista's nut) at 256³
 product's repair, sdf and tile stages (cached under bench/results/cache/), then traces a 36-frame
 512² turntable (the framed cameras of ``render_turntable``) with the frustum tracer, 2 threads,
 in four shadings — AO off/on × samples 1/4 — and, as the peer, the bounding-sphere orbit the
-turntable used before each frame was framed on the surface (``camera.turntable``: the object
+turntable used before each frame was framed on the surface (``camera.orbit``: the object
 is smaller in the frame, so fewer pixels hit it). Configurations are timed in alternating
 rounds (best of --repeats), so a slow spell of the machine hits all of them. Then the whole
 stage, ``render_turntable`` (2 tracer threads, 2 encoder threads), with no image output (framing
@@ -87,10 +87,10 @@ def exr_codecs(grid, cfg, frames: int = 8) -> list[dict]:
     half/float channels, on ``frames`` framed views of ``grid``; and the largest error of Z."""
     import OpenImageIO as oiio
 
-    from sdfbake.renderer.camera import framed_turntable
+    from sdfbake.renderer.camera import framed_orbit
     from sdfbake.renderer.turntable import EXR_CHANNELS, render, surface_hull
 
-    cams = framed_turntable(surface_hull(grid), frames, cfg.elevation, cfg.fov, cfg.size)
+    cams = framed_orbit(surface_hull(grid), frames, cfg.elevation, cfg.fov, cfg.size)
     pix = []
     for cam in cams:
         r = render(grid, cam, ao=True, samples=4)
@@ -134,7 +134,7 @@ def main() -> None:
 
     from sdfbake import load_grid
     from sdfbake.pipeline.config import RenderConfig
-    from sdfbake.renderer.camera import framed_turntable, turntable
+    from sdfbake.renderer.camera import framed_orbit, orbit
     from sdfbake.renderer.turntable import FRAME_FILL, render_turntable, stored_bounds, surface_hull
 
     cfg = RenderConfig()
@@ -144,10 +144,10 @@ def main() -> None:
         grid = load_grid(baked(package, rel, args.resolution))
         t0 = time.perf_counter()
         hull = surface_hull(grid)
-        framed = framed_turntable(hull, cfg.frames, cfg.elevation, cfg.fov, cfg.size, FRAME_FILL)
+        framed = framed_orbit(hull, cfg.frames, cfg.elevation, cfg.fov, cfg.size, FRAME_FILL)
         framing_s = time.perf_counter() - t0
         lo, hi = stored_bounds(grid)
-        orbit = turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), cfg.frames, cfg.elevation,
+        orbit = orbit(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), cfg.frames, cfg.elevation,
                           cfg.fov, cfg.size)
         configs = [(label, framed, ao, s) for label, ao, s in SHADINGS]
         configs.append(("bounding-sphere orbit, AO on, 1 sample", orbit, True, 1))

@@ -19,8 +19,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from sdfbake.pipeline.atomic import atomic_dir, atomic_path, sha256_file, write_json
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.workflow import STAGE_MARKERS
@@ -191,6 +189,8 @@ def _stop_session(child: Any, grace_s: float) -> None:
 # ---- sparse exact SDF on disk (the hand-over between the sdf and tile stages) -----------------
 
 def save_sparse(path: Path, sparse: Any) -> None:
+    import numpy as np
+
     arrays: dict[str, np.ndarray] = {}
     scalars: dict[str, Any] = {}
     for f in dataclasses.fields(sparse):
@@ -205,6 +205,8 @@ def save_sparse(path: Path, sparse: Any) -> None:
 
 
 def load_sparse(path: Path) -> Any:
+    import numpy as np
+
     from sdfbake.pipeline.sdf import SparseSdf
 
     with np.load(path, allow_pickle=False) as z:
@@ -253,6 +255,8 @@ def stage_sdf(src: str, d: Path, section: dict, threads: int) -> None:
 
 
 def stage_tile(src: str, d: Path, section: dict, threads: int) -> None:
+    import numpy as np
+
     from sdfbake.pipeline.config import TileConfig
     from sdfbake.pipeline.grid import load_grid
     from sdfbake.pipeline.tile import tile_file

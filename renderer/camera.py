@@ -1,5 +1,8 @@
 """Cameras shared by the tracer and the reference ray caster (validation), so both see the same rays.
 
+Turntable orbits: :func:`orbit` (a bounding sphere) and :func:`framed_orbit` (each frame fitted to a
+point set); renderer/turntable.py renders them.
+
 Conventions (world units, right-handed, y up):
 - A camera looks from ``eye`` towards ``target``; ``forward = normalize(target - eye)``,
   ``right = normalize(cross(forward, up))``, ``true_up = cross(right, forward)``.
@@ -70,7 +73,7 @@ class Camera:
         return origins, dirs
 
 
-def turntable(
+def orbit(
     center: np.ndarray | tuple[float, float, float],
     radius: float,
     frames: int,
@@ -95,7 +98,7 @@ def turntable(
     return cams
 
 
-def framed_turntable(
+def framed_orbit(
     points: np.ndarray,
     frames: int,
     elevation_deg: float = 20.0,
@@ -113,9 +116,9 @@ def framed_turntable(
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(pts) == 0:
-        raise ValueError("framed_turntable: no points to frame")
+        raise ValueError("framed_orbit: no points to frame")
     if not 0.0 < fill < 1.0:
-        raise ValueError(f"framed_turntable: fill must be in (0, 1), got {fill}")
+        raise ValueError(f"framed_orbit: fill must be in (0, 1), got {fill}")
     centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
     q = pts - centre
     radius = max(float(np.sqrt((q * q).sum(axis=1).max())), 1e-12)

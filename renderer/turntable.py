@@ -21,7 +21,7 @@ import numpy as np
 
 from sdfbake.pipeline.atomic import atomic_path, write_json
 from sdfbake.renderer import _core
-from sdfbake.renderer.camera import Camera, framed_turntable
+from sdfbake.renderer.camera import Camera, framed_orbit
 
 log = logging.getLogger(__name__)
 
@@ -282,7 +282,7 @@ def render_turntable(
         does not write are removed, so the folder holds one turntable.
     cfg : sdfbake.pipeline.config.RenderConfig
         frames, size, elevation, fov, mode, ambient_occlusion, samples, outputs,
-        exr_compression. Each frame is framed on its own (:func:`framed_turntable` on
+        exr_compression. Each frame is framed on its own (:func:`framed_orbit` on
         :func:`surface_hull`): the surface spans ``FRAME_FILL`` of the frame's width or height,
         whichever binds.
     mode : "frustum" | "pixel" | None
@@ -315,7 +315,7 @@ def render_turntable(
     lo, hi = hull.min(axis=0), hull.max(axis=0)
     center = 0.5 * (lo + hi)
     radius = float(np.sqrt(((hull - center) ** 2).sum(axis=1).max()))
-    cams = framed_turntable(hull, int(cfg.frames), cfg.elevation, cfg.fov, int(cfg.size), FRAME_FILL)
+    cams = framed_orbit(hull, int(cfg.frames), cfg.elevation, cfg.fov, int(cfg.size), FRAME_FILL)
     t_framed = time.perf_counter()
     frames, thumbs, pending = [], [], []
     heat = None

@@ -19,7 +19,7 @@ from sdfbake.pipeline.config import RenderConfig, SdfConfig
 from sdfbake.pipeline.repair import canonical_transform, world_from_canonical
 from sdfbake.pipeline.sdf import compute_sdf
 from sdfbake.pipeline.tile import quantize, write_grid
-from sdfbake.renderer.camera import Camera, framed_turntable
+from sdfbake.renderer.camera import Camera, framed_orbit
 from sdfbake.renderer.turntable import FRAME_FILL, render, render_turntable, surface_hull
 
 
@@ -69,7 +69,7 @@ def test_ambient_occlusion_leaves_convex_shapes_unchanged(convex_grids, name):
     pixel of every frame, though the field beyond the band holds bounds (the far field, the
     clamp) rather than distances."""
     grid = convex_grids[name]
-    for cam in framed_turntable(surface_hull(grid), 6, 20.0, 35.0, 160):
+    for cam in framed_orbit(surface_hull(grid), 6, 20.0, 35.0, 160):
         off, on = render(grid, cam, ao=False), render(grid, cam, ao=True)
         assert np.array_equal(off.mask, on.mask)
         m = off.mask.astype(bool)
@@ -96,7 +96,7 @@ def test_ambient_occlusion_darkens_the_notch(tmp_path):
 def test_ambient_occlusion_range_follows_the_band(convex_grids):
     """The AO samples lie within the band: their distances scale with band_voxels."""
     grid = convex_grids["sphere"]
-    cam = framed_turntable(surface_hull(grid), 1, 20.0, 35.0, 64)[0]
+    cam = framed_orbit(surface_hull(grid), 1, 20.0, 35.0, 64)[0]
     r = render(grid, cam, ao=True)
     assert r.stats["ao_queries"] == 4 * int(r.mask.sum())
     with pytest.raises(ValueError, match="ao_range_voxels"):
@@ -138,11 +138,11 @@ def test_surface_hull_is_tight(convex_grids):
 
 
 def test_framing_fits_points_exactly():
-    """framed_turntable on a point set: the farthest point's image lands on fill exactly
+    """framed_orbit on a point set: the farthest point's image lands on fill exactly
     (perspective, square image), and the image is centred."""
     rng = np.random.default_rng(7)
     pts = rng.normal(size=(300, 3)) * [3.0, 1.0, 0.5] + [10.0, -2.0, 4.0]
-    for cam in framed_turntable(pts, 5, 25.0, 40.0, 128, fill=0.8):
+    for cam in framed_orbit(pts, 5, 25.0, 40.0, 128, fill=0.8):
         fwd, right, up = cam.basis()
         rel = pts - np.asarray(cam.eye)
         k = np.tan(np.radians(cam.fov_deg) / 2)
@@ -202,7 +202,7 @@ def test_no_speckle_on_the_bunny(tmp_path, n):
     grid = bake_grid(*shipped_bunny(), n, tmp_path / "bunny.safetensors")
     samples = RenderConfig().samples
     surface = speckle = speckle_1spp = 0
-    for cam in framed_turntable(surface_hull(grid), 4, 20.0, 35.0, 384):
+    for cam in framed_orbit(surface_hull(grid), 4, 20.0, 35.0, 384):
         aa = render(grid, cam, ao=True, samples=samples)
         one = render(grid, cam, ao=True, samples=1)
         surface += int(aa.mask.sum())

@@ -494,9 +494,9 @@ def test_bunny_frustum_matches_pixel(bunny_grid, orthographic):
 
     lo, hi = stored_bounds(bunny_grid)
     center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
-    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.camera import orbit
 
-    cam = turntable(center, radius, 8, 20.0, 35.0, 384)[3]
+    cam = orbit(center, radius, 8, 20.0, 35.0, 384)[3]
     if orthographic:
         cam = Camera(cam.eye, cam.target, width=384, height=384, orthographic=True, ortho_height=2.2 * radius)
     a = render(bunny_grid, cam, mode="frustum")
@@ -510,12 +510,12 @@ def test_bunny_frustum_matches_pixel(bunny_grid, orthographic):
 def test_bunny_fast_modes_match_plain_sphere_tracing(bunny_grid):
     """The brick map (flat lookup + box-distance clearance) against plain sphere tracing, which
     steps by each point's own sampled clearance only and never reads the map's clearances."""
-    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.camera import orbit
     from sdfbake.renderer.turntable import stored_bounds
 
     lo, hi = stored_bounds(bunny_grid)
     center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
-    for cam in turntable(center, radius, 4, 20.0, 35.0, 256):
+    for cam in orbit(center, radius, 4, 20.0, 35.0, 256):
         ref = render(bunny_grid, cam, mode="sphere")
         assert ref["mask"].mean() > 0.05
         for mode in ("frustum", "pixel"):
@@ -661,12 +661,12 @@ def test_near_miss_rays_match_plain_cell_traversal(sphere_grid, orthographic, in
 
 
 def test_bunny_near_miss_rays_match_plain_cell_traversal(bunny_grid):
-    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.camera import orbit
     from sdfbake.renderer.turntable import stored_bounds
 
     lo, hi = stored_bounds(bunny_grid)
     center, radius = 0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo))
-    for cam in turntable(center, radius, 3, 20.0, 35.0, 384):
+    for cam in orbit(center, radius, 3, 20.0, 35.0, 384):
         for interpolation in ("trilinear", "tetrahedral"):
             ref = render(bunny_grid, cam, mode="sphere", interpolation=interpolation)
             for mode in ("frustum", "pixel"):

@@ -97,10 +97,10 @@ def test_trace_cache_gives_the_same_images(grid):
     from test_tracer import render as core_render
 
     from sdfbake.renderer import _core
-    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.camera import orbit
 
     lo, hi = stored_bounds(grid)
-    cams = turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 3, 20.0, 35.0, 96)
+    cams = orbit(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 3, 20.0, 35.0, 96)
     other = {k: np.array(v, copy=True) for k, v in grid.tensors.items()}
     other["brick_offset"] = other["brick_offset"] + np.float32(0.5 * grid.voxel_size)  # a thinner sphere
     other_grid = type(grid)(**{**vars(grid), "tensors": other})
@@ -126,7 +126,7 @@ def test_loader_grids_get_a_cache_and_others_do_not(tmp_path, grid):
     from sdfbake.pipeline import tile
     from sdfbake.pipeline.grid import load_grid
     from sdfbake.renderer import turntable as tt
-    from sdfbake.renderer.camera import turntable
+    from sdfbake.renderer.camera import orbit
 
     path = tmp_path / "ball.safetensors"
     tensors, meta, _ = tile.quantize(sphere_sparse(32, (0.5, 0.5, 0.5), 0.3), 8, world_matrix(1.0, (0, 0, 0)),
@@ -143,6 +143,6 @@ def test_loader_grids_get_a_cache_and_others_do_not(tmp_path, grid):
     edited.tensors["tile_value"] = np.array(edited.tensors["tile_value"])  # a writeable copy
     assert tt._trace_cache(edited) is None
     lo, hi = stored_bounds(loaded)
-    cam = turntable(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 2, 20.0, 35.0, 64)[1]
+    cam = orbit(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), 2, 20.0, 35.0, 64)[1]
     first, second = tt.render(loaded, cam), tt.render(loaded, cam)
     assert first.mask.any() and first.depth.tobytes() == second.depth.tobytes()

@@ -21,7 +21,7 @@ from sdfbake.pipeline.sdf import build_sparse
 from sdfbake.pipeline.stages import main as stage_main
 from sdfbake.pipeline.tile import quantize, write_grid
 from sdfbake.pipeline.workflow import summary_row
-from sdfbake.renderer.camera import turntable
+from sdfbake.renderer.camera import orbit
 
 R = 0.3  # sphere radius, canonical
 C = np.array([0.5, 0.5, 0.5])
@@ -79,7 +79,7 @@ def wrong_dir(tmp_path_factory) -> Path:
 def test_embree_reference_matches_closed_form_sphere():
     V, F = icosphere(5, 1.0)
     caster = val.ReferenceCaster(V, F)
-    cam = turntable((0, 0, 0), 1.0, 1, size=96)[0]
+    cam = orbit((0, 0, 0), 1.0, 1, size=96)[0]
     ref = caster.render(cam)
     exact = _sphere_frame(cam, np.zeros(3), 1.0)
     _, dirs = cam.rays()
@@ -94,7 +94,7 @@ def test_embree_reference_matches_closed_form_sphere():
 
 
 def test_compare_frame_detects_shift_and_scale():
-    cam = turntable((0, 0, 0), 1.0, 1, size=96)[0]
+    cam = orbit((0, 0, 0), 1.0, 1, size=96)[0]
     _, dirs = cam.rays()
     base = _sphere_frame(cam, np.zeros(3), 1.0)
     big = _sphere_frame(cam, np.zeros(3), 1.2)
@@ -193,13 +193,13 @@ def test_panel_colour_bar_follows_the_heatmap():
 
 
 def test_cameras_are_the_turntables(good_dir):
-    from sdfbake.renderer.camera import framed_turntable
+    from sdfbake.renderer.camera import framed_orbit
     from sdfbake.renderer.turntable import FRAME_FILL, surface_hull
 
     render = json.loads((good_dir / "turntable" / "render.json").read_text())
     cams = val.cameras_from_render_json(render)
     grid = load_grid(good_dir / "sdf.safetensors")
-    expect = framed_turntable(surface_hull(grid), RENDER.frames, RENDER.elevation, RENDER.fov, RENDER.size,
+    expect = framed_orbit(surface_hull(grid), RENDER.frames, RENDER.elevation, RENDER.fov, RENDER.size,
                               FRAME_FILL)
     assert len(cams) == RENDER.frames
     for a, e in zip(cams, expect, strict=True):

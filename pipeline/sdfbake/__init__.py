@@ -1,7 +1,5 @@
 """sdfbake: bake triangle meshes into sparse, quantized signed-distance grids."""
 
-from importlib.metadata import PackageNotFoundError, version
-
 
 def _source_version() -> str:
     """The version in the source checkout's pyproject.toml (a development overlay has no
@@ -17,10 +15,19 @@ def _source_version() -> str:
     return found.group(1) if found else "0.0.0"
 
 
-try:
-    __version__ = version("sdfbake")
-except PackageNotFoundError:  # running from a source tree without an install
-    __version__ = _source_version()
+def __getattr__(name: str) -> str:
+    """``__version__`` on first use: reading package metadata costs ~0.15 s, and every stage
+    process imports this package."""
+    if name != "__version__":
+        raise AttributeError(f"module 'sdfbake' has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        value = version("sdfbake")
+    except PackageNotFoundError:  # running from a source tree without an install
+        value = _source_version()
+    globals()["__version__"] = value
+    return value
 
 
 def load_grid(path, verify=True):
