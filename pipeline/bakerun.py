@@ -99,7 +99,7 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
     -------
     BakeResult
     """
-    from sdfbake.pipeline.freshness import prune_stale
+    from sdfbake.pipeline.freshness import batch_stages, prune_stale
     from sdfbake.pipeline.workflow import finish_batch
 
     signals: list[int] = []
@@ -108,6 +108,7 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
     t0, since = time.monotonic(), time.time()
     names = sorted(sources)
     stop_after = config.get("stop_after", "validate")
+    stages = batch_stages(config)
     log_path = out / "logs" / "snakemake.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
     processes.become_subreaper()
@@ -119,7 +120,7 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
         with open(log_path, "wb") as log_file:
             log_file.write(("$ " + " ".join(cmd) + "\n").encode())
             log_file.flush()
-            view.start(scan(out, names, stop_after, since))
+            view.start(scan(out, names, stop_after, since, stages=stages))
             engine = None
             if not signals:
                 engine = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -128,7 +129,7 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
                                         daemon=True)
                 pump.start()
             while engine is not None and engine.poll() is None and not signals:
-                view.update(scan(out, names, stop_after, since, processes.descendants()))
+                view.update(scan(out, names, stop_after, since, processes.descendants(), stages))
                 deadline = time.monotonic() + POLL_S
                 while time.monotonic() < deadline and engine.poll() is None and not signals:
                     time.sleep(0.05)
@@ -139,7 +140,7 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
                 pump.join(5)
         _sweep(out, names)
         finish_batch(out, sources, config, interrupted=bool(signals))
-        state = scan(out, names, stop_after, since)
+        state = scan(out, names, stop_after, since, stages=stages)
         view.update(state)
     finally:
         view.stop()

@@ -40,6 +40,7 @@ class LimitsConfig:
     tile_s: float = 900
     turntable_s: float = 1800
     validate_s: float = 1800
+    samples_s: float = 900
     mem_mb: int = 0
 
 
@@ -96,6 +97,27 @@ class ValidateConfig:
 
 
 @dataclass(frozen=True)
+class SamplesConfig:
+    enabled: bool = False
+    near: int = 250000
+    uniform: int = 25000
+    sigmas: tuple[float, ...] = (0.0025, 0.00025)
+    sigma_unit: str = "sphere"
+    seed: int = 0
+    normalization: str = "unit_sphere"
+    gradients: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "sigmas", tuple(self.sigmas))  # YAML gives a list
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    split_train: float = 0.8
+    split_val: float = 0.1
+
+
+@dataclass(frozen=True)
 class Config:
     inputs: tuple[str, ...] = ()
     output: str = "results"
@@ -107,6 +129,8 @@ class Config:
     tile: TileConfig = field(default_factory=TileConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     validate: ValidateConfig = field(default_factory=ValidateConfig)
+    samples: SamplesConfig = field(default_factory=SamplesConfig)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
 
     def stage_limits(self, stage: str) -> tuple[float, int]:
         """(wall-clock seconds, resident MB) a stage may use before it is stopped."""
@@ -129,6 +153,8 @@ _SECTIONS = {
     "tile": TileConfig,
     "render": RenderConfig,
     "validate": ValidateConfig,
+    "samples": SamplesConfig,
+    "dataset": DatasetConfig,
 }
 
 
@@ -169,6 +195,12 @@ def validate_dict(data: dict[str, Any], source: str = "config") -> dict[str, Any
 def from_dict(data: dict[str, Any], source: str = "config") -> Config:
     filled = validate_dict(data, source)
     kwargs: dict[str, Any] = {name: cls(**filled[name]) for name, cls in _SECTIONS.items()}
+    split = kwargs["dataset"]
+    if split.split_train + split.split_val > 1.0:
+        raise ConfigError(f"{source}: dataset: split_train + split_val is "
+                          f"{split.split_train + split.split_val:g}, over 1 (test takes the rest)")
+    if filled["stop_after"] == "samples" and not kwargs["samples"].enabled:
+        raise ConfigError(f"{source}: stop_after: samples needs samples.enabled: true")
     return Config(
         inputs=tuple(filled["inputs"]),
         output=filled["output"],

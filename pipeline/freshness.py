@@ -6,15 +6,18 @@ Every stage that finishes writes ``<mesh dir>/provenance/<stage>.json``::
      "config": {...the stage's config section...},
      "upstream": {"stage": "sdf", "key": "<the sdf record's key when tile read its output>"}}
 
-The repair stage's upstream is the source file itself (``path``, ``size``, ``mtime_ns``). A
-stage's outputs are *current* when its record exists, its marker file (``STAGE_MARKERS``)
-exists, its config equals the batch's config section, and its upstream is current and is the
-very run it read (same key). Because a key is new on every run, a stage that reran makes
-everything after it stale even if its config did not change.
+The repair stage's upstream is the source file itself (``path``, ``size``, ``mtime_ns``); every
+other stage's is the stage in ``UPSTREAM``: a chain, except that ``samples`` and ``turntable``
+both read ``tile``, so samples never hold up or invalidate a turntable. A stage's outputs are
+*current* when its record exists, its marker file (``STAGE_MARKERS``) exists, its config equals
+the batch's config section, and its upstream is current and is the very run it read (same
+key). Because a key is new on every run, a stage that reran makes everything downstream of it
+stale even if its config did not change.
 
-:func:`prune_stale` removes the outputs of the first stale stage and of every stage after it,
-so a folder never holds results of different configs or inputs side by side (the summary and
-report read whatever is left).
+:func:`prune_stale` removes the outputs of every stage that is not current, so a folder never
+holds results of different configs or inputs side by side (the summary and report read
+whatever is left). ``samples`` with ``samples.enabled: false`` is never current: its outputs
+of an earlier batch are removed.
 """
 
 from __future__ import annotations
@@ -30,17 +33,25 @@ from sdfbake.pipeline.atomic import write_json
 
 log = logging.getLogger("sdfbake.freshness")
 
-ORDER = ["repair", "sdf", "tile", "turntable", "validate"]
+ORDER = ["repair", "sdf", "tile", "samples", "turntable", "validate"]
+
+# stage → the stage whose outputs it reads (repair reads the source file)
+UPSTREAM = {"sdf": "repair", "tile": "sdf", "samples": "tile", "turntable": "tile",
+            "validate": "turntable"}
+
+# stages that run only when their section says ``enabled: true``
+OPTIONAL = ("samples",)
 
 # stage → the config section it reads
-SECTIONS = {"repair": "repair", "sdf": "sdf", "tile": "tile", "turntable": "render",
-            "validate": "validate"}
+SECTIONS = {"repair": "repair", "sdf": "sdf", "tile": "tile", "samples": "samples",
+            "turntable": "render", "validate": "validate"}
 
 # stage → what it writes inside the mesh folder (files or folders), removed when stale
 OUTPUTS = {
     "repair": ("repaired.ply", "repair.json"),
     "sdf": ("sdf_exact.npz", "sdf.json"),
     "tile": ("sdf.safetensors", "sdf.vdb", "bake.json"),
+    "samples": ("samples.npz", "samples.json"),
     "turntable": ("turntable",),
     "validate": ("validation.json", "validation"),
 }
@@ -69,14 +80,25 @@ def source_identity(source: str | Path) -> dict[str, Any] | None:
     return {"path": str(source), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
+def enabled(stage: str, config: dict[str, Any]) -> bool:
+    """Whether a batch with ``config`` runs ``stage`` at all (optional stages: ``OPTIONAL``)."""
+    return stage not in OPTIONAL or bool(config.get(SECTIONS[stage], {}).get("enabled", False))
+
+
+def batch_stages(config: dict[str, Any], stop_after: str | None = None) -> list[str]:
+    """The stages a batch runs for each mesh, in ``ORDER``: up to ``stop_after`` (default the
+    config's), the disabled optional ones left out."""
+    stop_after = stop_after or config.get("stop_after", "validate")
+    return [s for s in ORDER[: ORDER.index(stop_after) + 1] if enabled(s, config)]
+
+
 def upstream_identity(mesh_dir: Path, stage: str, source: str | Path) -> dict[str, Any] | None:
-    """What ``stage`` reads as its input right now: the source file for repair, else the
-    previous stage's record key."""
-    i = ORDER.index(stage)
-    if i == 0:
+    """What ``stage`` reads as its input right now: the source file for repair, else its
+    ``UPSTREAM`` stage's record key."""
+    if stage not in UPSTREAM:
         return source_identity(source)
-    rec = read_record(mesh_dir, ORDER[i - 1])
-    return {"stage": ORDER[i - 1], "key": rec["key"]} if rec else None
+    rec = read_record(mesh_dir, UPSTREAM[stage])
+    return {"stage": UPSTREAM[stage], "key": rec["key"]} if rec else None
 
 
 def begin(mesh_dir: Path, stage: str, source: str | Path) -> dict[str, Any] | None:
@@ -114,18 +136,20 @@ def is_current(mesh_dir: Path, stage: str, section: dict[str, Any], source: str 
 
 
 def current_stages(mesh_dir: Path, config: dict[str, Any], source: str | Path) -> list[str]:
-    """The leading stages (in ``ORDER``) whose outputs are current for ``config``."""
+    """The stages (in ``ORDER``) whose outputs, and whose upstream's, are current for ``config``."""
     out: list[str] = []
     for stage in ORDER:
-        if not is_current(mesh_dir, stage, config.get(SECTIONS[stage], {}), source):
-            break
-        out.append(stage)
+        if stage in UPSTREAM and UPSTREAM[stage] not in out:
+            continue
+        if enabled(stage, config) and is_current(mesh_dir, stage, config.get(SECTIONS[stage], {}),
+                                                 source):
+            out.append(stage)
     return out
 
 
 def prune_stale(mesh_dir: Path, config: dict[str, Any], source: str | Path,
                 stop_after: str = "validate") -> list[str]:
-    """Remove the outputs of every stage from the first stale one on; return the current ones.
+    """Remove the outputs of every stage that is not current; return the current ones.
 
     An ``error.json`` of a stage after ``stop_after`` is removed too: that stage is not part of
     this batch, so its old failure says nothing about the current results.
@@ -133,7 +157,7 @@ def prune_stale(mesh_dir: Path, config: dict[str, Any], source: str | Path,
     if not mesh_dir.is_dir():
         return []
     current = current_stages(mesh_dir, config, source)
-    for stage in ORDER[len(current):]:
+    for stage in [s for s in ORDER if s not in current]:
         found = [mesh_dir / name for name in OUTPUTS[stage] if (mesh_dir / name).exists()]
         record = record_path(mesh_dir, stage)
         if record.exists():

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from sdfbake.pipeline.freshness import ORDER, record_path
+from sdfbake.pipeline.freshness import OPTIONAL, ORDER, record_path
 
 
 @dataclass
@@ -58,11 +58,14 @@ def running_stages(processes: list[Any]) -> dict[str, str]:
 
 
 def scan(out_dir: Path, names: list[str], stop_after: str, since: float,
-         processes: list[Any] = ()) -> BatchState:
-    """The batch as it stands; ``since`` (epoch seconds): failures older than this are ignored."""
+         processes: list[Any] = (), stages: list[str] | None = None) -> BatchState:
+    """The batch as it stands; ``since`` (epoch seconds): failures older than this are ignored.
+    ``stages``: those the batch runs (``freshness.batch_stages``; default every stage of
+    ``ORDER`` up to ``stop_after`` but the optional ones)."""
     import json
 
-    stages = ORDER[: ORDER.index(stop_after) + 1]
+    if stages is None:
+        stages = [s for s in ORDER[: ORDER.index(stop_after) + 1] if s not in OPTIONAL]
     state = BatchState(stages, list(names), {s: set() for s in stages})
     for name in names:
         d = out_dir / name

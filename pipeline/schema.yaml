@@ -16,8 +16,10 @@ properties:
     type: string
     default: results
   stop_after:
-    description: Last stage of the chain repair → sdf → tile → turntable → validate (the report is always written).
-    enum: [repair, sdf, tile, turntable, validate]
+    description: >-
+      Last stage of the chain repair → sdf → tile → samples → turntable → validate (the report is
+      always written). samples runs only with samples.enabled; turntable and validate do not wait for it.
+    enum: [repair, sdf, tile, samples, turntable, validate]
     default: validate
   batch:
     type: object
@@ -67,6 +69,11 @@ properties:
         type: number
         exclusiveMinimum: 0
         default: 1800
+      samples_s:
+        description: Wall-clock limit of the samples stage, seconds.
+        type: number
+        exclusiveMinimum: 0
+        default: 900
       mem_mb:
         description: Resident memory limit of any stage (the process and its workers), MB; 0 = sdf.mem_budget_mb.
         type: integer
@@ -239,3 +246,64 @@ properties:
         type: integer
         minimum: 0
         default: 12
+  samples:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Training samples (points and exact signed distances) per mesh, docs/DATASETS.md.
+    properties:
+      enabled:
+        description: Run the samples stage (after tile) and write samples.npz per mesh.
+        type: boolean
+        default: false
+      near:
+        description: Points drawn on the repaired surface (area-weighted) and moved by a Gaussian, split evenly over sigmas.
+        type: integer
+        minimum: 0
+        default: 250000
+      uniform:
+        description: Points drawn uniformly in the sampling box of the normalization (docs/DATASETS.md).
+        type: integer
+        minimum: 0
+        default: 25000
+      sigmas:
+        description: Standard deviations of the near points' offsets (per axis), in sigma_unit.
+        type: array
+        items: {type: number, exclusiveMinimum: 0}
+        minItems: 1
+        default: [0.0025, 0.00025]
+      sigma_unit:
+        description: "sphere: fractions of the bounding sphere's radius; voxels: voxels of the bake (1 / sdf.resolution of the canonical cube)."
+        enum: [sphere, voxels]
+        default: sphere
+      seed:
+        description: Seed of the draws (mixed with the source file's SHA-256, so meshes differ); the same seed gives the same bytes.
+        type: integer
+        minimum: 0
+        default: 0
+      normalization:
+        description: "Frame of points and distances: unit_sphere (bounding-box centre at 0, farthest vertex at 1), unit_cube (bounding-box centre at 0, longest side 1), world (the source's units)."
+        enum: [unit_sphere, unit_cube, world]
+        default: unit_sphere
+      gradients:
+        description: Also store each point's unit gradient of the signed distance (float32, 12 B a sample).
+        type: boolean
+        default: false
+  dataset:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: OUT/dataset.csv, one row a mesh, written with the batch summary.
+    properties:
+      split_train:
+        description: Fraction of meshes in the train split (by a hash of the source path, so a mesh keeps its split when others are added).
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.8
+      split_val:
+        description: Fraction of meshes in the val split; test takes the rest (split_train + split_val <= 1).
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.1

@@ -281,6 +281,13 @@ def stage_tile(src: str, d: Path, section: dict, threads: int) -> None:
     write_json(d / "bake.json", bake)
 
 
+def stage_samples(src: str, d: Path, section: dict, threads: int) -> None:
+    from sdfbake.pipeline.config import SamplesConfig
+    from sdfbake.pipeline.samples import samples_file
+
+    samples_file(d, SamplesConfig(**section), progress=_progress("samples"))
+
+
 def stage_turntable(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import RenderConfig
     from sdfbake.renderer.turntable import render_turntable
@@ -306,6 +313,7 @@ STAGES: dict[str, tuple[Callable[[str, Path, dict, int], None], str, str]] = {
     "repair": (stage_repair, "repair", STAGE_MARKERS["repair"]),
     "sdf": (stage_sdf, "sdf", STAGE_MARKERS["sdf"]),
     "tile": (stage_tile, "tile", STAGE_MARKERS["tile"]),
+    "samples": (stage_samples, "samples", STAGE_MARKERS["samples"]),
     "turntable": (stage_turntable, "render", STAGE_MARKERS["turntable"]),
     "validate": (stage_validate, "validate", STAGE_MARKERS["validate"]),
 }
@@ -313,7 +321,8 @@ ORDER = list(STAGES)
 
 
 def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threads: int) -> dict:
-    """Every stage of one mesh up to ``stop_after``, skipping those whose outputs are current
+    """Every stage of one mesh up to ``stop_after`` (the disabled optional ones left out,
+    ``freshness.batch_stages``), skipping those whose outputs are current
     (:mod:`sdfbake.pipeline.freshness`: a shard job after a crash redoes only what was
     unfinished). Returns a status dict. A stop by a signal ends the process (exit 128 + n)."""
     from sdfbake.pipeline import freshness
@@ -323,7 +332,7 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
     log_dir = d / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     freshness.prune_stale(d, config, src, stop_after)
-    for stage in ORDER[: ORDER.index(stop_after) + 1]:
+    for stage in freshness.batch_stages(config, stop_after):
         section = config.get(STAGES[stage][1], {})
         current = freshness.current_stages(d, config, src)
         done = stage in current

@@ -16,8 +16,10 @@ from sdfbake.pipeline.atomic import write_bytes
 log = logging.getLogger("sdfbake.workflow")
 
 # the stages in order, each with the file whose presence says a mesh went through it
+# (samples: only with samples.enabled, see freshness.batch_stages)
 STAGE_MARKERS = {"repair": "repair.json", "sdf": "sdf.json", "tile": "bake.json",
-                 "turntable": "turntable/render.json", "validate": "validation.json"}
+                 "samples": "samples.json", "turntable": "turntable/render.json",
+                 "validate": "validation.json"}
 
 SUMMARY_COLUMNS = [
     "name", "status", "failed_stage", "reason", "source",
