@@ -63,6 +63,7 @@ dev: venv
 	@$(PIP) uninstall -q -y sdfbake 2>/dev/null || true
 	@mkdir -p $(DEV_PKG)/sdfbake
 	@ln -sfn $(CURDIR)/pipeline/sdfbake/__init__.py $(DEV_PKG)/sdfbake/__init__.py
+	@ln -sfn $(CURDIR)/pipeline/sdfbake/data.py $(DEV_PKG)/sdfbake/data.py
 	@ln -sfn $(CURDIR)/pipeline $(DEV_PKG)/sdfbake/pipeline
 	@ln -sfn $(CURDIR)/renderer $(DEV_PKG)/sdfbake/renderer
 	@echo $(CURDIR)/$(DEV_PKG) > $$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/sdfbake_dev.pth

@@ -1,4 +1,5 @@
-# sdfbake workflow: repair → exact signed distance → quantize & tile → turntable → validate.
+# sdfbake workflow: repair → exact signed distance → quantize & tile → turntable → validate
+# (and, with samples.enabled, training samples beside the turntable).
 # `snakemake -c2` here bakes configs/default.yaml; `sdfbake bake` runs this same file.
 from pathlib import Path
 
@@ -28,6 +29,7 @@ else:  # one job per mesh and stage
     include: str(PIPELINE / "rules" / "repair.smk")
     include: str(PIPELINE / "rules" / "sdf.smk")
     include: str(PIPELINE / "rules" / "tile.smk")
+    include: str(PIPELINE / "rules" / "samples.smk")
     include: str(PIPELINE / "rules" / "turntable.smk")
     include: str(PIPELINE / "rules" / "validate.smk")
 

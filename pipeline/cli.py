@@ -6,6 +6,7 @@
                         [--samples 1|4] [--no-ao] [--outputs png,exr,sheet,gif,heatmap]
     sdfbake validate RESULT_DIR...
     sdfbake inspect RESULT_DIR_OR_GRID [--screenshot out.png]
+    sdfbake export GRID --dense N [-o OUT.npy] [--crop surface|domain|x0,y0,z0,x1,y1,z1]
 
 Every number is checked here against the config schema's rule, so an error names the option.
 The bake itself runs in :mod:`sdfbake.pipeline.bakerun`; docs/CLI.md shows a session.
@@ -89,6 +90,8 @@ def cmd_bake(args: argparse.Namespace) -> int:
         overrides["inputs"] = list(args.inputs)
     if args.until:
         overrides["stop_after"] = args.until
+        if args.until == "samples":  # asking to stop after samples asks for samples
+            overrides["samples"] = {"enabled": True}
     if args.resolution is not None:
         overrides["sdf"] = {"resolution": args.resolution}
     cfg = load_config(args.config, overrides)
@@ -239,6 +242,21 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from sdfbake.pipeline.export import export_file
+
+    grid = Path(args.grid)
+    if not grid.is_file():
+        raise UsageError(f"{grid}: no such grid file")
+    out = Path(args.output) if args.output else grid.with_name(f"{grid.stem}_dense{args.dense}.npy")
+    if out.suffix != ".npy":
+        raise UsageError(f"-o {out}: the dense export is a .npy file")
+    meta = export_file(grid, out, args.dense, args.crop)
+    lo, hi = (" ".join(f"{x:.6g}" for x in v) for v in (meta["lo"], meta["hi"]))
+    print(f"{args.dense}³ float32 → {out} (box {lo} … {hi}; {out.with_suffix('.json')})")
+    return 0
+
+
 def _turntable_outputs() -> list[str]:
     from sdfbake.pipeline.config import load_schema
 
@@ -312,6 +330,20 @@ def _int_at_least(low: int, meaning: str = "") -> Any:
             raise argparse.ArgumentTypeError(f"{text!r}: not an integer") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"{text}: must be an integer >= {low}{meaning}")
+        return value
+
+    parse.__name__ = "count"
+    return parse
+
+
+def _int_in(low: int, high: int) -> Any:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: not an integer") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text}: must be an integer from {low} to {high}")
         return value
 
     parse.__name__ = "count"
@@ -416,6 +448,24 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--far", action="store_true",
                    help="also outline the coarse far-field cells (default: off)")
     n.set_defaults(func=cmd_inspect)
+
+    from sdfbake.pipeline.export import MAX_DENSE
+
+    e = sub.add_parser("export", parents=[common],
+                       help="resample a grid onto a dense N³ lattice (.npy) for voxel models",
+                       description="Write the grid's signed distances (world units, negative "
+                       "inside, float32, indexed [x, y, z]) at the cell centres of an N³ lattice "
+                       "over a crop box to a .npy, and the box to a .json beside it.")
+    e.add_argument("grid", metavar="GRID", help="sdf.safetensors or an OpenVDB .vdb level set")
+    e.add_argument("--dense", type=_int_in(1, MAX_DENSE), required=True, metavar="N",
+                   help=f"cells per axis, 1 … {MAX_DENSE} (required)")
+    e.add_argument("-o", "--output", metavar="OUT.npy",
+                   help="the array; OUT.json gets the box (default: <grid stem>_dense<N>.npy "
+                   "beside the grid)")
+    e.add_argument("--crop", default="surface", metavar="BOX",
+                   help="surface (the cube around the stored band), domain (the whole grid) or "
+                   "x0,y0,z0,x1,y1,z1 in world units (default: surface)")
+    e.set_defaults(func=cmd_export)
     return p
 
 

@@ -165,7 +165,8 @@ def write_summary(out_dir: str | Path, sources: dict[str, Path], stop_after: str
 def finish_batch(out_dir: str | Path, sources: dict[str, Path], config: dict[str, Any],
                  interrupted: bool = False) -> Path:
     """Remove stale stage outputs (:func:`sdfbake.pipeline.freshness.prune_stale`), then write
-    ``summary.csv`` and ``report.html`` from what is left; returns the summary's path.
+    ``summary.csv``, ``dataset.csv`` (:mod:`sdfbake.pipeline.dataset`) and ``report.html`` from
+    what is left; returns the summary's path.
 
     ``config`` is the batch's config with its defaults filled in (what the stages received).
     """
@@ -176,6 +177,9 @@ def finish_batch(out_dir: str | Path, sources: dict[str, Path], config: dict[str
     for name, src in sources.items():
         prune_stale(out_dir / name, config, src, stop_after)
     path = write_summary(out_dir, sources, stop_after, interrupted)
+    from sdfbake.pipeline.dataset import write_dataset
+
+    write_dataset(out_dir, sources, config)
     try:
         from sdfbake.pipeline.report import write_report
 

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 from sdfbake.pipeline.config import from_dict
+from sdfbake.pipeline.freshness import batch_stages
 from sdfbake.pipeline.sources import resolve_inputs
 from sdfbake.pipeline import workflow as wf
 
@@ -27,7 +28,10 @@ def mesh_dir(name):
 def final_targets():
     if SHARDED:
         return [f"{P}shards/{k}.json" for k in SHARDS]
-    return [f"{mesh_dir(n)}/{STAGE_OUTPUT[CFG.stop_after]}" for n in SOURCES]
+    targets = [f"{mesh_dir(n)}/{STAGE_OUTPUT[CFG.stop_after]}" for n in SOURCES]
+    if "samples" in batch_stages(config) and CFG.stop_after != "samples":
+        targets += [f"{mesh_dir(n)}/{STAGE_OUTPUT['samples']}" for n in SOURCES]
+    return targets
 
 
 def source_input(wildcards):
