@@ -458,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "over a crop box to a .npy, and the box to a .json beside it.")
     e.add_argument("grid", metavar="GRID", help="sdf.safetensors or an OpenVDB .vdb level set")
     e.add_argument("--dense", type=_int_in(1, MAX_DENSE), required=True, metavar="N",
-                   help=f"cells per axis, 1 … {MAX_DENSE} (required)")
+                   help=f"cells per axis, 1 … {MAX_DENSE} (required, no default)")
     e.add_argument("-o", "--output", metavar="OUT.npy",
                    help="the array; OUT.json gets the box (default: <grid stem>_dense<N>.npy "
                    "beside the grid)")
