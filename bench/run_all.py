@@ -27,6 +27,7 @@ BENCHES = [
     ("bench_dag.py", "dag", "Time to DAG for large manifests (issue 5)"),
     ("bench_hostile.py", "hostile", "Hostile inputs and how each ended (issue 5)"),
     ("bench_resume.py", "resume", "Kill and resume (issue 5)"),
+    ("bench_samples.py", "samples", "Training samples: throughput and cost (issue 20)"),
 ]
 
 
