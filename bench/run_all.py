@@ -29,6 +29,7 @@ BENCHES = [
     ("bench_hostile.py", "hostile", "Workflow: hostile inputs and how each ended"),
     ("bench_resume.py", "resume", "Workflow: kill and resume"),
     ("bench_repair.py", "repair", "Broken meshes: the winding path, shells, fTetWild"),
+    ("bench_samples.py", "samples", "Training samples: throughput and cost"),
 ]
 
 

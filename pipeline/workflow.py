@@ -16,8 +16,10 @@ from sdfbake.pipeline.atomic import write_bytes
 log = logging.getLogger("sdfbake.workflow")
 
 # the stages in order, each with the file whose presence says a mesh went through it
+# (samples: only with samples.enabled, see freshness.batch_stages)
 STAGE_MARKERS = {"repair": "repair.json", "sdf": "sdf.json", "tile": "bake.json",
-                 "turntable": "turntable/render.json", "validate": "validation.json"}
+                 "samples": "samples.json", "turntable": "turntable/render.json",
+                 "validate": "validation.json"}
 
 SUMMARY_COLUMNS = [
     "name", "status", "failed_stage", "reason", "source",
@@ -164,7 +166,8 @@ def write_summary(out_dir: str | Path, sources: dict[str, Path], stop_after: str
 def finish_batch(out_dir: str | Path, sources: dict[str, Path], config: dict[str, Any],
                  interrupted: bool = False) -> Path:
     """Remove stale stage outputs (:func:`sdfbake.pipeline.freshness.prune_stale`), then write
-    ``summary.csv`` and ``report.html`` from what is left; returns the summary's path.
+    ``summary.csv``, ``dataset.csv`` (:mod:`sdfbake.pipeline.dataset`) and ``report.html`` from
+    what is left; returns the summary's path.
 
     ``config`` is the batch's config with its defaults filled in (what the stages received).
     """
@@ -175,6 +178,9 @@ def finish_batch(out_dir: str | Path, sources: dict[str, Path], config: dict[str
     for name, src in sources.items():
         prune_stale(out_dir / name, config, src, stop_after)
     path = write_summary(out_dir, sources, stop_after, interrupted)
+    from sdfbake.pipeline.dataset import write_dataset
+
+    write_dataset(out_dir, sources, config)
     try:
         from sdfbake.pipeline.report import write_report
 
