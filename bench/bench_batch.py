@@ -12,7 +12,7 @@
 Writes bench/results/batch.json, batch.md and batch.png (stacked bars: where each mesh's time
 goes, with the overhead of its five stage processes).
 
-    .venv/bin/python bench/bench_batch.py [--jobs 2]
+    .venv/bin/python bench/bench_batch.py [--jobs 2] [--keep results]
 """
 
 from __future__ import annotations
@@ -37,14 +37,16 @@ SDFBAKE = [sys.executable, "-c", "from sdfbake.pipeline.cli import main; raise S
 
 
 def stage_seconds(d: Path) -> dict[str, float]:
-    """The seconds each stage of a mesh folder reports itself."""
+    """The seconds each stage of a mesh folder reports itself (0 for a stage not run yet)."""
     def read(name: str) -> dict:
         p = d / name
         return json.loads(p.read_text()) if p.exists() else {}
 
-    bake, render, val = read("bake.json"), read("turntable/render.json"), read("validation.json")
+    repair, sdf, bake = read("repair.json"), read("sdf.json"), read("bake.json")
+    render, val = read("turntable/render.json"), read("validation.json")
     s = bake.get("seconds", {})
-    return {"repair": float(s.get("repair") or 0.0), "sdf": float(s.get("sdf") or 0.0),
+    return {"repair": float(repair.get("report", {}).get("timings", {}).get("total_s") or 0.0),
+            "sdf": float(sdf.get("seconds") or 0.0),
             "tile": float(s.get("tile") or 0.0) + float(s.get("vdb") or 0.0),
             "turntable": float(render.get("total_seconds") or 0.0), "validate": float(val.get("seconds") or 0.0)}
 
@@ -63,7 +65,7 @@ def bake(inputs: list[str], out: Path, jobs: int, config: Path | None = None) ->
 def per_mesh(out: Path) -> list[dict]:
     rows = []
     for d in sorted(p for p in out.iterdir() if (p / "bake.json").exists()):
-        faces = json.loads((d / "bake.json").read_text()).get("counts", {}).get("faces")
+        faces = json.loads((d / "repair.json").read_text()).get("report", {}).get("after", {}).get("faces")
         val = json.loads((d / "validation.json").read_text()) if (d / "validation.json").exists() else {}
         rows.append({"mesh": d.name, "faces": faces, "seconds": stage_seconds(d), "passed": val.get("passed")})
     return rows
@@ -153,6 +155,7 @@ def markdown(result: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--keep", type=Path, help="keep the demo's results folder here (e.g. for bench/gallery.py)")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT / "tests"))
     from meshes import icosphere
@@ -171,6 +174,9 @@ def main() -> None:
         gen_wall = bake([str(gen_dir)], work / "gen", args.jobs, ROOT / "configs" / "default.yaml")
         gen_rows = sorted(per_mesh(work / "gen"), key=lambda r: r["faces"] or 0)
         overhead = stage_overhead("pkg:pymeshlab/tests/sample_meshes/bunny.obj", work)
+        if args.keep:
+            shutil.rmtree(args.keep, ignore_errors=True)
+            shutil.move(str(work / "demo"), str(args.keep))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     result = {

@@ -147,10 +147,10 @@ def main() -> None:
         framed = framed_orbit(hull, cfg.frames, cfg.elevation, cfg.fov, cfg.size, FRAME_FILL)
         framing_s = time.perf_counter() - t0
         lo, hi = stored_bounds(grid)
-        orbit = orbit(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), cfg.frames, cfg.elevation,
+        sphere_orbit = orbit(0.5 * (lo + hi), float(0.5 * np.linalg.norm(hi - lo)), cfg.frames, cfg.elevation,
                           cfg.fov, cfg.size)
         configs = [(label, framed, ao, s) for label, ao, s in SHADINGS]
-        configs.append(("bounding-sphere orbit, AO on, 1 sample", orbit, True, 1))
+        configs.append(("bounding-sphere orbit, AO on, 1 sample", sphere_orbit, True, 1))
         best: dict[str, dict] = {}
         trace_all(grid, framed[:2], True, 4)  # warm-up: tables, caches
         for _ in range(args.repeats):

@@ -71,8 +71,9 @@ def main() -> None:
             demo["ok"] = sum(",ok," in line for line in summary)
     (RESULTS / "validate.json").write_text(json.dumps({"runs": rows, "demo": demo,
                                                        "target_ratio": 0.5}, indent=2) + "\n")
-    lines = ["256³, 36 frames at 512², 2 cores. Validation = Embree reference renders of every frame "
-             "+ field checks against libigl.", "",
+    lines = ["256³, 36 frames at 512², 2 cores. Validation = Embree reference renders of the compared "
+             "frames (`validate.frames`: 12 of the 36) against our frames traced again, + field checks "
+             "against libigl. The demo's wall time is bench_batch.py's.", "",
              "| mesh | bake s | render s | validate s | validate ÷ (bake+render) | passed |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['name']} | {r['bake_s']:.2f} | {r['render_s']:.2f} | {r['validate_s']:.2f} | "

@@ -123,6 +123,19 @@ def targets_table() -> list[str]:
         rows.append(f"| turntable | the whole stage ({tt['frames']} × {tt['size']}², default shading and outputs) "
                     f"≤ 1.0 s on 2 cores | {min(st.values()):.2f}–{max(st.values()):.2f} s (worst: {worst}) "
                     f"| {_verdict(max(st.values()) <= 1.0)} |")
+    batch = _load("batch")
+    if batch:
+        wall, n = batch["demo"]["wall_seconds"], len(batch["demo"]["meshes"])
+        rows.append(f"| workflow | `make demo`'s bake ({n} meshes, 256³, full chain) ≤ 40 s wall on 2 cores "
+                    f"| {wall:.1f} s | {_verdict(wall <= 40)} |")
+        med = batch["demo"]["median_chain_seconds"]
+        over = sum(batch["overhead"][s]["overhead"] for s in ("repair", "sdf", "tile", "turntable", "validate"))
+        rows.append(f"| workflow | median demo mesh ≤ 3 s through the whole chain | {med:.2f} s of its stages' "
+                    f"own seconds, plus {over:.1f} s of stage-process start and imports | {_verdict(med + over <= 3)} |")
+    if val:
+        v = [r["validate_s"] for r in val["runs"]]
+        rows.append(f"| validation | ≤ 1.0 s per typical mesh (36 × 512², 12 compared) | {min(v):.2f}–{max(v):.2f} s "
+                    f"| {_verdict(max(v) <= 1.0)} |")
     if val:
         lo, hi = min(r["ratio"] for r in val["runs"]), max(r["ratio"] for r in val["runs"])
         rows.append(f"| validation | validation adds ≤ 50% to bake + render | {100 * lo:.0f}–{100 * hi:.0f}% "
