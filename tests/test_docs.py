@@ -43,7 +43,7 @@ def test_benchmarks_page_regenerates_from_the_results():
     assert (ROOT / "BENCHMARKS.md").read_text() == run_all.summary_text(), "run `make docs`"
 
 
-HISTORY = re.compile(r"session [0-9]|throwaway|/tmp/|\bcommit [0-9a-f]{7,}\b", re.IGNORECASE)
+HISTORY = re.compile(r"session\s+[0-9]|throw-?away|/tmp/|\bcommit [0-9a-f]{7,}\b", re.IGNORECASE)
 
 
 def test_docs_do_not_narrate_their_history():
