@@ -29,6 +29,8 @@ solid ``t`` voxels thick. The native engine bakes with the band widened by ``t/2
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import math
 import os
@@ -36,6 +38,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -641,3 +644,59 @@ def _bake_native(V: np.ndarray, F: np.ndarray, cfg: Any, workers: int,
     report: dict[str, Any] = {"resolution": N, "band_voxels": band, **stats,
                               "samples_stored": int(out["brick_values"].shape[0]) * 729}
     return SparseSdf(resolution=N, voxel_size=1.0 / N, band_voxels=band, report=report, **out)
+
+
+# ---- file adapter --------------------------------------------------------------------------
+
+def save_sparse(path: Path, sparse: SparseSdf) -> None:
+    """``sdf_exact.npz``: the hand-over from the sdf stage to the tile stage (atomic)."""
+    from sdfbake.pipeline.atomic import atomic_path
+
+    arrays: dict[str, np.ndarray] = {}
+    scalars: dict[str, Any] = {}
+    for f in dataclasses.fields(sparse):
+        v = getattr(sparse, f.name)
+        if isinstance(v, np.ndarray):
+            arrays[f.name] = v
+        else:
+            scalars[f.name] = v
+    arrays["__scalars__"] = np.frombuffer(json.dumps(scalars, default=float).encode(), dtype=np.uint8)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
+
+
+def load_sparse(path: Path) -> SparseSdf:
+    """The SparseSdf that :func:`save_sparse` wrote."""
+    with np.load(path, allow_pickle=False) as z:
+        scalars = json.loads(bytes(z["__scalars__"]).decode())
+        arrays = {k: z[k] for k in z.files if k != "__scalars__"}
+    return SparseSdf(**arrays, **scalars)
+
+
+def sdf_file(d: Path, cfg: Any, source: str, progress: Progress | None = None) -> SparseSdf:
+    """The sdf stage's file adapter: ``d/repaired.ply`` (and ``repair.json``'s path: an open
+    surface bakes as a shell) → ``d/sdf_exact.npz`` and ``d/sdf.json`` (seconds, config, the
+    kernel's report). ``source`` names the mesh in errors."""
+    from sdfbake.pipeline.atomic import write_json
+    from sdfbake.pipeline.meshio import load_mesh
+
+    src = source
+    t0 = time.perf_counter()
+    V, F = load_mesh(d / "repaired.ply")
+    shell = 0.0
+    if json.loads((d / "repair.json").read_text()).get("report", {}).get("path") == "open":
+        if cfg.open_surfaces != "shell":
+            raise BakeError(src, "sdf", "repair kept an open surface, but sdf.open_surfaces is refuse",
+                            "re-run the repair stage with this config")
+        shell = cfg.shell_thickness_voxels
+    sparse = compute_sdf(V, F, cfg, path=src, progress=progress, shell_thickness_voxels=shell)
+    seconds = time.perf_counter() - t0
+    save_sparse(d / "sdf_exact.npz", sparse)
+    write_json(d / "sdf.json", {"seconds": seconds, "config": dataclasses.asdict(cfg),
+                                **jsonable(sparse.report)})
+    return sparse
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` as plain JSON values (arrays as lists, anything else as its string)."""
+    return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))

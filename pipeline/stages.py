@@ -19,7 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sdfbake.pipeline.atomic import atomic_dir, atomic_path, sha256_file, write_json
+from sdfbake.pipeline.atomic import atomic_dir, write_json
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.workflow import STAGE_MARKERS
 
@@ -186,35 +186,6 @@ def _stop_session(child: Any, grace_s: float) -> None:
         pass
 
 
-# ---- sparse exact SDF on disk (the hand-over between the sdf and tile stages) -----------------
-
-def save_sparse(path: Path, sparse: Any) -> None:
-    import numpy as np
-
-    arrays: dict[str, np.ndarray] = {}
-    scalars: dict[str, Any] = {}
-    for f in dataclasses.fields(sparse):
-        v = getattr(sparse, f.name)
-        if isinstance(v, np.ndarray):
-            arrays[f.name] = v
-        else:
-            scalars[f.name] = v
-    arrays["__scalars__"] = np.frombuffer(json.dumps(scalars, default=float).encode(), dtype=np.uint8)
-    with atomic_path(path, suffix=".npz") as tmp:
-        np.savez(tmp, **arrays)
-
-
-def load_sparse(path: Path) -> Any:
-    import numpy as np
-
-    from sdfbake.pipeline.sdf import SparseSdf
-
-    with np.load(path, allow_pickle=False) as z:
-        scalars = json.loads(bytes(z["__scalars__"]).decode())
-        arrays = {k: z[k] for k in z.files if k != "__scalars__"}
-    return SparseSdf(**arrays, **scalars)
-
-
 # ---- stages: each takes (src, mesh_dir, config section, threads) ------------------------------
 
 def section_config(config: dict, section: str) -> dict:
@@ -235,69 +206,16 @@ def stage_repair(src: str, d: Path, section: dict, threads: int) -> None:
 
 def stage_sdf(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import SdfConfig
-    from sdfbake.pipeline.meshio import load_mesh
-    from sdfbake.pipeline.sdf import compute_sdf
+    from sdfbake.pipeline.sdf import sdf_file
 
-    cfg = dataclasses.replace(SdfConfig(**section), workers=threads)
-    t0 = time.perf_counter()
-    V, F = load_mesh(d / "repaired.ply")
-    shell = 0.0
-    if json.loads((d / "repair.json").read_text()).get("report", {}).get("path") == "open":
-        if cfg.open_surfaces != "shell":
-            raise BakeError(src, "sdf", "repair kept an open surface, but sdf.open_surfaces is refuse",
-                            "re-run the repair stage with this config")
-        shell = cfg.shell_thickness_voxels
-    sparse = compute_sdf(V, F, cfg, path=src, progress=_progress("sdf"), shell_thickness_voxels=shell)
-    seconds = time.perf_counter() - t0
-    save_sparse(d / "sdf_exact.npz", sparse)
-    write_json(d / "sdf.json", {"seconds": seconds, "config": dataclasses.asdict(cfg),
-                                **_jsonable(sparse.report)})
+    sdf_file(d, dataclasses.replace(SdfConfig(**section), workers=threads), src, progress=_progress("sdf"))
 
 
 def stage_tile(src: str, d: Path, section: dict, threads: int) -> None:
-    import numpy as np
-
     from sdfbake.pipeline.config import TileConfig
-    from sdfbake.pipeline.grid import load_grid
-    from sdfbake.pipeline.tile import tile_file
+    from sdfbake.pipeline.tile import tile_result_dir
 
-    cfg = TileConfig(**section)
-    repair = json.loads((d / "repair.json").read_text())
-    sdf_report = json.loads((d / "sdf.json").read_text())
-    world_from_canonical = np.asarray(repair["world_from_canonical"], dtype=np.float64)
-    sparse = load_sparse(d / "sdf_exact.npz")
-    t0 = time.perf_counter()
-    tile_report = tile_file(sparse, d / "sdf.safetensors", world_from_canonical, cfg.bits, src,
-                            repair.get("source_sha256"))
-    t_tile = time.perf_counter() - t0
-    grid = load_grid(d / "sdf.safetensors", verify=False)  # just written; hashed below
-    t_vdb = None
-    if cfg.vdb:
-        from sdfbake.renderer.vdb import write_vdb
-
-        t0 = time.perf_counter()
-        write_vdb(d / "sdf.vdb", grid)
-        t_vdb = time.perf_counter() - t0
-    bake = {
-        "name": d.name,
-        "source": src,
-        "source_sha256": repair.get("source_sha256"),
-        "repair_path": repair.get("report", {}).get("path"),
-        "resolution": grid.resolution,
-        "voxel_size": grid.voxel_size,
-        "bits": cfg.bits,
-        "seconds": {"repair": repair.get("report", {}).get("timings", {}).get("total_s"),
-                    "sdf": sdf_report.get("seconds"), "tile": t_tile, "vdb": t_vdb},
-        "counts": {"bricks": grid.n_bricks, "nodes": grid.n_nodes,
-                   "queries": sdf_report.get("queries")},
-        "sizes": {"grid_bytes": tile_report["bytes"],
-                  "vdb_bytes": (d / "sdf.vdb").stat().st_size if cfg.vdb else None,
-                  "bytes_per_dense_voxel": tile_report["bytes_per_dense_voxel"],
-                  "bytes_per_brick_voxel": tile_report["bytes_per_brick_voxel"]},
-        "errors": _jsonable(tile_report),
-        "grid_sha256": sha256_file(d / "sdf.safetensors"),
-    }
-    write_json(d / "bake.json", bake)
+    tile_result_dir(d, TileConfig(**section), src)
 
 
 def stage_samples(src: str, d: Path, section: dict, threads: int) -> None:
@@ -396,10 +314,6 @@ def _progress(stage: str) -> Callable[[int, int, str], None]:
             log.info("%s %s: %d/%d (%.0f%%)", stage, phase, done, total, 100.0 * done / max(1, total))
 
     return report
-
-
-def _jsonable(obj: Any) -> Any:
-    return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
 
 
 def main(argv: list[str] | None = None) -> int:

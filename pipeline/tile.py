@@ -445,3 +445,53 @@ def tile_file(
         "bytes_per_brick_voxel": size / max(1, report.n_bricks * BRICK**3),
     }
 
+
+def tile_result_dir(d: Path, cfg: Any, source: str) -> dict[str, Any]:
+    """The tile stage's file adapter: ``d/sdf_exact.npz`` (with ``repair.json``'s frame and
+    ``sdf.json``'s figures) → ``d/sdf.safetensors``, ``d/sdf.vdb`` (``cfg.vdb``) and
+    ``d/bake.json`` (what was baked, timings, counts, sizes, errors, the grid's hash), which it
+    returns. ``source`` names the mesh in errors and records."""
+    import time
+
+    from sdfbake.pipeline.atomic import write_json
+    from sdfbake.pipeline.grid import load_grid
+    from sdfbake.pipeline.sdf import jsonable, load_sparse
+
+    src = source
+    repair = json.loads((d / "repair.json").read_text())
+    sdf_report = json.loads((d / "sdf.json").read_text())
+    world_from_canonical = np.asarray(repair["world_from_canonical"], dtype=np.float64)
+    sparse = load_sparse(d / "sdf_exact.npz")
+    t0 = time.perf_counter()
+    tile_report = tile_file(sparse, d / "sdf.safetensors", world_from_canonical, cfg.bits, src,
+                            repair.get("source_sha256"))
+    t_tile = time.perf_counter() - t0
+    grid = load_grid(d / "sdf.safetensors", verify=False)  # just written; hashed below
+    t_vdb = None
+    if cfg.vdb:
+        from sdfbake.renderer.vdb import write_vdb
+
+        t0 = time.perf_counter()
+        write_vdb(d / "sdf.vdb", grid)
+        t_vdb = time.perf_counter() - t0
+    bake = {
+        "name": d.name,
+        "source": src,
+        "source_sha256": repair.get("source_sha256"),
+        "repair_path": repair.get("report", {}).get("path"),
+        "resolution": grid.resolution,
+        "voxel_size": grid.voxel_size,
+        "bits": cfg.bits,
+        "seconds": {"repair": repair.get("report", {}).get("timings", {}).get("total_s"),
+                    "sdf": sdf_report.get("seconds"), "tile": t_tile, "vdb": t_vdb},
+        "counts": {"bricks": grid.n_bricks, "nodes": grid.n_nodes,
+                   "queries": sdf_report.get("queries")},
+        "sizes": {"grid_bytes": tile_report["bytes"],
+                  "vdb_bytes": (d / "sdf.vdb").stat().st_size if cfg.vdb else None,
+                  "bytes_per_dense_voxel": tile_report["bytes_per_dense_voxel"],
+                  "bytes_per_brick_voxel": tile_report["bytes_per_brick_voxel"]},
+        "errors": jsonable(tile_report),
+        "grid_sha256": sha256_file(d / "sdf.safetensors"),
+    }
+    write_json(d / "bake.json", bake)
+    return bake
