@@ -78,9 +78,9 @@ def load_inputs(path: str | Path) -> SceneInputs:
     when present). The repaired mesh is mapped canonical → world; the original is found through
     ``repair.json``'s ``source``."""
     from sdfbake.pipeline.errors import BakeError
+    from sdfbake.pipeline.frames import to_world
     from sdfbake.pipeline.grid import load_grid
     from sdfbake.pipeline.meshio import load_mesh
-    from sdfbake.pipeline.validate import to_world
 
     path = Path(path)
     grid_path = path / "sdf.safetensors" if path.is_dir() else path

@@ -1,7 +1,7 @@
 """Stage 1, repair: any triangle mesh → a surface in the canonical frame (the unit cube, with a
 margin) whose inside the sdf stage can tell from its outside.
 
-Pure core: :func:`mesh_stats`, :func:`canonical_transform`, :func:`winding_ambiguity`,
+Pure core: :func:`mesh_stats`, :func:`winding_ambiguity`,
 :func:`repair` (arrays + config → arrays + :class:`RepairReport`). Thin adapter:
 :func:`repair_file` (file → ``repaired.ply`` + ``repair.json``). The paths, cheapest first
 (``RepairReport.path``):
@@ -40,6 +40,7 @@ import numpy as np
 from sdfbake.pipeline.atomic import sha256_file, write_json
 from sdfbake.pipeline.config import RepairConfig
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.frames import canonical_transform, world_from_canonical
 from sdfbake.pipeline.meshio import load_mesh, save_ply
 
 log = logging.getLogger(__name__)
@@ -147,26 +148,6 @@ def is_closed_manifold(stats: dict[str, Any]) -> bool:
 
 
 # --- canonical frame ----------------------------------------------------------------------------
-
-
-def canonical_transform(V: np.ndarray, padding: float) -> tuple[float, np.ndarray]:
-    """Uniform scale s and translation t (3,) mapping V's bbox, centred, into
-    [padding, 1 − padding]³: canonical = V * s + t. Raises ValueError for a single point."""
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    extent = float((hi - lo).max())
-    if not extent > 0 or not 0 <= padding < 0.5:
-        raise ValueError(f"cannot fit extent {extent} with padding {padding} into the unit cube")
-    scale = (1.0 - 2.0 * padding) / extent
-    translation = 0.5 - scale * (lo + hi) / 2.0
-    return scale, translation
-
-
-def world_from_canonical(scale: float, translation: np.ndarray) -> np.ndarray:
-    """The 4 × 4 matrix taking canonical points (homogeneous column vectors) back to world."""
-    M = np.eye(4)
-    M[:3, :3] /= scale
-    M[:3, 3] = -np.asarray(translation) / scale
-    return M
 
 
 # --- report -------------------------------------------------------------------------------------

@@ -46,6 +46,7 @@ import numpy as np
 from sdfbake.pipeline.atomic import atomic_path, write_json
 from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.frames import read_world_from_canonical, to_world
 from sdfbake.pipeline.grid import band_voxels
 from sdfbake.pipeline.workflow import read_json
 
@@ -620,12 +621,6 @@ def _stat(a: np.ndarray, fn: Callable[[np.ndarray], Any]) -> float | None:
 # ---- file adapter ---------------------------------------------------------------------------------
 
 
-def to_world(V: np.ndarray, world_from_canonical: np.ndarray) -> np.ndarray:
-    """Canonical points (n, 3) → world, by the 4 × 4 matrix (column-vector convention)."""
-    M = np.asarray(world_from_canonical, dtype=np.float64).reshape(4, 4)
-    return V @ M[:3, :3].T + M[:3, 3]
-
-
 def cameras_from_render_json(render: dict[str, Any]) -> list[Any]:
     """The turntable's cameras, in frame order: ``render['per_frame'][i]['camera']`` (or a
     ``render['cameras']`` list), each a dict of :class:`Camera` fields."""
@@ -811,7 +806,7 @@ def validate_result_dir(result_dir: str | Path, cfg: ValidateConfig | None = Non
     render = json.loads((d / "turntable" / "render.json").read_text())
     grid = load_grid(d / "sdf.safetensors")
     wfc = grid.metadata.get("world_from_canonical", repair.get("world_from_canonical"))
-    wfc = np.asarray(json.loads(wfc) if isinstance(wfc, str) else wfc, dtype=np.float64)
+    wfc = read_world_from_canonical(wfc)
     Vc, F = load_mesh(d / "repaired.ply")
     V = to_world(Vc, wfc)
     original = None

@@ -10,16 +10,15 @@ from meshes import box_mesh, icosphere, open_box, sphere_flipped, sphere_with_ho
 
 from sdfbake.pipeline.config import RepairConfig
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.frames import canonical_transform, world_from_canonical
 from sdfbake.pipeline.meshio import load_mesh, save_ply
 from sdfbake.pipeline.repair import (
-    canonical_transform,
     is_closed_manifold,
     mesh_stats,
     repair,
     repair_file,
     split_tet_vertices,
     tet_boundary,
-    world_from_canonical,
 )
 
 

@@ -16,7 +16,7 @@ from meshes import box_mesh, icosphere, notched_box
 
 from sdfbake import load_grid
 from sdfbake.pipeline.config import RenderConfig, SdfConfig
-from sdfbake.pipeline.repair import canonical_transform, world_from_canonical
+from sdfbake.pipeline.frames import canonical_transform, world_from_canonical
 from sdfbake.pipeline.sdf import compute_sdf
 from sdfbake.pipeline.tile import quantize, write_grid
 from sdfbake.renderer.camera import Camera, framed_orbit
