@@ -41,8 +41,5 @@ target_compile_options(sdfbake_core PRIVATE -O3 -fno-math-errno -Wall -Wextra)
 nanobind_add_module(_core NB_STATIC renderer/bindings.cpp)
 target_link_libraries(_core PRIVATE sdfbake_core)
 install(TARGETS _core LIBRARY DESTINATION sdfbake/renderer)
-# The top-level package's __init__ and its sdfbake.data alias (scikit-build-core's package table cannot map a parent
-# package onto a folder nested in one of its children).
-install(FILES pipeline/sdfbake/__init__.py pipeline/sdfbake/data.py DESTINATION sdfbake)
 # The workflow travels with the package so `sdfbake bake` works from any folder.
 install(FILES Snakefile DESTINATION sdfbake/pipeline)

@@ -55,7 +55,7 @@ docs:
 	$(PY) bench/run_all.py --summarise-only
 
 lint:
-	$(VENV)/bin/ruff check pipeline renderer tests bench
+	$(VENV)/bin/ruff check package pipeline renderer tests bench
 
 clean:
 	rm -rf build results .snakemake
@@ -67,8 +67,8 @@ DEV_PKG := build/devpkg
 dev: venv
 	@$(PIP) uninstall -q -y sdfbake 2>/dev/null || true
 	@mkdir -p $(DEV_PKG)/sdfbake
-	@ln -sfn $(CURDIR)/pipeline/sdfbake/__init__.py $(DEV_PKG)/sdfbake/__init__.py
-	@ln -sfn $(CURDIR)/pipeline/sdfbake/data.py $(DEV_PKG)/sdfbake/data.py
+	@ln -sfn $(CURDIR)/package/sdfbake/__init__.py $(DEV_PKG)/sdfbake/__init__.py
+	@ln -sfn $(CURDIR)/package/sdfbake/data.py $(DEV_PKG)/sdfbake/data.py
 	@ln -sfn $(CURDIR)/pipeline $(DEV_PKG)/sdfbake/pipeline
 	@ln -sfn $(CURDIR)/renderer $(DEV_PKG)/sdfbake/renderer
 	@echo $(CURDIR)/$(DEV_PKG) > $$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/sdfbake_dev.pth
