@@ -188,13 +188,6 @@ def _stop_session(child: Any, grace_s: float) -> None:
 
 # ---- stages: each takes (src, mesh_dir, config section, threads) ------------------------------
 
-def section_config(config: dict, section: str) -> dict:
-    """What a stage's ``--cfg`` holds (:func:`sdfbake.pipeline.freshness.stage_section`)."""
-    from sdfbake.pipeline.freshness import stage_section
-
-    return stage_section(config, section)
-
-
 def stage_repair(src: str, d: Path, section: dict, threads: int) -> None:
     from sdfbake.pipeline.config import RepairConfig
     from sdfbake.pipeline.repair import repair_file
@@ -277,7 +270,7 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
             done = "tile" in current
         if done:
             continue
-        rc = run_supervised(stage, src, d, section_config(config, STAGES[stage][1]), threads,
+        rc = run_supervised(stage, src, d, freshness.stage_section(config, STAGES[stage][1]), threads,
                             *cfg.stage_limits(stage), log_file=log_dir / f"{stage}.log")
         if rc >= 128:
             raise SystemExit(rc)

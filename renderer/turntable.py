@@ -91,6 +91,8 @@ def render(
     >>> r = render(load_grid("sdf.safetensors"), Camera((0, 0, 3), (0, 0, 0)))  # doctest: +SKIP
     >>> r.stats["pixel_queries_per_pixel"]  # doctest: +SKIP
     """
+    from sdfbake.pipeline.grid import band_voxels
+
     out = _core.render(
         grid.tensors, int(grid.resolution), float(grid.voxel_size),
         tuple(float(v) for v in np.asarray(grid.origin, dtype=np.float64)),
@@ -99,7 +101,7 @@ def render(
         height=int(camera.height), orthographic=bool(camera.orthographic),
         ortho_height=float(camera.ortho_height), mode=mode, interpolation=interpolation,
         threads=int(threads), offset=float(offset), ao=bool(ao),
-        ao_range_voxels=_grid_band(grid), samples=int(samples), tile_size=int(tile_size),
+        ao_range_voxels=band_voxels(grid), samples=int(samples), tile_size=int(tile_size),
         over_relaxation=float(over_relaxation), cache=_trace_cache(grid),
     )
     pixels = camera.width * camera.height
@@ -125,12 +127,6 @@ def render(
         "mrays_per_s": pixels / wall / 1e6 if wall > 0 else math.inf,
     }
     return RenderResult(out["rgb"], out["depth"], out["normal"], out["mask"], out["queries"], stats)
-
-
-def _grid_band(grid: Any) -> float:
-    from sdfbake.pipeline.grid import band_voxels
-
-    return band_voxels(grid)
 
 
 def stored_bounds(grid: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -13,9 +13,10 @@ from meshes import flat_square, icosphere, open_box, sphere_with_hole, write_obj
 from sdfbake.pipeline import validate as val
 from sdfbake.pipeline.config import RepairConfig, SdfConfig, ValidateConfig, _merge, load_config
 from sdfbake.pipeline.errors import BakeError
+from sdfbake.pipeline.freshness import stage_section
 from sdfbake.pipeline.repair import repair, repair_file, winding_ambiguity
 from sdfbake.pipeline.sdf import compute_sdf
-from sdfbake.pipeline.stages import run_chain, section_config
+from sdfbake.pipeline.stages import run_chain
 
 OPEN = RepairConfig(max_hole_edges=0)  # cleaning leaves every hole open
 
@@ -72,9 +73,9 @@ def test_open_box_in_shell_mode_is_kept_open():
 
 def test_repair_gets_open_surfaces_from_the_sdf_section():
     cfg = {"repair": {"padding": 0.1}, "sdf": {"open_surfaces": "shell"}}
-    assert section_config(cfg, "repair") == {"padding": 0.1, "open_surfaces": "shell"}
-    assert section_config({}, "repair") == {"open_surfaces": "refuse"}
-    assert section_config(cfg, "sdf") == {"open_surfaces": "shell"}
+    assert stage_section(cfg, "repair") == {"padding": 0.1, "open_surfaces": "shell"}
+    assert stage_section({}, "repair") == {"open_surfaces": "refuse"}
+    assert stage_section(cfg, "sdf") == {"open_surfaces": "shell"}
 
 
 # ---- shell bakes -------------------------------------------------------------------------------

@@ -41,9 +41,9 @@ def source_input(wildcards):
 
 
 def stage_cfg(section):
-    from sdfbake.pipeline.stages import section_config
+    from sdfbake.pipeline.freshness import stage_section
 
-    return json.dumps(section_config(config, section), sort_keys=True)
+    return json.dumps(stage_section(config, section), sort_keys=True)
 
 
 def runtime_min(stage):
