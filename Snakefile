@@ -24,7 +24,11 @@ if SHARDED:  # large batches: one job per shard of meshes
 
     include: str(PIPELINE / "rules" / "shard.smk")
 
-else:  # one job per mesh and stage
+elif JOBS == "chain":  # local runs: one job per mesh, its stages in one warm process
+
+    include: str(PIPELINE / "rules" / "chain.smk")
+
+else:  # clusters: one job per mesh and stage, each with its own resources
 
     include: str(PIPELINE / "rules" / "repair.smk")
     include: str(PIPELINE / "rules" / "sdf.smk")

@@ -111,6 +111,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
     data = cfg.to_dict()
     data["inputs"] = _absolute_inputs(list(cfg.inputs), base)
     data["output"] = "."
+    data["batch"]["jobs"] = workflow.job_layout(cfg.batch.jobs, args.snakemake_args)
     sources = {s.name: s.path for s in resolve_inputs(data["inputs"])}
     if not sources:
         raise UsageError(_nothing_found(data["inputs"]))

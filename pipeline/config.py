@@ -23,11 +23,12 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class BatchConfig:
+    jobs: str = "auto"
     shard_size: int = 0
     auto_shard_above: int = 500
 
     def shard_size_for(self, n_meshes: int) -> int:
-        """Meshes per job for a batch of ``n_meshes`` (1: one job per mesh and stage)."""
+        """Meshes per job for a batch of ``n_meshes`` (1: one job per mesh, its chain or each stage)."""
         if self.shard_size:
             return self.shard_size
         return 200 if n_meshes > self.auto_shard_above else 1

@@ -3,7 +3,8 @@
 The state is read from the output folder and the process table, never from the workflow
 engine's log: a stage is *done* for a mesh when its provenance record exists
 (:mod:`sdfbake.pipeline.freshness`), *failed* when ``error.json`` appeared during this run, and
-*running* while a ``sdfbake.pipeline.stages <stage> --out-dir <mesh dir>`` process lives.
+*running* while a ``sdfbake.pipeline.stages <stage> --out-dir <mesh dir>`` process lives (for
+a ``chain`` process: its first stage not done).
 
 Two views: :class:`LiveView` (a ``rich`` live panel, on a terminal) and :class:`LineView`
 (one line per event, for logs and pipes). Both print failures as they happen.
@@ -52,7 +53,7 @@ def running_stages(processes: list[Any]) -> dict[str, str]:
         if "sdfbake.pipeline.stages" not in argv or "--out-dir" not in argv:
             continue
         i = argv.index("sdfbake.pipeline.stages")
-        if i + 1 < len(argv) and argv[i + 1] in ORDER:
+        if i + 1 < len(argv) and (argv[i + 1] in ORDER or argv[i + 1] == "chain"):
             out[Path(argv[argv.index("--out-dir") + 1]).name] = argv[i + 1]
     return out
 
@@ -80,6 +81,9 @@ def scan(out_dir: Path, names: list[str], stop_after: str, since: float,
         except (OSError, ValueError):
             pass
     state.running = running_stages(list(processes))
+    for name, stage in state.running.items():
+        if stage == "chain":  # a mesh's chain job (and its forked stages) runs its next stage
+            state.running[name] = next((s for s in stages if name not in state.done[s]), stages[-1])
     return state
 
 

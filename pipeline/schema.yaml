@@ -26,10 +26,22 @@ properties:
     additionalProperties: false
     default: {}
     properties:
+      jobs:
+        description: >
+          What one workflow job runs. chain = every stage of one mesh in one warm process (the
+          imports paid once a mesh; each stage still forks its own supervised process); stage =
+          one job per mesh and stage, each with its own threads, mem_mb and runtime (what a
+          cluster scheduler should see). auto = stage when `sdfbake bake` passes an
+          --executor other than local to Snakemake, chain otherwise; set stage for a cluster
+          profile run through plain `snakemake`.
+        type: string
+        enum: [auto, chain, stage]
+        default: auto
       shard_size:
         description: >
-          Meshes per job. 0 = automatic: one job per mesh and stage for up to auto_shard_above
-          meshes, shards of 200 meshes above (a cluster then sees tens of jobs, not thousands).
+          Meshes per job. 0 = automatic: one job per mesh for up to auto_shard_above meshes
+          (batch.jobs says whether per stage or per chain), shards of 200 meshes above (a
+          cluster then sees tens of jobs, not thousands).
         type: integer
         minimum: 0
         default: 0

@@ -90,7 +90,8 @@ STOP_GRACE_S = 1.5
 
 
 def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
-                   timeout_s: float, mem_mb: float, log_file: Path | None = None) -> int:
+                   timeout_s: float, mem_mb: float, log_file: Path | None = None,
+                   warm: bool = False) -> int:
     """Run one stage in a child process that is killed past ``timeout_s`` or ``mem_mb``.
 
     The child (with its worker processes) runs in its own session so the whole tree is
@@ -98,6 +99,9 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
     receives SIGINT, SIGTERM or SIGHUP, the child's session gets SIGTERM (SIGKILL after
     ``STOP_GRACE_S``), what it was writing is swept, nothing is recorded, and 128 + the signal
     number is returned: an interrupted stage is unfinished, not failed.
+
+    ``warm``: the child is a fork of this process (:func:`_fork_stage`), so what this process
+    has imported (:func:`warm_up`) is not imported again; otherwise a fresh interpreter.
     """
     import os
     import signal
@@ -119,8 +123,11 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
     try:
         from sdfbake.pipeline.processes import die_with_parent
 
-        child = subprocess.Popen(cmd, start_new_session=True, stdout=out, stderr=out,
-                                 preexec_fn=die_with_parent)
+        if warm:
+            child = _fork_stage(stage, src, d, section, threads, out)
+        else:
+            child = subprocess.Popen(cmd, start_new_session=True, stdout=out, stderr=out,
+                                     preexec_fn=die_with_parent)
         problem = None
         while child.poll() is None:
             if stop:
@@ -129,7 +136,7 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
                 log.warning("%s: stage %s stopped by %s", d.name, stage,
                             signal.Signals(stop[0]).name)
                 return 128 + stop[0]
-            time.sleep(0.1)
+            time.sleep(min(0.1, 0.01 + (time.monotonic() - t0) / 20))  # short stages end sooner
             try:
                 tree = [psutil.Process(child.pid), *psutil.Process(child.pid).children(recursive=True)]
                 rss = sum(p.memory_info().rss for p in tree) / 2**20
@@ -159,6 +166,98 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
             signal.signal(sig, handler)
         if out:
             out.close()
+
+
+class _ForkedStage:
+    """A stage running in a forked child: the part of ``subprocess.Popen`` supervision uses
+    (``pid``, ``poll``, ``wait``, ``returncode``: the exit status, or −signal)."""
+
+    def __init__(self, pid: int):
+        self.pid, self.returncode = pid, None
+
+    def poll(self) -> int | None:
+        import os
+
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        import subprocess
+
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(f"stage process {self.pid}", timeout)
+            time.sleep(0.01)
+        return self.returncode
+
+
+def _fork_stage(stage: str, src: str, d: Path, section: dict, threads: int, out: Any) -> _ForkedStage:
+    """Fork a child that runs ``stage`` like ``python -m sdfbake.pipeline.stages STAGE`` would:
+    in its own session, dying with this process, its output to ``out`` (an open log file or
+    None), exit status 0 or 1 (``error.json`` written). Call it from a process with no threads
+    of its own running (a chain or shard job's main loop)."""
+    import os
+    import signal
+    import traceback
+
+    fn = STAGES[stage][0]
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    pid = os.fork()
+    if pid:
+        return _ForkedStage(pid)
+    rc = 1
+    try:  # the child: never returns into the caller's frames
+        os.setsid()
+        from sdfbake.pipeline.processes import die_with_parent
+
+        die_with_parent()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, signal.SIG_DFL)
+        if out is not None:
+            os.dup2(out.fileno(), 1)
+            os.dup2(out.fileno(), 2)
+        rc = run_guarded(stage, d, src, lambda: fn(src, d, section, threads), section)
+    except BaseException:
+        traceback.print_exc()
+    finally:
+        try:
+            for stream in (sys.stdout, sys.stderr):
+                stream.flush()
+        finally:
+            os._exit(rc)
+
+
+# What each stage imports that costs time (0.1–0.4 s each): a chain or shard job imports them
+# once (warm_up) and its forked stage processes inherit them.
+WARM_MODULES = {
+    "repair": ("numpy", "scipy.sparse.csgraph", "pymeshlab", "sdfbake.pipeline.repair"),
+    "sdf": ("sdfbake.renderer._core", "sdfbake.pipeline.sdf", "sdfbake.pipeline.config"),
+    "tile": ("sdfbake.pipeline.tile", "sdfbake.pipeline.grid"),
+    "samples": ("igl", "sdfbake.pipeline.samples"),
+    "turntable": ("OpenImageIO", "PIL.Image", "PIL.ImageDraw", "scipy.spatial",
+                  "sdfbake.renderer.turntable"),
+    "validate": ("igl", "embreex.rtcore_scene", "embreex.mesh_construction", "scipy.spatial",
+                 "OpenImageIO", "PIL.Image", "PIL.ImageDraw", "sdfbake.pipeline.validate"),
+}
+
+
+def warm_up(stages: list[str]) -> None:
+    """Import what ``stages`` need (:data:`WARM_MODULES`); a module that fails to import is
+    left to its stage, which reports it."""
+    import importlib
+
+    for stage in stages:
+        for module in WARM_MODULES.get(stage, ()):
+            try:
+                importlib.import_module(module)
+            except Exception:  # the stage's own import raises it where it is reported
+                log.debug("warm-up: cannot import %s", module, exc_info=True)
 
 
 def _stop_session(child: Any, grace_s: float) -> None:
@@ -250,11 +349,16 @@ STAGES: dict[str, tuple[Callable[[str, Path, dict, int], None], str, str]] = {
 ORDER = list(STAGES)
 
 
-def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threads: int) -> dict:
+def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threads: int,
+              warm: bool = False) -> dict:
     """Every stage of one mesh up to ``stop_after`` (the disabled optional ones left out,
     ``freshness.batch_stages``), skipping those whose outputs are current
     (:mod:`sdfbake.pipeline.freshness`: a shard job after a crash redoes only what was
-    unfinished). Returns a status dict. A stop by a signal ends the process (exit 128 + n)."""
+    unfinished). Each stage runs supervised under its own limits. ``warm`` (the chain and shard
+    jobs): in a fork of this process, which first imports what the stages to run need
+    (:func:`warm_up`); only for a process that has run no native thread pool (TBB) itself,
+    as a fork keeps none of its workers. Otherwise in a fresh interpreter. Returns a status
+    dict. A stop by a signal ends the process (exit 128 + n)."""
     from sdfbake.pipeline import freshness
     from sdfbake.pipeline.config import from_dict
 
@@ -262,7 +366,10 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
     log_dir = d / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     freshness.prune_stale(d, config, src, stop_after)
-    for stage in freshness.batch_stages(config, stop_after):
+    stages = freshness.batch_stages(config, stop_after)
+    if warm:
+        warm_up([s for s in stages if s not in freshness.current_stages(d, config, src)])
+    for stage in stages:
         current = freshness.current_stages(d, config, src)
         done = stage in current
         # the sdf → tile hand-over is temporary: a current tile needs no sdf_exact.npz
@@ -271,7 +378,8 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
         if done:
             continue
         rc = run_supervised(stage, src, d, freshness.stage_section(config, STAGES[stage][1]), threads,
-                            *cfg.stage_limits(stage), log_file=log_dir / f"{stage}.log")
+                            *cfg.stage_limits(stage), log_file=log_dir / f"{stage}.log", warm=warm)
+        log.info("%s: %s ended (exit %d)", name, stage, rc)
         if rc >= 128:
             raise SystemExit(rc)
         if rc != 0:
@@ -292,7 +400,7 @@ def run_shard(shard_file: Path, config_file: Path, out: Path, threads: int) -> i
     statuses = []
     for i, (name, src) in enumerate(meshes):
         log.info("shard %s: mesh %d/%d: %s", shard_file.stem, i + 1, len(meshes), name)
-        statuses.append(run_chain(name, src, root / name, config, stop_after, threads))
+        statuses.append(run_chain(name, src, root / name, config, stop_after, threads, warm=True))
     write_json(out, {"meshes": statuses})
     return 0
 
@@ -320,6 +428,11 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--threads", type=int, default=1)
         q.add_argument("--timeout-s", type=float, default=0, help="kill the stage past this")
         q.add_argument("--mem-mb", type=float, default=0, help="kill the stage past this RSS")
+    ch = sub.add_parser("chain", help="every stage of one mesh, in one warm process")
+    ch.add_argument("--src", required=True, help="the original mesh file")
+    ch.add_argument("--out-dir", type=Path, required=True, help="<output>/<name>")
+    ch.add_argument("--config", type=Path, required=True, help="the workflow config (YAML)")
+    ch.add_argument("--threads", type=int, default=1)
     sh = sub.add_parser("shard", help="every stage of a shard of meshes")
     sh.add_argument("--shard-file", type=Path, required=True, help="JSON list of [name, source]")
     sh.add_argument("--config", type=Path, required=True, help="the workflow config (YAML)")
@@ -329,6 +442,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.command == "shard":
         return run_shard(args.shard_file, args.config, args.out, args.threads)
+    if args.command == "chain":
+        import yaml
+
+        config = yaml.safe_load(args.config.read_text())
+        status = run_chain(args.out_dir.name, args.src, args.out_dir, config,
+                           config.get("stop_after", "validate"), args.threads, warm=True)
+        return 0 if status["status"] == "ok" else 1
     fn = STAGES[args.command][0]
     section = json.loads(args.cfg)
     if args.timeout_s > 0:

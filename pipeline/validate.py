@@ -223,6 +223,14 @@ def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray,
     3 where a repaired mesh overlaps itself three times), and its pseudonormal sign assumes a
     surface without self-intersections, which repair does not guarantee.
     """
+    return signed_distance_and_winding(points, V, F, shell_half)[0]
+
+
+def signed_distance_and_winding(points: np.ndarray, V: np.ndarray, F: np.ndarray,
+                                shell_half: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`exact_signed_distance` (n,) and the winding number (n,) its sign was read from:
+    exact wherever it lies within 0.3 of 1/2, libigl's fast one (error ~1e-3) elsewhere; zeros
+    for a shell (no sign)."""
     import igl
 
     V = np.ascontiguousarray(V, np.float64)
@@ -230,12 +238,12 @@ def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray,
     P = np.ascontiguousarray(points, np.float64)
     d2, _, _ = igl.point_mesh_squared_distance(P, V, F)
     if shell_half > 0:
-        return np.sqrt(np.maximum(d2, 0.0)) - shell_half
+        return np.sqrt(np.maximum(d2, 0.0)) - shell_half, np.zeros(len(P))
     w = np.asarray(igl.fast_winding_number(V, F, P), dtype=np.float64)
     near_half = np.abs(w - 0.5) < 0.3
     if near_half.any():
         w[near_half] = igl.winding_number(V, F, np.ascontiguousarray(P[near_half]))
-    return np.where(w > 0.5, -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0))
+    return np.where(w > 0.5, -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0)), w
 
 
 def field_check(
@@ -267,14 +275,15 @@ def field_check(
     reach = band + shell_half
     near = np.clip(on + normal * rng.uniform(-reach, reach, n_near)[:, None], box_lo, box_hi)
     points = np.vstack([uniform, near])
-    true = exact_signed_distance(points, V, F, shell_half)
+    true, w = signed_distance_and_winding(points, V, F, shell_half)
     stored = np.asarray(sample(points), dtype=np.float64)
     h = voxel_size
     # Where the winding number is neither clearly 0 nor 1 (next to a hole's rim, across the cap
     # the sign closes it with), the signed field jumps from +d to −d: trilinear samples cannot
     # follow a jump, and the interpolated sign flips within a voxel of the cap, not on it. Those
-    # points are reported apart (``*_open``), not judged. A closed mesh has none.
-    w = np.zeros(len(points)) if shell_half > 0 else _winding(points, V, F)
+    # points are reported apart (``*_open``), not judged. A closed mesh has none. w is exact
+    # wherever the fast estimate falls in (0.2, 0.8), so this split is the exact one's but
+    # for points within the fast one's ~1e-3 of 0.2 or 0.8.
     open_ = (w > 0.2) & (w < 0.8)
     in_band = (np.abs(true) <= band) & ~open_
     err = np.abs(stored[in_band] - true[in_band]) / h
@@ -303,14 +312,6 @@ def field_check(
         "sign_errors": int(sign_wrong.sum()),
         "sign_errors_open": int(sign_wrong_open.sum()),
     }
-
-
-def _winding(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Exact generalized winding number (n,) of the mesh V, F at points (n, 3) (libigl)."""
-    import igl
-
-    return igl.winding_number(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64),
-                              np.ascontiguousarray(points, np.float64))
 
 
 def sampled_hausdorff(
@@ -581,6 +582,8 @@ def validate(
         metrics, diff = compare_frame(frames[i], ref, rays[1], h)
         return {"frame": int(ids[i]), **metrics}, diff, ref
 
+    phases: dict[str, float] = {}
+    t_phase = time.perf_counter()
     per_frame, diffs, refs = [], [], {}
     # Embree, OpenImageIO and most numpy kernels release the GIL: frames overlap in threads
     with ThreadPoolExecutor(max(1, threads)) as pool:
@@ -595,16 +598,24 @@ def validate(
     lo = np.asarray(grid.origin, dtype=np.float64)
     hi = lo + h * grid.resolution
     band = float(band_voxels(grid)) * h
+    phases["frames"] = time.perf_counter() - t_phase
+    t_phase = time.perf_counter()
     numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
     numbers["shell_thickness_voxels"] = float(shell_thickness_voxels)
+    phases["field"] = time.perf_counter() - t_phase
     if original is not None:
+        t_phase = time.perf_counter()
         n = max(1000, cfg.samples // 2)
         hd = sampled_hausdorff(V, F, original[0], original[1], n, rng)
         numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items()}}
         numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
+        phases["repair_hausdorff"] = time.perf_counter() - t_phase
+        t_phase = time.perf_counter()
         zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
         numbers["original_hausdorff"] = zh
         numbers["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
+        phases["original_hausdorff"] = time.perf_counter() - t_phase
+    numbers["seconds_by_phase"] = phases
     numbers["voxel_size"] = h
     numbers["resolution"] = int(grid.resolution)
     numbers["per_frame"] = per_frame
@@ -827,14 +838,19 @@ def validate_result_dir(result_dir: str | Path, cfg: ValidateConfig | None = Non
                                     threads=threads, frame_ids=ids, shell_thickness_voxels=shell,
                                     render_reference=reference)
 
+    t_images = time.perf_counter()
     vdir = d / "validation"
-    for fi, img in zip(ids, diffs, strict=True):
-        write_png(vdir / f"diff_{fi:03d}.png", img)
-    if cameras:
-        shading = {"ao": bool(render.get("ambient_occlusion", True)), "samples": int(render.get("samples", 1))}
-        ours_imgs = [_to_uint8(frames.shaded(i, **shading)) for i in pick]
-        ref_imgs = [shade(refs[i], camera_rays(cameras[i])[1]) for i in pick]
-        write_png(vdir / "panel.png", panel_image(ours_imgs, ref_imgs, [diffs[i] for i in pick]))
+    shading = {"ao": bool(render.get("ambient_occlusion", True)), "samples": int(render.get("samples", 1))}
+    with ThreadPoolExecutor(max(1, threads)) as pool:  # zlib and the tracer release the GIL
+        writes = [pool.submit(write_png, vdir / f"diff_{fi:03d}.png", img)
+                  for fi, img in zip(ids, diffs, strict=True)]
+        if cameras:
+            ours_imgs = list(pool.map(lambda i: _shaded_frame(d / "turntable", ids[i], frames, i, shading), pick))
+            ref_imgs = [shade(refs[i], camera_rays(cameras[i])[1]) for i in pick]
+            write_png(vdir / "panel.png", panel_image(ours_imgs, ref_imgs, [diffs[i] for i in pick]))
+        for w in writes:
+            w.result()
+    numbers["seconds_by_phase"].update(inputs=t_inputs, images=time.perf_counter() - t_images)
     seconds = time.perf_counter() - t0
     bake = read_json(d / "bake.json") or {}
     # what produced the grid and its turntable, to put the validation cost in proportion
@@ -857,6 +873,23 @@ def validate_result_dir(result_dir: str | Path, cfg: ValidateConfig | None = Non
              "".join(f"\n  {r}" for r in result["reasons"]))
     return result
 
+
+
+def _shaded_frame(turntable_dir: Path, frame_id: int, frames: TracedFrames, i: int,
+                  shading: dict[str, Any]) -> np.ndarray:
+    """(H, W, 3) uint8: turntable frame ``frame_id`` as the turntable shaded it: its PNG when
+    the turntable wrote one (the folder is replaced whole, so it is this render's), else traced
+    again with the same shading."""
+    png = turntable_dir / f"frame_{frame_id:03d}.png"
+    if png.exists():
+        from PIL import Image
+
+        try:
+            with Image.open(png) as im:
+                return np.asarray(im.convert("RGB"))
+        except OSError:
+            log.warning("%s: unreadable, the panel traces the frame again", png)
+    return _to_uint8(frames.shaded(i, **shading))
 
 
 def compared_frames(n_frames: int, wanted: int) -> list[int]:

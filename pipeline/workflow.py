@@ -58,6 +58,31 @@ def snakemake_command(configfile: Path, workdir: Path, cores: int, extra: list[s
     ]
 
 
+LOCAL_EXECUTORS = ("local", "dryrun", "touch")
+
+
+def job_layout(jobs: str, snakemake_args: list[str]) -> str:
+    """``batch.jobs`` resolved: ``auto`` is ``stage`` when ``snakemake_args`` name an executor
+    that runs jobs elsewhere (``--executor slurm``, ``-e cluster-generic``, or a
+    ``--profile``/``--workflow-profile`` folder whose config.yaml does), else ``chain``."""
+    import yaml
+
+    if jobs != "auto":
+        return jobs
+    executor = "local"
+    args = [part for a in snakemake_args for part in (a.split("=", 1) if a.startswith("--") else [a])]
+    for flag, value in zip(args, args[1:]):
+        if flag in ("--executor", "-e"):
+            executor = value
+        elif flag in ("--profile", "--workflow-profile"):
+            try:
+                executor = (yaml.safe_load((Path(value) / "config.yaml").read_text()) or {}).get(
+                    "executor", executor)
+            except (OSError, yaml.YAMLError, AttributeError):
+                pass  # a named profile Snakemake finds elsewhere: its executor is unknown here
+    return "chain" if executor in LOCAL_EXECUTORS else "stage"
+
+
 # What a scheduler reserves before the mesh is known: the sdf stage's own estimate for a mesh
 # of this size and area in the unit cube (pymeshlab's bunny: 56k faces, area 1.9).
 TYPICAL_FACES = 200_000

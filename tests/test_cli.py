@@ -62,15 +62,16 @@ def test_sigint_stops_every_process_writes_the_summary_and_the_rerun_finishes(tm
     root = psutil.Process(proc.pid)
     tree: list[psutil.Process] = []
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:  # wait for a running sdf stage
+    while time.monotonic() < deadline and proc.poll() is None:  # wait for a stage after repair
         tree = root.children(recursive=True)
-        running = []
+        stages = []  # a stage process leads its own session (a chain job's forks too)
         for p in tree:
             try:
-                running.append(" ".join(p.cmdline()))
-            except psutil.Error:
+                if "sdfbake.pipeline.stages" in p.cmdline() and os.getsid(p.pid) == p.pid:
+                    stages.append(p)
+            except (psutil.Error, ProcessLookupError):
                 pass
-        if any("pipeline.stages sdf" in c and "--timeout-s" not in c for c in running):
+        if stages and list(out.glob("*/provenance/repair.json")):
             break
         time.sleep(0.05)
     assert proc.poll() is None, "the bake ended before it could be interrupted"
@@ -115,6 +116,59 @@ def test_a_stage_supervisor_stops_its_stage_session_on_sigterm(tmp_path):
     assert not [k for k in kids if k.is_running() and k.status() != psutil.STATUS_ZOMBIE]
     assert not (d / "error.json").exists()  # interrupted is not failed
     assert _temporaries(d) == []
+
+
+WARM_STAGE = """
+import os, signal, sys, time
+from pathlib import Path
+from sdfbake.pipeline import stages
+
+def misbehave(src, d, section, threads):
+    what = section["what"]
+    if what == "crash":
+        os.kill(os.getpid(), signal.SIGSEGV)
+    if what == "hang":
+        time.sleep(60)
+    if what == "grow":
+        blob = bytearray(400 * 2**20)  # resident: bytearray zero-fills
+        time.sleep(60)
+    if what == "imports":
+        print("warm" if "pymeshlab" in sys.modules else "cold", flush=True)
+
+stages.warm_up(["repair"])
+stages.STAGES["tile"] = (misbehave, "tile", "bake.json")
+d = Path(sys.argv[1])
+rc = stages.run_supervised("tile", "src.obj", d, {"what": sys.argv[2]}, 1, 2.0, 350,
+                           log_file=d / "tile.log", warm=True)
+print("rc", rc, flush=True)
+"""
+
+
+@pytest.mark.parametrize("what, problem", [
+    ("crash", "crashed (SIGSEGV)"),
+    ("hang", "exceeded the wall-clock limit of 2 s"),
+    ("grow", "exceeded the memory limit of 350 MB"),
+])
+def test_a_forked_stage_is_supervised_like_a_fresh_one(tmp_path, what, problem):
+    """A chain job's stages are forks of its warm process: a crash, the wall-clock limit and
+    the memory limit are recorded the same way, and no stage process is left."""
+    d = tmp_path / "m"
+    d.mkdir()
+    proc = subprocess.run([sys.executable, "-c", WARM_STAGE, str(d), what], capture_output=True,
+                          text=True, timeout=60)
+    assert "rc 1" in proc.stdout, proc.stdout + proc.stderr
+    err = json.loads((d / "error.json").read_text())
+    assert err["stage"] == "tile" and err["problem"].startswith(problem), err
+    assert not [p for p in psutil.process_iter(["cmdline"]) if WARM_STAGE[:40] in " ".join(p.info["cmdline"] or [])]
+
+
+def test_a_forked_stage_inherits_the_warm_imports(tmp_path):
+    d = tmp_path / "m"
+    d.mkdir()
+    proc = subprocess.run([sys.executable, "-c", WARM_STAGE, str(d), "imports"], capture_output=True,
+                          text=True, timeout=60)
+    assert "rc 0" in proc.stdout, proc.stdout + proc.stderr
+    assert (d / "tile.log").read_text().splitlines()[0] == "warm"  # the stage's output, in its log
 
 
 # ---- freshness, --until, umask ------------------------------------------------------------------

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -88,18 +89,68 @@ def test_bad_config_is_a_clear_error(tmp_path):
     assert "sdf.resolution" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_snakefile_runs_directly_with_snakemake(tmp_path):
-    """`snakemake -c2` with a config file works without the CLI (dry run)."""
-    V, F = icosphere(2)
-    mesh = write_obj(tmp_path / "s.obj", V, F)
+@pytest.mark.parametrize("jobs, rules", [("auto", ["chain"]), ("stage", ["repair", "sdf", "tile"])])
+def test_snakefile_runs_directly_with_snakemake(tmp_path, jobs, rules):
+    """Plain ``snakemake`` on the Snakefile: one chain job a mesh, or (batch.jobs: stage) one
+    job a mesh and stage."""
+    from meshes import box_mesh
+
+    mesh = write_obj(tmp_path / "box.obj", *box_mesh())
     cfg = tmp_path / "c.yaml"
-    cfg.write_text(f"inputs: [{mesh}]\noutput: res\nsdf: {{resolution: 64}}\n")
+    cfg.write_text(f"inputs: [{mesh}]\noutput: res\nstop_after: tile\nsdf: {{resolution: 64}}\n"
+                   f"batch: {{jobs: {jobs}}}\n")
     snakefile = Path(__file__).parents[1] / "Snakefile"
     proc = subprocess.run([sys.executable, "-m", "snakemake", "-s", str(snakefile), "--configfile",
                            str(cfg), "-n", "-c2"], cwd=tmp_path, capture_output=True, text=True,
                           env={**os.environ}, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "repair" in proc.stdout and "tile" in proc.stdout
+    table = proc.stdout[proc.stdout.rindex("Job stats:"):]
+    counts = dict(re.findall(r"^(\w+)\s+(\d+)$", table, re.M))
+    assert sorted(set(counts) - {"all", "total"}) == sorted(rules), table
+
+
+@pytest.mark.parametrize("args, layout", [
+    ([], "chain"),
+    (["--executor", "local"], "chain"),
+    (["--executor", "slurm"], "stage"),
+    (["-e", "cluster-generic", "--jobs", "4"], "stage"),
+    (["--executor=slurm"], "stage"),
+    (["--profile", "configs/profiles/slurm"], "stage"),
+    (["--profile", "configs/profiles/local"], "chain"),
+    (["--profile", "no-such-profile"], "chain"),
+])
+def test_auto_job_layout_follows_the_executor(args, layout, monkeypatch):
+    from sdfbake.pipeline.workflow import job_layout
+
+    monkeypatch.chdir(Path(__file__).parents[1])
+    assert job_layout("auto", args) == layout
+    assert job_layout("stage", []) == "stage" and job_layout("chain", ["--executor", "slurm"]) == "chain"
+
+
+def test_chain_and_stage_layouts_bake_the_same_grid(tmp_path):
+    """One warm process a mesh (forked stages) or one process a stage: bit-identical grids,
+    the same summary, and every stage's log and provenance record."""
+    from meshes import box_mesh
+
+    (tmp_path / "in").mkdir()
+    mesh = write_obj(tmp_path / "in" / "box.obj", *box_mesh())
+    shas = {}
+    for jobs in ("chain", "stage"):
+        cfg = tmp_path / f"{jobs}.yaml"
+        cfg.write_text(f"batch: {{jobs: {jobs}}}\n")
+        out = tmp_path / jobs
+        proc = _sdfbake("bake", str(mesh), "-o", str(out), "--config", str(cfg), "--until", "tile",
+                        "--resolution", "64", "-j", "2", cwd=tmp_path)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        d = out / "box"
+        for stage in ("repair", "sdf", "tile"):
+            assert (d / "logs" / f"{stage}.log").stat().st_size > 0
+            assert (d / "provenance" / f"{stage}.json").exists()
+        assert (d / "logs" / "chain.log").exists() == (jobs == "chain")
+        shas[jobs] = json.loads((d / "bake.json").read_text())["grid_sha256"]
+        rows = list(csv.DictReader(open(out / "summary.csv")))
+        assert [r["status"] for r in rows] == ["stopped after tile"]
+    assert shas["chain"] == shas["stage"]
 
 
 def test_sharded_batch_bakes_every_mesh_and_skips_finished_ones_on_rerun(tmp_path):

@@ -15,6 +15,7 @@ PY = sys.executable
 SOURCES = {s.name: s.path for s in resolve_inputs(CFG.inputs)}
 SHARD_SIZE = CFG.batch.shard_size_for(len(SOURCES))
 SHARDED = SHARD_SIZE > 1
+JOBS = "stage" if CFG.batch.jobs == "stage" else "chain"  # `sdfbake bake` resolves auto
 STAGE_OUTPUT = wf.STAGE_MARKERS
 
 wildcard_constraints:
