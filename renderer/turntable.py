@@ -157,20 +157,46 @@ def surface_hull(grid: Any) -> np.ndarray:
     scale = np.asarray(t["brick_scale"], np.float64)
     offset = np.asarray(t["brick_offset"], np.float64)
     data = np.asarray(t["brick_data"]).reshape(len(scale), -1)  # (b, 729), x slowest
-    # |offset + scale q| ≤ h  ⇔  q in [(−h − offset)/scale, (h − offset)/scale] (scale > 0)
+    # |offset + scale q| ≤ h  ⇔  q in [(−h − offset)/scale, (h − offset)/scale] (scale > 0): for
+    # the integer codes, [⌈lo⌉, ⌊hi⌋], compared in the codes' own type (no float copy of them)
     safe = np.where(scale > 0, scale, 1.0)
-    q_lo, q_hi = (-h - offset) / safe, (h - offset) / safe
-    bi, si = np.nonzero((data >= q_lo[:, None]) & (data <= q_hi[:, None]) & (scale > 0)[:, None])
+    if np.issubdtype(data.dtype, np.integer):
+        info = np.iinfo(data.dtype)
+        q_lo = np.clip(np.ceil((-h - offset) / safe), info.min - 1, info.max + 1)
+        q_hi = np.clip(np.floor((h - offset) / safe), info.min - 1, info.max + 1)
+        q_lo = np.where(scale > 0, q_lo, info.max + 1)  # an empty range: no sample of this brick
+        wide = np.int64 if info.bits >= 32 else np.int32
+        q_lo, q_hi = q_lo.astype(wide), q_hi.astype(wide)
+        code = data.astype(wide) if info.bits >= 32 else data
+        bi, si = np.nonzero((code >= q_lo[:, None]) & (code <= q_hi[:, None]))
+    else:
+        q_lo, q_hi = (-h - offset) / safe, (h - offset) / safe
+        bi, si = np.nonzero((data >= q_lo[:, None]) & (data <= q_hi[:, None]) & (scale > 0)[:, None])
     if len(bi) < 4:
         lo, hi = stored_bounds(grid)
         return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     local = np.stack(np.unravel_index(si, (9, 9, 9)), axis=1)
-    coords = brick_coords_of(t["node_coord"], t["node_child"], len(scale)).astype(np.float64)
-    pts = origin + h * (8.0 * coords[bi] + local)
+    coords = brick_coords_of(t["node_coord"], t["node_child"], len(scale)).astype(np.int64)
+    lattice = _column_extremes(_column_extremes(8 * coords[bi] + local, 2), 0)
+    pts = origin + h * lattice.astype(np.float64)
     try:
         return pts[ConvexHull(pts).vertices]
     except QhullError:  # flat (a single plane of samples): every point may be extreme
         return pts
+
+
+def _column_extremes(lattice: np.ndarray, axis: int) -> np.ndarray:
+    """The points of ``lattice`` (n, 3) int that are the lowest or highest along ``axis`` in
+    their column (the same other two coordinates). A point between two others of its column
+    lies on the segment between them, so it is no vertex of the convex hull: the hull of what
+    is kept is the hull of all (Qhull then takes ~10× fewer points)."""
+    a, b = (x for x in range(3) if x != axis)
+    column = lattice[:, a] * (1 << 21) + lattice[:, b]  # lattice coordinates < 2^21
+    order = np.argsort(column * (1 << 21) + lattice[:, axis])
+    c = column[order]
+    change = c[1:] != c[:-1]
+    keep = np.r_[True, change] | np.r_[change, True]  # first and last of each column
+    return lattice[order[keep]]
 
 
 OUTPUTS = ("png", "exr", "sheet", "gif", "heatmap")

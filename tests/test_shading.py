@@ -137,6 +137,22 @@ def test_surface_hull_is_tight(convex_grids):
     assert np.abs(hull.max(axis=0) - V.max(axis=0)).max() <= 1.01 * h
 
 
+def test_column_extremes_keep_every_hull_vertex():
+    """Only the lowest and highest point of each lattice column can be a hull vertex: the
+    filtered set has the same convex hull vertices as all points (a blob, and a thin slab)."""
+    from scipy.spatial import ConvexHull
+
+    from sdfbake.renderer.turntable import _column_extremes
+
+    rng = np.random.default_rng(3)
+    for spread in ((12, 9, 7), (30, 30, 2)):
+        pts = np.unique(np.round(rng.normal(size=(20000, 3)) * spread).astype(np.int64) + 64, axis=0)
+        kept = _column_extremes(_column_extremes(pts, 2), 0)
+        assert len(kept) < len(pts) / 3
+        vertices = {tuple(p) for p in pts[ConvexHull(pts).vertices]}
+        assert vertices == {tuple(p) for p in kept[ConvexHull(kept).vertices]}
+
+
 def test_framing_fits_points_exactly():
     """framed_orbit on a point set: the farthest point's image lands on fill exactly
     (perspective, square image), and the image is centred."""
