@@ -5,12 +5,15 @@
    mesh the seconds each stage reports itself (repair.json/bake.json, render.json,
    validation.json).
 2. The same chain on generated icospheres of growing face counts (1.3 k – 82 k faces).
-3. The per-stage overhead: the bunny's five stages run one by one as the workflow runs them
-   (`python -m sdfbake.pipeline.stages STAGE ...`, a supervisor and its stage process), each
-   timed from outside; overhead = that wall less the seconds the stage reports.
+3. The overhead of the stages' processes, both job layouts on the bunny: its chain as a local
+   run's job runs it (`python -m sdfbake.pipeline.stages chain ...`: one warm process, each
+   stage a supervised fork of it), and its five stages one by one as a cluster's jobs run them
+   (`batch.jobs: stage`: `python -m sdfbake.pipeline.stages STAGE ...`, a supervisor and its
+   stage process each), timed from outside; overhead = that wall less the seconds the stages
+   report. The demo is also baked once with `batch.jobs: stage`, for the ratio.
 
 Writes bench/results/batch.json, batch.md and batch.png (stacked bars: where each mesh's time
-goes, with the overhead of its five stage processes).
+goes, with the chain job's overhead).
 
     .venv/bin/python bench/bench_batch.py [--jobs 2] [--keep results]
 """
@@ -72,17 +75,30 @@ def per_mesh(out: Path) -> list[dict]:
 
 
 def stage_overhead(src: str, work: Path) -> dict[str, dict[str, float]]:
-    """Each stage of one mesh run as the workflow runs it, timed from outside."""
+    """One mesh's stages run as each job layout runs them, timed from outside: ``chain`` (one
+    warm process, forked stages) and each stage (a supervisor and a fresh stage process)."""
+    import yaml
+
     from sdfbake.pipeline.config import load_config
     from sdfbake.pipeline.freshness import stage_section
     from sdfbake.pipeline.sources import resolve_inputs
 
     cfg = load_config(ROOT / "configs" / "default.yaml").to_dict()
     path = str(next(iter(resolve_inputs([src]))).path)
+    out = {}
+    d = work / "chain" / "one"
+    d.mkdir(parents=True)
+    (work / "chain" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "sdfbake.pipeline.stages", "chain", "--src", path, "--out-dir",
+                    str(d), "--config", str(work / "chain" / "config.yaml"), "--threads", "2"],
+                   check=True, cwd=ROOT, capture_output=True)
+    wall = time.perf_counter() - t0
+    own = sum(stage_seconds(d).values())
+    out["chain"] = {"wall": wall, "own": own, "overhead": wall - own}
     d = work / "one"
     d.mkdir(parents=True)
     sections = {"repair": "repair", "sdf": "sdf", "tile": "tile", "turntable": "render", "validate": "validate"}
-    out = {}
     for stage in STAGES:
         cmd = [sys.executable, "-m", "sdfbake.pipeline.stages", stage, "--src", path, "--out-dir", str(d),
                "--cfg", json.dumps(stage_section(cfg, sections[stage])), "--threads", "2",
@@ -105,7 +121,7 @@ def plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = result["demo"]["meshes"] + result["generated"]["meshes"]
-    overhead = sum(v["overhead"] for k, v in result["overhead"].items() if k in STAGES)
+    overhead = result["overhead"]["chain"]["overhead"]
     names = [r["mesh"] for r in rows]
     fig, ax = plt.subplots(figsize=(11, 4.8), dpi=110)
     bottom = np.zeros(len(rows))
@@ -113,7 +129,7 @@ def plot(result: dict, path: Path) -> None:
     for stage, c in zip([*STAGES, "overhead"], colours, strict=True):
         vals = np.array([overhead if stage == "overhead" else r["seconds"][stage] for r in rows])
         ax.bar(names, vals, bottom=bottom, color=c, label=stage if stage != "overhead" else
-               "process start + imports (5 stages, measured on the bunny)")
+               "process start, imports, forks (the chain job, measured on the bunny)")
         bottom += vals
     ax.set_ylabel("seconds (one mesh, its stages on 2 cores)")
     ax.set_title(f"Where a mesh's time goes: demo set and icospheres, 256³; demo wall "
@@ -129,8 +145,10 @@ def markdown(result: dict) -> str:
     demo, gen, ov = result["demo"], result["generated"], result["overhead"]
     lines = [f"`sdfbake bake --config configs/default.yaml -j {result['jobs']}` from an empty folder: "
              f"**{demo['wall_seconds']:.1f} s** wall for {len(demo['meshes'])} meshes "
-             f"({60 * len(demo['meshes']) / demo['wall_seconds']:.1f} meshes a minute); "
-             f"median mesh {demo['median_chain_seconds']:.2f} s through its stages "
+             f"({60 * len(demo['meshes']) / demo['wall_seconds']:.1f} meshes a minute; one chain job a mesh); "
+             f"with `batch.jobs: stage` (one job a mesh and stage) {demo['wall_seconds_stage_jobs']:.1f} s "
+             f"in the same run ({demo['wall_seconds_stage_jobs'] / demo['wall_seconds']:.2f}×). "
+             f"Median mesh {demo['median_chain_seconds']:.2f} s through its stages "
              f"(their own seconds, summed).", "",
              "| mesh | faces | repair | sdf | tile | turntable | validate | sum | validation |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -139,15 +157,16 @@ def markdown(result: dict) -> str:
         lines.append(f"| {r['mesh']} | {r['faces']} | " + " | ".join(f"{s[k]:.2f}" for k in STAGES)
                      + f" | {sum(s.values()):.2f} | {'pass' if r['passed'] else 'fail'} |")
     lines += ["", f"Generated icospheres: {gen['wall_seconds']:.1f} s wall for {len(gen['meshes'])} meshes.", "",
-              "The bunny's stages run one by one as the workflow runs them (a supervisor process and its "
-              "stage process each), timed from outside:", "",
-              "| stage | wall | the stage's own seconds | overhead |", "|---|---|---|---|"]
+              "The bunny's stages as each job layout runs them, timed from outside (2 threads):", "",
+              "| job | wall | the stages' own seconds | overhead |", "|---|---|---|---|"]
+    c = ov["chain"]
+    lines.append(f"| chain (one warm process, forked stages) | {c['wall']:.2f} | {c['own']:.2f} | {c['overhead']:.2f} |")
     for stage in STAGES:
         o = ov[stage]
-        lines.append(f"| {stage} | {o['wall']:.2f} | {o['own']:.2f} | {o['overhead']:.2f} |")
+        lines.append(f"| {stage} (its own supervisor and process) | {o['wall']:.2f} | {o['own']:.2f} | {o['overhead']:.2f} |")
     total = sum(ov[s]["overhead"] for s in STAGES)
-    lines += ["", f"Overhead of the five stage processes of one mesh: {total:.1f} s "
-              f"(a bare `python -c pass`: {ov['python_start']['wall']:.2f} s). "
+    lines += ["", f"Overhead of one mesh's stages: {c['overhead']:.1f} s in a chain job, {total:.1f} s as five "
+              f"stage jobs (a bare `python -c pass`: {ov['python_start']['wall']:.2f} s). "
               "![where the time goes](results/batch.png)"]
     return "\n".join(lines) + "\n"
 
@@ -166,6 +185,9 @@ def main() -> None:
     try:
         wall = bake([], work / "demo", args.jobs, ROOT / "configs" / "default.yaml")
         demo_rows = per_mesh(work / "demo")
+        stage_jobs = work / "stage-jobs.yaml"
+        stage_jobs.write_text((ROOT / "configs" / "default.yaml").read_text() + "\nbatch: {jobs: stage}\n")
+        wall_stage_jobs = bake([], work / "demo-stage-jobs", args.jobs, stage_jobs)
         gen_dir = work / "meshes"
         gen_dir.mkdir()
         for k in (3, 4, 5, 6):
@@ -182,7 +204,7 @@ def main() -> None:
     result = {
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
         "jobs": args.jobs,
-        "demo": {"wall_seconds": wall, "meshes": demo_rows,
+        "demo": {"wall_seconds": wall, "wall_seconds_stage_jobs": wall_stage_jobs, "meshes": demo_rows,
                  "median_chain_seconds": float(np.median([sum(r["seconds"].values()) for r in demo_rows]))},
         "generated": {"wall_seconds": gen_wall, "meshes": gen_rows},
         "overhead": overhead,

@@ -41,16 +41,54 @@ def bake(config: dict | Path, out: Path) -> float:
     return seconds
 
 
+def reference_floor(d: Path, frames: int) -> dict:
+    """Seconds of the independent references alone, which hold the GIL (no thread overlaps
+    them): Embree's scene and the compared frames' rays (embreex), and libigl's distances and
+    winding numbers at the field check's points."""
+    import numpy as np
+
+    from sdfbake.pipeline import validate as val
+    from sdfbake.pipeline.config import ValidateConfig
+    from sdfbake.pipeline.frames import read_world_from_canonical, to_world
+    from sdfbake.pipeline.grid import load_grid
+    from sdfbake.pipeline.meshio import load_mesh
+
+    grid = load_grid(d / "sdf.safetensors")
+    Vc, F = load_mesh(d / "repaired.ply")
+    V = to_world(Vc, read_world_from_canonical(grid.metadata["world_from_canonical"]))
+    cams = val.cameras_from_render_json(json.loads((d / "turntable" / "render.json").read_text()))
+    cams = [cams[i] for i in val.compared_frames(len(cams), frames)]
+    t0 = time.perf_counter()
+    caster = val.ReferenceCaster(V, F)
+    for cam in cams:
+        caster.render(cam, val.camera_rays(cam))
+    embree_s = time.perf_counter() - t0
+    n = ValidateConfig().samples
+    rng = np.random.default_rng(0)
+    lo = np.asarray(grid.origin)
+    pts = np.vstack([lo + rng.random((n // 2, 3)) * grid.voxel_size * grid.resolution,
+                     val.sample_surface(V, F, n - n // 2, rng)[0]])
+    t0 = time.perf_counter()
+    val.signed_distance_and_winding(pts, V, F)
+    return {"embree_s": embree_s, "libigl_field_s": time.perf_counter() - t0}
+
+
 def per_mesh(d: Path) -> dict:
+    """The bake's figures, and validation run again here on 2 threads with nothing else
+    running (best of 2, its seconds by phase)."""
+    from sdfbake.pipeline.config import ValidateConfig
+    from sdfbake.pipeline.validate import validate_result_dir
+
     b = json.loads((d / "bake.json").read_text())
     r = json.loads((d / "turntable" / "render.json").read_text())
-    v = json.loads((d / "validation.json").read_text())
     s = b["seconds"]
     bake_s = sum(x for x in (s["repair"], s["sdf"], s["tile"], s["vdb"]) if x)
     render_s = r["total_seconds"]
+    v = min((validate_result_dir(d, ValidateConfig(), threads=2) for _ in range(2)), key=lambda x: x["seconds"])
     return {"name": d.name, "bake_s": bake_s, "render_s": render_s, "validate_s": v["seconds"],
             "ratio": v["seconds"] / (bake_s + render_s), "passed": v["passed"],
-            "iou_min": v["iou_min"], "depth_p99_voxels": v["depth_p99_voxels"]}
+            "iou_min": v["iou_min"], "depth_p99_voxels": v["depth_p99_voxels"],
+            "phases": v["seconds_by_phase"], "floor": reference_floor(d, v["frames"])}
 
 
 def main() -> None:
@@ -73,11 +111,20 @@ def main() -> None:
                                                        "target_ratio": 0.5}, indent=2) + "\n")
     lines = ["256³, 36 frames at 512², 2 cores. Validation = Embree reference renders of the compared "
              "frames (`validate.frames`: 12 of the 36) against our frames traced again, + field checks "
-             "against libigl. The demo's wall time is bench_batch.py's.", "",
+             "against libigl, + the zero set against the original triangles. Validation is rerun on each "
+             "baked mesh with nothing else running (2 threads, best of 2).", "",
              "| mesh | bake s | render s | validate s | validate ÷ (bake+render) | passed |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['name']} | {r['bake_s']:.2f} | {r['render_s']:.2f} | {r['validate_s']:.2f} | "
               f"{r['ratio']:.2f} | {r['passed']} |" for r in rows]
+    phases = list(rows[0]["phases"])
+    lines += ["", "Where validation's seconds go (`seconds_by_phase` in validation.json), and the part the "
+              "independent references take on their own: Embree (embreex) and libigl hold the GIL, so "
+              "no thread overlaps them.", "",
+              "| mesh | " + " | ".join(phases) + " | Embree alone | libigl field alone |",
+              "|---|" + "---|" * (len(phases) + 2)]
+    lines += [f"| {r['name']} | " + " | ".join(f"{r['phases'][p]:.2f}" for p in phases)
+              + f" | {r['floor']['embree_s']:.2f} | {r['floor']['libigl_field_s']:.2f} |" for r in rows]
     if demo:
         lines += ["", f"Default demo (`configs/default.yaml`, {demo['meshes']} meshes, from an empty "
                   f"folder): {demo['seconds']:.0f} s wall, {demo['ok']} of {demo['meshes']} pass validation."]

@@ -129,9 +129,10 @@ def targets_table() -> list[str]:
         rows.append(f"| workflow | `make demo`'s bake ({n} meshes, 256³, full chain) ≤ 40 s wall on 2 cores "
                     f"| {wall:.1f} s | {_verdict(wall <= 40)} |")
         med = batch["demo"]["median_chain_seconds"]
-        over = sum(batch["overhead"][s]["overhead"] for s in ("repair", "sdf", "tile", "turntable", "validate"))
+        over = batch["overhead"]["chain"]["overhead"]
         rows.append(f"| workflow | median demo mesh ≤ 3 s through the whole chain | {med:.2f} s of its stages' "
-                    f"own seconds, plus {over:.1f} s of stage-process start and imports | {_verdict(med + over <= 3)} |")
+                    f"own seconds, plus {over:.1f} s of the chain job's process, imports and forks "
+                    f"| {_verdict(med + over <= 3)} |")
     if val:
         v = [r["validate_s"] for r in val["runs"]]
         rows.append(f"| validation | ≤ 1.0 s per typical mesh (36 × 512², 12 compared) | {min(v):.2f}–{max(v):.2f} s "

@@ -334,6 +334,20 @@ def sampled_hausdorff(
             "mean_a_to_b": a_mean, "mean_b_to_a": b_mean}
 
 
+def repair_hausdorff(V: np.ndarray, F: np.ndarray, Vo: np.ndarray, Fo: np.ndarray, n: int,
+                     rng: np.random.Generator) -> dict[str, Any]:
+    """How far repair moved the surface: the repaired mesh V, F against the original Vo, Fo
+    (world). Where repair kept every triangle (the same F, corresponding vertices), the largest
+    vertex displacement bounds the distance exactly (a point b·v of a triangle moves by
+    |b·Δv| ≤ max |Δv|), and every field is that bound (``method`` "same triangles"); otherwise
+    :func:`sampled_hausdorff` (``method`` "sampled")."""
+    if V.shape == Vo.shape and F.shape == Fo.shape and np.array_equal(F, Fo):
+        bound = float(np.linalg.norm(np.asarray(V, np.float64) - Vo, axis=1).max()) if len(V) else 0.0
+        return {"hausdorff": bound, "a_to_b": bound, "b_to_a": bound, "mean_a_to_b": bound,
+                "mean_b_to_a": bound, "method": "same triangles"}
+    return {**sampled_hausdorff(V, F, Vo, Fo, n, rng), "method": "sampled"}
+
+
 # ---- the grid's zero set against the original surface ---------------------------------------------
 
 
@@ -606,8 +620,8 @@ def validate(
     if original is not None:
         t_phase = time.perf_counter()
         n = max(1000, cfg.samples // 2)
-        hd = sampled_hausdorff(V, F, original[0], original[1], n, rng)
-        numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items()}}
+        hd = repair_hausdorff(V, F, original[0], original[1], n, rng)
+        numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items() if k != "method"}}
         numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
         phases["repair_hausdorff"] = time.perf_counter() - t_phase
         t_phase = time.perf_counter()

@@ -145,6 +145,21 @@ def test_hausdorff_of_known_offset():
     assert hd["hausdorff"] == pytest.approx(0.1, abs=0.01)
 
 
+def test_repair_hausdorff_of_kept_triangles_is_the_largest_vertex_move():
+    """Same triangles: the exact bound max |Δv| (not sampled); ≥ the sampled estimate, and equal
+    to it for a uniform scaling of a sphere (every vertex moves by 0.1)."""
+    V, F = icosphere(3, 1.0)
+    rng = np.random.default_rng(1)
+    moved = V + rng.normal(scale=1e-3, size=V.shape)
+    hd = val.repair_hausdorff(moved, F, V, F, 2000, rng)
+    assert hd["method"] == "same triangles"
+    assert hd["hausdorff"] == pytest.approx(np.linalg.norm(moved - V, axis=1).max())
+    assert hd["hausdorff"] >= val.sampled_hausdorff(moved, F, V, F, 2000, rng)["hausdorff"]
+    assert val.repair_hausdorff(V * 1.1, F, V, F, 2000, rng)["hausdorff"] == pytest.approx(0.1)
+    other = val.repair_hausdorff(V, F[::-1], V * 1.1, F, 2000, rng)  # other triangles: sampled
+    assert other["method"] == "sampled" and other["hausdorff"] == pytest.approx(0.1, abs=0.01)
+
+
 def test_judge_needs_every_number():
     assert any("could not be measured" in r for r in val.judge({}, ValidateConfig()))
 
@@ -226,11 +241,27 @@ def test_traced_frames_are_the_turntables_exr_frames(tmp_path):
         assert np.array_equal(exr.normal, traced.normal)
 
 
+def test_the_panel_shows_the_turntables_own_frames(good_dir, tmp_path):
+    """The panel's first column is the turntable's PNG when there is one, and the same pixels
+    traced again (its shading) when there is none."""
+    from sdfbake.pipeline.grid import load_grid
+
+    render = json.loads((good_dir / "turntable" / "render.json").read_text())
+    frames = val.TracedFrames(load_grid(good_dir / "sdf.safetensors"), val.cameras_from_render_json(render))
+    shading = {"ao": render["ambient_occlusion"], "samples": render["samples"]}
+    from_png = val._shaded_frame(good_dir / "turntable", 2, frames, 2, shading)
+    traced = val._shaded_frame(tmp_path, 2, frames, 2, shading)  # no PNG there
+    assert (good_dir / "turntable" / "frame_002.png").exists()
+    assert from_png.dtype == np.uint8 and np.array_equal(from_png, traced)
+
+
 def test_good_grid_passes(good_dir):
     r = val.validate_result_dir(good_dir, ValidateConfig(samples=6000))
     assert r["passed"], r["reasons"]
     assert r["iou_min"] > 0.98 and r["depth_p99_voxels"] < 1.0 and r["field_max_error_voxels"] < 0.5
     assert r["repair_hausdorff_voxels"] < 1e-6  # original = repaired mesh here
+    assert set(r["seconds_by_phase"]) >= {"inputs", "frames", "field", "images"}
+    assert sum(r["seconds_by_phase"].values()) <= r["seconds"]
     on_disk = json.loads((good_dir / "validation.json").read_text())
     for key in ("iou_min", "depth_p99_voxels", "field_max_error_voxels", "passed", "reasons", "seconds"):
         assert key in on_disk
