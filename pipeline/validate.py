@@ -363,20 +363,40 @@ def zero_set_points(grid: Any, chunk: int = 4096) -> np.ndarray:
     out = []
     for start in range(0, grid.n_bricks, chunk):
         sl = slice(start, start + chunk)
-        v = (t["brick_offset"][sl].astype(np.float64)[:, None, None, None]
-             + t["brick_scale"][sl].astype(np.float64)[:, None, None, None]
-             * t["brick_data"][sl].astype(np.float64))  # (b, 9, 9, 9) world units
+        offset = t["brick_offset"][sl].astype(np.float64)
+        scale = t["brick_scale"][sl].astype(np.float64)
+        codes = np.asarray(t["brick_data"][sl])
+        neg = _negative(codes, offset, scale)  # (b, 9, 9, 9) bool: the sample < 0
         for axis in range(3):
             lo = [slice(None)] * 4
             hi = [slice(None)] * 4
             lo[axis + 1], hi[axis + 1] = slice(None, -1), slice(1, None)
-            a, b = v[tuple(lo)], v[tuple(hi)]
-            idx = np.argwhere((a < 0) != (b < 0))  # (k, 4): brick, i, j, k of the edge's start
-            fa, fb = a[tuple(idx.T)], b[tuple(idx.T)]
+            idx = np.argwhere(neg[tuple(lo)] != neg[tuple(hi)])  # (k, 4): brick, i, j, k of the edge's start
+            b = idx[:, 0]
+            end = idx.copy()
+            end[:, axis + 1] += 1
+            fa = offset[b] + scale[b] * codes[tuple(idx.T)].astype(np.float64)  # world units
+            fb = offset[b] + scale[b] * codes[tuple(end.T)].astype(np.float64)
             local = idx[:, 1:].astype(np.float64)
             local[:, axis] += fa / (fa - fb)
-            out.append(origin + h * (8.0 * coords[start + idx[:, 0]] + local))
+            out.append(origin + h * (8.0 * coords[start + b] + local))
     return np.vstack(out) if out else np.empty((0, 3))
+
+
+def _negative(codes: np.ndarray, offset: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(b, 9, 9, 9) bool: ``offset + scale · code < 0`` for each brick's codes, compared as
+    integers where the codes are (code < ⌈−offset / scale⌉ for scale > 0; a brick of scale 0
+    is ``offset < 0`` throughout): no float copy of the bricks."""
+    if not np.issubdtype(codes.dtype, np.integer):
+        return (offset[:, None, None, None] + scale[:, None, None, None] * codes) < 0
+    info = np.iinfo(codes.dtype)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        first_not_negative = np.ceil(-offset / np.where(scale > 0, scale, 1.0))
+    bound = np.where(scale > 0, first_not_negative, np.where(offset < 0, info.max + 1, info.min))
+    wide = np.int64 if info.bits >= 32 else np.int32
+    bound = np.clip(bound, info.min, info.max + 1).astype(wide)
+    return codes.astype(wide, copy=False) < bound[:, None, None, None] if info.bits >= 32 \
+        else codes < bound[:, None, None, None]
 
 
 def distance_to_zero_set(grid: Any, zero: np.ndarray, points: np.ndarray, steps: int = 6) -> np.ndarray:
@@ -391,7 +411,9 @@ def distance_to_zero_set(grid: Any, zero: np.ndarray, points: np.ndarray, steps:
     from scipy.spatial import cKDTree
 
     h = float(grid.voxel_size)
-    nearest = cKDTree(zero).query(points)[0] if len(zero) else np.full(len(points), np.inf)
+    # an unbalanced tree builds 2× faster and answers these queries as fast
+    nearest = (cKDTree(zero, balanced_tree=False, compact_nodes=False).query(points)[0] if len(zero)
+               else np.full(len(points), np.inf))
     q = np.array(points, dtype=np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         for _ in range(steps):

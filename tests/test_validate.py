@@ -160,6 +160,22 @@ def test_repair_hausdorff_of_kept_triangles_is_the_largest_vertex_move():
     assert other["method"] == "sampled" and other["hausdorff"] == pytest.approx(0.1, abs=0.01)
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_negative_codes_match_the_dequantized_sign(dtype):
+    """The zero set's sign test on integer codes is the dequantized values' sign, bricks of
+    scale 0 (constant) included."""
+    rng = np.random.default_rng(4)
+    top = np.iinfo(dtype).max
+    codes = rng.integers(0, top + 1, size=(40, 9, 9, 9)).astype(dtype)
+    offset = rng.normal(size=40) * 0.5
+    scale = np.abs(rng.normal(size=40)) * 2.0 / top
+    scale[:3] = 0.0
+    offset[1] = -0.25
+    offset[4] = -scale[4] * 17  # a code exactly at zero: not negative
+    expect = (offset[:, None, None, None] + scale[:, None, None, None] * codes.astype(np.float64)) < 0
+    assert np.array_equal(val._negative(codes, offset, scale), expect)
+
+
 def test_judge_needs_every_number():
     assert any("could not be measured" in r for r in val.judge({}, ValidateConfig()))
 
