@@ -481,6 +481,30 @@ def test_the_live_view_draws_bars_running_meshes_and_failures(tmp_path):
     assert "\x1b[" not in out
 
 
+def test_a_chain_job_shows_its_next_stage_as_running(tmp_path):
+    """A chain process (and its forked stages, which carry its command line) is shown running
+    the mesh's first stage not done; a stage process its own stage."""
+    from sdfbake.pipeline.freshness import record_path
+    from sdfbake.pipeline.progress import scan
+
+    class Proc:
+        def __init__(self, *argv):
+            self.argv = ["python", "-m", "sdfbake.pipeline.stages", *argv]
+
+        def cmdline(self):
+            return self.argv
+
+    for name, done in (("a", ["repair", "sdf"]), ("b", [])):
+        for stage in done:
+            record_path(tmp_path / name, stage).parent.mkdir(parents=True, exist_ok=True)
+            record_path(tmp_path / name, stage).write_text("{}")
+    procs = [Proc("chain", "--src", "a.obj", "--out-dir", str(tmp_path / "a")),
+             Proc("chain", "--src", "a.obj", "--out-dir", str(tmp_path / "a")),
+             Proc("repair", "--src", "b.obj", "--out-dir", str(tmp_path / "b"))]
+    state = scan(tmp_path, ["a", "b"], "validate", 0.0, procs)
+    assert state.running == {"a": "tile", "b": "repair"}
+
+
 @pytest.mark.slow
 def test_info_on_the_vdb_shows_the_baked_domain_and_band(rebaked, tmp_path):
     out, _, _ = rebaked
