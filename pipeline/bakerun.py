@@ -100,7 +100,7 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
     BakeResult
     """
     from sdfbake.pipeline.freshness import batch_stages, prune_stale
-    from sdfbake.pipeline.workflow import finish_batch
+    from sdfbake.pipeline.workflow import SUMMARY_BY_CALLER, finish_batch
 
     signals: list[int] = []
     previous = {sig: signal.signal(sig, lambda signum, frame: signals.append(signum))
@@ -124,7 +124,8 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
             engine = None
             if not signals:
                 engine = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                          stdin=subprocess.DEVNULL)
+                                          stdin=subprocess.DEVNULL,
+                                          env={**os.environ, SUMMARY_BY_CALLER: "1"})
                 pump = threading.Thread(target=_pump, args=(engine.stdout, log_file, verbose),
                                         daemon=True)
                 pump.start()

@@ -98,3 +98,52 @@ def stop_tree(first: list[psutil.Process], grace_s: float, hard: bool = False,
     if left:
         log.warning("processes still running after the stop: %s", [p.pid for p in left])
     return [p.pid for p in left]
+
+
+class ForkedCall:
+    """``fn()`` computed in a forked child while this process goes on: for library calls that
+    hold the GIL (libigl, embreex), which threads cannot overlap. ``result()`` waits and returns
+    the child's (picklable) return value, or raises what it raised (as ``RuntimeError`` with
+    its message). The child shares nothing after the fork: it must not use a native thread pool
+    this process has started (TBB), and it dies with this process."""
+
+    def __init__(self, fn: Callable[[], object]):
+        import pickle
+        import sys
+        import traceback
+
+        read_fd, write_fd = os.pipe()
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        self.pid = os.fork()
+        if self.pid == 0:  # the child: never returns into the caller's frames
+            code = 0
+            try:
+                os.close(read_fd)
+                die_with_parent()
+                try:
+                    payload = pickle.dumps((True, fn()))
+                except BaseException as exc:  # sent back, raised in the parent
+                    payload = pickle.dumps((False, f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+                with os.fdopen(write_fd, "wb") as out:
+                    out.write(payload)
+            except BaseException:
+                code = 1
+            finally:
+                os._exit(code)
+        os.close(write_fd)
+        self._read_fd = read_fd
+
+    def result(self) -> object:
+        import pickle
+
+        with os.fdopen(self._read_fd, "rb") as inp:
+            payload = inp.read()
+        _, status = os.waitpid(self.pid, 0)
+        if not payload:
+            raise RuntimeError(f"the forked computation ended without a result "
+                               f"(exit status {os.waitstatus_to_exitcode(status)})")
+        ok, value = pickle.loads(payload)
+        if not ok:
+            raise RuntimeError(value)
+        return value

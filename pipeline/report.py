@@ -249,8 +249,14 @@ def render_html(rows: list[dict[str, Any]], title: str = "sdfbake batch report")
 
 def write_report(out_dir: str | Path, sources: dict[str, Path], stop_after: str = "validate") -> Path:
     """``<out_dir>/report.html`` for the meshes ``sources`` (name → original file)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from sdfbake.pipeline.workflow import cpu_count
+
     out_dir = Path(out_dir)
-    rows = [report_row(name, src, out_dir / name, stop_after) for name, src in sorted(sources.items())]
+    with ThreadPoolExecutor(min(4, cpu_count())) as pool:  # Pillow decodes and encodes without the GIL
+        rows = list(pool.map(lambda item: report_row(item[0], item[1], out_dir / item[0], stop_after),
+                             sorted(sources.items())))
     path = out_dir / "report.html"
     write_bytes(path, render_html(rows).encode())
     log.info("report: %d meshes → %s", len(rows), path)

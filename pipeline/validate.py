@@ -48,6 +48,7 @@ from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.frames import read_world_from_canonical, to_world
 from sdfbake.pipeline.grid import band_voxels
+from sdfbake.pipeline.processes import ForkedCall
 from sdfbake.pipeline.workflow import read_json
 
 log = logging.getLogger("sdfbake.validate")
@@ -606,7 +607,36 @@ def validate(
     V, F = repaired
     h = float(grid.voxel_size)
     shell_half = 0.5 * shell_thickness_voxels * h
-    rng = np.random.default_rng(seed)
+    lo = np.asarray(grid.origin, dtype=np.float64)
+    hi = lo + h * grid.resolution
+    band = float(band_voxels(grid)) * h
+
+    def against_meshes() -> tuple[dict[str, Any], dict[str, float]]:
+        """The field check and the original's distances: libigl, which holds the GIL."""
+        phases, numbers = {}, {}
+        t_phase = time.perf_counter()
+        numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, np.random.default_rng([seed, 1]),
+                                   shell_half))
+        phases["field"] = time.perf_counter() - t_phase
+        if original is not None:
+            rng = np.random.default_rng([seed, 2])
+            t_phase = time.perf_counter()
+            n = max(1000, cfg.samples // 2)
+            hd = repair_hausdorff(V, F, original[0], original[1], n, rng)
+            numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items() if k != "method"}}
+            numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
+            phases["repair_hausdorff"] = time.perf_counter() - t_phase
+            t_phase = time.perf_counter()
+            zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
+            numbers["original_hausdorff"] = zh
+            numbers["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
+            phases["original_hausdorff"] = time.perf_counter() - t_phase
+        return numbers, phases
+
+    # the mesh checks run in a forked child while the frames are compared here: libigl holds
+    # the GIL, so no thread of this process could overlap it (the child starts before this
+    # process has run the tracer's thread pool, and uses none itself)
+    meshes_job = ForkedCall(against_meshes) if threads > 1 else None
     if render_reference is None:
         render_reference = offset_surface(V, F, shell_half) if shell_half > 0 else (V, F)
     caster = ReferenceCaster(*render_reference)
@@ -631,26 +661,15 @@ def validate(
     numbers: dict[str, Any] = summarize_frames(per_frame)
     if per_frame:
         numbers["iou_min_frame"] = per_frame[int(np.argmin([f["iou"] for f in per_frame]))]["frame"]
-    lo = np.asarray(grid.origin, dtype=np.float64)
-    hi = lo + h * grid.resolution
-    band = float(band_voxels(grid)) * h
     phases["frames"] = time.perf_counter() - t_phase
     t_phase = time.perf_counter()
-    numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
+    mesh_numbers, mesh_phases = meshes_job.result() if meshes_job else against_meshes()
+    numbers.update(mesh_numbers)
     numbers["shell_thickness_voxels"] = float(shell_thickness_voxels)
-    phases["field"] = time.perf_counter() - t_phase
-    if original is not None:
-        t_phase = time.perf_counter()
-        n = max(1000, cfg.samples // 2)
-        hd = repair_hausdorff(V, F, original[0], original[1], n, rng)
-        numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items() if k != "method"}}
-        numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
-        phases["repair_hausdorff"] = time.perf_counter() - t_phase
-        t_phase = time.perf_counter()
-        zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
-        numbers["original_hausdorff"] = zh
-        numbers["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
-        phases["original_hausdorff"] = time.perf_counter() - t_phase
+    # in a child: its own phases ran beside the frames; "meshes_wait" is what was left after them
+    phases.update(mesh_phases)
+    if meshes_job:
+        phases["meshes_wait"] = time.perf_counter() - t_phase
     numbers["seconds_by_phase"] = phases
     numbers["voxel_size"] = h
     numbers["resolution"] = int(grid.resolution)

@@ -59,6 +59,9 @@ def snakemake_command(configfile: Path, workdir: Path, cores: int, extra: list[s
 
 
 LOCAL_EXECUTORS = ("local", "dryrun", "touch")
+# set to "1" in the engine's environment by `sdfbake bake`, which writes the batch summary and
+# the report after the engine stops: the Snakefile's own onsuccess/onerror hook then skips it
+SUMMARY_BY_CALLER = "SDFBAKE_SUMMARY_BY_CALLER"
 
 
 def job_layout(jobs: str, snakemake_args: list[str]) -> str:

@@ -109,6 +109,31 @@ def test_snakefile_runs_directly_with_snakemake(tmp_path, jobs, rules):
     assert sorted(set(counts) - {"all", "total"}) == sorted(rules), table
 
 
+def test_plain_snakemake_writes_the_summary_unless_the_cli_does(tmp_path):
+    """The Snakefile's own hook writes summary.csv for a plain ``snakemake`` run; under
+    ``sdfbake bake`` (SUMMARY_BY_CALLER in the engine's environment) the CLI writes it once."""
+    from meshes import box_mesh
+
+    from sdfbake.pipeline.workflow import SUMMARY_BY_CALLER
+
+    mesh = write_obj(tmp_path / "box.obj", *box_mesh())
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"inputs: [{mesh}]\noutput: res\nstop_after: repair\nsdf: {{resolution: 64}}\n")
+    cmd = [sys.executable, "-m", "snakemake", "-s", str(Path(__file__).parents[1] / "Snakefile"),
+           "--configfile", str(cfg), "-c2"]
+    env = {k: v for k, v in os.environ.items() if k != SUMMARY_BY_CALLER}
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                          env={**env, SUMMARY_BY_CALLER: "1"})
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert (tmp_path / "res" / "box" / "repair.json").exists()
+    assert not (tmp_path / "res" / "summary.csv").exists()
+    (tmp_path / "res" / "box" / "repair.json").unlink()  # something to do (the hooks run after jobs)
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = list(csv.DictReader(open(tmp_path / "res" / "summary.csv")))
+    assert [r["status"] for r in rows] == ["stopped after repair"]
+
+
 @pytest.mark.parametrize("args, layout", [
     ([], "chain"),
     (["--executor", "local"], "chain"),

@@ -1,5 +1,6 @@
 # Shared by every rule: the typed config, the mesh table, paths, and the batch summary.
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -63,4 +64,6 @@ def stage_cmd(stage):
 
 
 def finish_batch():
-    wf.finish_batch(OUT, SOURCES, config)
+    # `sdfbake bake` writes the summary and the report itself once the engine has stopped
+    if os.environ.get(wf.SUMMARY_BY_CALLER) != "1":
+        wf.finish_batch(OUT, SOURCES, config)
