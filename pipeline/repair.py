@@ -59,18 +59,18 @@ def _half_edges(F: np.ndarray) -> np.ndarray:
     return np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)
 
 
-def _corner_fans(F: np.ndarray, H: np.ndarray, key: np.ndarray, n: int) -> np.ndarray:
+def _corner_fans(F: np.ndarray, H: np.ndarray, order: np.ndarray, start: np.ndarray,
+                 count: np.ndarray, n: int) -> np.ndarray:
     """Number of separate face fans around each vertex (n,): 1 for a manifold vertex.
 
     Corners (3m nodes, corner 3f + k is F[f, k]) are joined across each manifold edge; the fans
-    of a vertex are the connected groups of its corners.
+    of a vertex are the connected groups of its corners. ``order`` sorts the half-edges H by
+    undirected edge; each edge's run starts at ``start`` and is ``count`` long (:func:`_edge_runs`).
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     m3 = len(H)
-    order = np.argsort(key, kind="stable")
-    _, start, count = np.unique(key[order], return_index=True, return_counts=True)
     pair = start[count == 2]
     h1, h2 = order[pair], order[pair + 1]  # the two half-edges of each manifold edge
     nxt = np.where(
@@ -83,9 +83,24 @@ def _corner_fans(F: np.ndarray, H: np.ndarray, key: np.ndarray, n: int) -> np.nd
     hi2 = np.where(H[h2, 0] < H[h2, 1], nxt[h2], h2)
     rows, cols = np.concatenate([lo1, hi1]), np.concatenate([lo2, hi2])
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(m3, m3))
-    _, label = connected_components(graph, directed=False)
-    vertex_label = np.unique(np.stack([F.reshape(-1), label], axis=1), axis=0)  # (fans, 2)
-    return np.bincount(vertex_label[:, 0], minlength=n)
+    n_labels, label = connected_components(graph, directed=False)
+    vertex_label = np.unique(F.reshape(-1).astype(np.int64) * n_labels + label)  # one per fan
+    return np.bincount(vertex_label // n_labels, minlength=n)
+
+
+def _edge_runs(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One sort of the half-edges' undirected edge keys: (order, start, count, inverse) —
+    ``key[order]`` is sorted, edge e's half-edges are ``order[start[e] : start[e] + count[e]]``,
+    and half-edge i belongs to edge ``inverse[i]`` (what ``np.unique`` returns, sorted once)."""
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    first = np.ones(len(ks), bool)
+    first[1:] = ks[1:] != ks[:-1]
+    start = np.flatnonzero(first)
+    count = np.diff(np.append(start, len(ks)))
+    inverse = np.empty(len(ks), np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return order, start, count, inverse
 
 
 def mesh_stats(V: np.ndarray, F: np.ndarray) -> dict[str, Any]:
@@ -100,16 +115,16 @@ def mesh_stats(V: np.ndarray, F: np.ndarray) -> dict[str, Any]:
     H = _half_edges(F)  # (3m, 2)
     lo, hi = H.min(axis=1), H.max(axis=1)
     key = lo * max(n, 1) + hi  # one int64 per undirected edge
-    uniq, inverse, count = np.unique(key, return_inverse=True, return_counts=True)
-    loops = np.bincount(inverse, weights=(lo == hi), minlength=len(uniq)) > 0  # edges a→a
-    forward = np.bincount(inverse, weights=(H[:, 0] < H[:, 1]), minlength=len(uniq))
+    order, start, count, inverse = _edge_runs(key)
+    loops = np.bincount(inverse, weights=(lo == hi), minlength=len(start)) > 0  # edges a→a
+    forward = np.bincount(inverse, weights=(H[:, 0] < H[:, 1]), minlength=len(start))
     manifold = (count == 2) & ~loops
     # a manifold edge is consistently oriented when its two faces traverse it in opposite ways
     orientation_consistent = bool(np.all(forward[manifold] == 1))
     boundary = int(np.sum((count == 1) & ~loops))
     non_manifold_edges = int(np.sum((count > 2) & ~loops))
 
-    fans = _corner_fans(F, H, key, n) if m else np.zeros(n, np.int64)
+    fans = _corner_fans(F, H, order, start, count, n) if m else np.zeros(n, np.int64)
     referenced = np.bincount(F.reshape(-1), minlength=n) > 0
     graph = coo_matrix((np.ones(len(H), np.int8), (H[:, 0], H[:, 1])), shape=(n, n))
     _, comp = connected_components(graph, directed=False)
