@@ -87,7 +87,7 @@ properties:
         exclusiveMinimum: 0
         default: 900
       mem_mb:
-        description: Resident memory limit of any stage (the process and its workers), MB; 0 = sdf.mem_budget_mb.
+        description: Resident memory limit of any stage (the process and its workers), MB; 0 = sdf.mem_budget_mb. A chain job's stage counts the libraries it inherits from the chain's process (about 0.2 GB).
         type: integer
         minimum: 0
         default: 0
