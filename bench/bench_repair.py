@@ -6,14 +6,17 @@ boxes sharing a face (an internal double wall), an open wavy sheet — each repa
 default config (``repair.max_hole_edges: 0`` on the hole cases, so that cleaning leaves the
 holes open as it leaves holes it cannot close; ``sdf.open_surfaces: shell`` on the sheet), then
 baked by the native engine at ``--resolution`` (128) and quantized to a 16-bit grid. Per case:
-the path repair took, seconds (repair; sdf), faces kept (repaired / original), the sampled
-two-sided Hausdorff distance between the grid's zero set and the original triangles in voxels
-(``validate.zero_set_hausdorff``; on the hole cases also the zero set away from the caps that
-close the holes), and sign errors against the original's winding number (points 1.5 and 3
-voxels off the original surface and uniform in the cube, more than a voxel from the original
-and with a clear winding number; for the sheet, against ``|d| − t/2``). On the hole cases the
-fTetWild route (``repair.winding: false``) runs too, for the speed ratio. Results:
-bench/results/repair.json and bench/results/repair.md.
+the path repair took, seconds (repair; sdf), faces kept (repaired / input), the sampled two-sided
+Hausdorff distance in voxels (``validate.zero_set_hausdorff``) between the grid's zero set and
+the damaged input — what ``validation.json`` reports — and between it and the intact source (the
+mesh before the damage), and sign errors against the intact source's winding number (points 1.5
+and 3 voxels off its surface and uniform in the cube, more than a voxel from it and with a clear
+winding number; for the sheet, against ``|d| − t/2``). Each mesh's surface → zero set direction
+leaves out the points inside the solid (``validate.inside_solid``: the faces of one sphere inside
+the other, an internal wall). On ``--tetwild-cases`` (sphere_holes) the fTetWild route
+(``repair.winding: false``) runs too, for the speed ratio; it times out after
+``repair.tetwild_timeout_s`` (300 s). Results: bench/results/repair.json and
+bench/results/repair.md.
 
     .venv/bin/python bench/bench_repair.py [--resolution 128] [--cases sphere_holes ...]
 """
@@ -99,35 +102,40 @@ def wavy_sheet(n: int = 80) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
-def cases(resolution: int) -> dict[str, tuple[np.ndarray, np.ndarray, dict]]:
+def cases(resolution: int) -> dict[str, tuple[np.ndarray, np.ndarray, dict, tuple[np.ndarray, np.ndarray]]]:
+    """name → (V, F) damaged, config overrides, (V, F) intact: the mesh before the damage,
+    the reference of the solid the damaged one stands for."""
     rng = np.random.default_rng(18)
     sphere = icosphere(6)
+    sphere5 = icosphere(5)
     bun = bunny()
     vs, vb = voxel_world(sphere[0], resolution), voxel_world(bun[0], resolution)
     holes = {"max_hole_edges": 0}
     Va, Fa = icosphere(5)
     Vb, Fb = icosphere(5, center=(0.8, 0.3, 0.0))
+    two = (np.vstack([Va, Vb]), np.vstack([Fa, Fb + len(Va)]))
+    sheet = wavy_sheet()
     return {
-        "sphere_holes": (*punch_holes(*sphere, vs, rng), {"repair": holes}),
-        "bunny_holes": (*punch_holes(*bun, vb, rng), {"repair": holes}),
-        "sphere_flipped": (*flip_patches(*icosphere(5), 0.2, vs, rng), {}),
-        "bunny_flipped": (*flip_patches(*bun, 0.2, vb, rng), {}),
-        "interpenetrating": (np.vstack([Va, Vb]), np.vstack([Fa, Fb + len(Va)]), {}),
-        "bunny_soup": (*triangle_soup(*bun), {}),
-        "double_wall": (*double_wall(), {}),
-        "open_sheet": (*wavy_sheet(), {"sdf": {"open_surfaces": "shell"}}),
+        "sphere_holes": (*punch_holes(*sphere, vs, rng), {"repair": holes}, sphere),
+        "bunny_holes": (*punch_holes(*bun, vb, rng), {"repair": holes}, bun),
+        "sphere_flipped": (*flip_patches(*sphere5, 0.2, vs, rng), {}, sphere5),
+        "bunny_flipped": (*flip_patches(*bun, 0.2, vb, rng), {}, bun),
+        "interpenetrating": (*two, {}, two),
+        "bunny_soup": (*triangle_soup(*bun), {}, bun),
+        "double_wall": (*double_wall(), {}, box_mesh((0, 0, 0), (2, 1, 1))),
+        "open_sheet": (*sheet, {"sdf": {"open_surfaces": "shell"}}, sheet),
     }
 
 
-def measure(name, V, F, overrides, resolution, tmp: Path, winding: bool = True) -> dict:
-    """Repair, bake, quantize; then the zero set against the original (V, F) (world)."""
+def measure(name, V, F, overrides, intact, resolution, tmp: Path, winding: bool = True) -> dict:
+    """Repair, bake, quantize; then the zero set against the damaged input (V, F) and the intact
+    source ``intact`` (world), and the grid's sign against the intact source's."""
     from sdfbake.pipeline import validate as val
     from sdfbake.pipeline.config import _merge, load_config
     from sdfbake.pipeline.grid import load_grid
     from sdfbake.pipeline.repair import repair
     from sdfbake.pipeline.sdf import compute_sdf
     from sdfbake.pipeline.tile import quantize, write_grid
-    from sdfbake.renderer import _core
 
     cfg = load_config(None, _merge({"sdf": {"resolution": resolution}}, overrides))
     rcfg = dataclasses.replace(cfg.repair, winding=winding)
@@ -146,70 +154,63 @@ def measure(name, V, F, overrides, resolution, tmp: Path, winding: bool = True) 
     h = grid.voxel_size
     rng = np.random.default_rng(0)
     zero = val.zero_set_points(grid)
-    hd = val.zero_set_hausdorff(grid, V, F, 20000, rng, zero)
     row = {"case": name, "path": rep.path, "reason": rep.reason, "repair_s": repair_s, "sdf_s": sdf_s,
            "faces_original": int(len(F)), "faces_kept": int(len(F2)),
-           "winding_clear_fraction": (rep.winding or {}).get("clear_fraction"),
-           "hausdorff_voxels": hd["hausdorff_voxels"], "zero_to_original_voxels": hd["zero_to_mesh_voxels"],
-           "original_to_zero_voxels": hd["mesh_to_zero_voxels"], "shell_thickness_voxels": shell}
+           "winding_clear_fraction": (rep.winding or {}).get("clear_fraction"), "shell_thickness_voxels": shell}
+    for ref, (Vr, Fr) in (("input", (V, F)), ("intact", intact)):
+        hd = val.zero_set_hausdorff(grid, Vr, Fr, 20000, rng, zero)
+        row |= {f"hausdorff_{ref}_voxels": hd["hausdorff_voxels"], f"zero_to_{ref}_voxels": hd["zero_to_mesh_voxels"],
+                f"{ref}_to_zero_voxels": hd["mesh_to_zero_voxels"], f"{ref}_points_inside": hd["mesh_points_inside"]}
+    row |= sign_errors(grid, *intact, shell, rng)
+    if shell:  # the shell's zero set against the intact sheet's offset at t/2
+        import igl
+
+        d = np.sqrt(igl.point_mesh_squared_distance(zero, *intact)[0])
+        row["zero_to_offset_voxels"] = float(np.abs(d / h - shell / 2).max())
+    return row
+
+
+def sign_errors(grid, Vi, Fi, shell: float, rng) -> dict:
+    """The grid's side (value < 0) against the intact source's at points 1.5 and 3 voxels off
+    its surface and uniform in the grid's box, more than a voxel from the surface and with a
+    clear winding number (fraction outside [0.2, 0.8]); a shell's side is ``|d| < t/2``."""
     import igl
 
-    rim = rim_points(V, F, h)
-    if len(rim):  # the zero set away from the caps: points whose nearest original point is not on a rim
-        from scipy.spatial import cKDTree
+    from sdfbake.pipeline import validate as val
+    from sdfbake.renderer import _core
 
-        d_mesh = np.sqrt(igl.point_mesh_squared_distance(zero, V, F)[0])
-        d_rim = cKDTree(rim).query(zero)[0]
-        away = d_rim > d_mesh + 0.1 * h
-        row["zero_to_original_away_from_holes_voxels"] = float(d_mesh[away].max() / h)
-        row["cap_points"] = int((~away).sum())
-    # sign errors against the original's winding number
-    on, normal = val.sample_surface(V, F, 20000, rng)
+    h = grid.voxel_size
+    on, normal = val.sample_surface(Vi, Fi, 20000, rng)
     off = np.concatenate([on + s * k * h * normal for s in (-1, 1) for k in (1.5, 3.0)])
     lo, hi = grid.bounds
     P = np.vstack([off, lo + rng.random((40000, 3)) * (hi - lo)])
-    d = np.sqrt(igl.point_mesh_squared_distance(P, V, F)[0])
+    d = np.sqrt(igl.point_mesh_squared_distance(P, Vi, Fi)[0])
     if shell:
         inside_ref, clear = d < shell / 2 * h, np.ones(len(P), bool)
     else:
-        w = _core.winding_number(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64),
+        w = _core.winding_number(np.ascontiguousarray(Vi, np.float64), np.ascontiguousarray(Fi, np.int64),
                                  np.ascontiguousarray(P), 8.0)
         frac = w - np.floor(w)
         inside_ref, clear = w > 0.5, (frac < 0.2) | (frac > 0.8)
     judged = (d > h) & clear & np.all((P >= lo) & (P <= hi), axis=1)
     ours = grid.sample(P) < 0
-    row["sign_points"] = int(judged.sum())
-    row["sign_errors"] = int((ours != inside_ref)[judged].sum())
-    return row
-
-
-def rim_points(V, F, h) -> np.ndarray:
-    """Points every 0.05 voxel along the original's boundary edges (n, 3); empty when closed."""
-    H = np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)
-    und = np.sort(H, axis=1)
-    _, inverse, count = np.unique(und, axis=0, return_inverse=True, return_counts=True)
-    edges = und[count[inverse.reshape(-1)] == 1]
-    if len(edges) == 0:
-        return np.empty((0, 3))
-    a, b = V[edges[:, 0]], V[edges[:, 1]]
-    steps = max(2, int(np.ceil(np.linalg.norm(b - a, axis=1).max() / (0.05 * h))) + 1)
-    t = np.linspace(0, 1, steps)[None, :, None]
-    return (a[:, None] + t * (b - a)[:, None]).reshape(-1, 3)
+    return {"sign_points": int(judged.sum()), "sign_errors": int((ours != inside_ref)[judged].sum())}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--cases", nargs="+")
-    ap.add_argument("--tetwild-cases", nargs="*", default=["sphere_holes", "bunny_holes"])
+    ap.add_argument("--tetwild-cases", nargs="*", default=["sphere_holes"],
+                    help="cases repaired by fTetWild too (repair.winding: false), for the speed ratio")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     rows, tet = [], []
     with tempfile.TemporaryDirectory(prefix="sdfbake-bench-repair-") as tmp:
-        for name, (V, F, ov) in cases(a.resolution).items():
+        for name, (V, F, ov, intact) in cases(a.resolution).items():
             if a.cases and name not in a.cases:
                 continue
-            r = measure(name, V, F, ov, a.resolution, Path(tmp))
+            r = measure(name, V, F, ov, intact, a.resolution, Path(tmp))
             rows.append(r)
             print(json.dumps(r), flush=True)
             if name in a.tetwild_cases:
@@ -217,13 +218,11 @@ def main() -> None:
                 from sdfbake.pipeline.errors import BakeError
 
                 try:
-                    t = measure(name, V, F, ov, a.resolution, Path(tmp), winding=False)
+                    t = measure(name, V, F, ov, intact, a.resolution, Path(tmp), winding=False)
                 except BakeError as exc:  # a timeout is a lower bound of fTetWild's time
                     limit = RepairConfig().tetwild_timeout_s
-                    t = {**r, "path": f"tetwild: {exc.problem}", "repair_s": limit, "sdf_s": None,
-                         "faces_kept": None, "hausdorff_voxels": None, "zero_to_original_voxels": None,
-                         "original_to_zero_voxels": None, "sign_errors": None, "sign_points": None}
-                    t.pop("zero_to_original_away_from_holes_voxels", None)
+                    t = {**{k: None for k in r}, "case": name, "path": f"tetwild: {exc.problem}",
+                         "repair_s": limit, "faces_original": r["faces_original"]}
                 t["speedup_of_winding"] = t["repair_s"] / r["repair_s"]
                 tet.append(t)
                 print(json.dumps(t), flush=True)
@@ -232,9 +231,9 @@ def main() -> None:
     targets = {
         "winding_speedup_min": min((t["speedup_of_winding"] for t in tet), default=None),
         "hole_cases_keep_every_face": all(r["faces_kept"] == r["faces_original"] for r in holes),
-        "hole_cases_original_to_zero_max_voxels": max((r["original_to_zero_voxels"] for r in holes), default=None),
-        "hole_cases_zero_to_original_away_from_holes_max_voxels": max(
-            (r.get("zero_to_original_away_from_holes_voxels", 0.0) for r in holes), default=None),
+        "hole_cases_hausdorff_intact_max_voxels": max((r["hausdorff_intact_voxels"] for r in holes), default=None),
+        "sign_errors": sum(r["sign_errors"] for r in rows),
+        "sign_points": sum(r["sign_points"] for r in rows),
     }
     (RESULTS / "repair.json").write_text(json.dumps(
         {"resolution": a.resolution, "hole_diameters_voxels": HOLE_DIAMETERS, "runs": rows,
@@ -243,26 +242,43 @@ def main() -> None:
     def f(x, fmt="{:.2f}"):
         return "–" if x is None else fmt.format(x)
 
+    def pair(r, ref):
+        inside = r.get(f"{ref}_points_inside")
+        note = f" ({inside} inside)" if inside else ""
+        return (f"{f(r.get(f'hausdorff_{ref}_voxels'))} | {f(r.get(f'zero_to_{ref}_voxels'))} | "
+                f"{f(r.get(f'{ref}_to_zero_voxels'))}{note}")
+
     lines = [
-        f"Native engine at {a.resolution}³, 16-bit grids. Hole cases: one hole each of "
-        f"{', '.join(map(str, HOLE_DIAMETERS))} voxels across, `repair.max_hole_edges: 0`. Hausdorff: the grid's "
-        "zero set against the original triangles, voxels (zero set → original | original → zero set; "
-        "the first includes the caps that close holes, about a hole's radius).",
+        f"Native engine at {a.resolution}³, 16-bit grids; `bench/bench_repair.py --resolution {a.resolution}`. "
+        f"Hole cases: one hole each of {', '.join(map(str, HOLE_DIAMETERS))} voxels across, "
+        "`repair.max_hole_edges: 0`. Hausdorff (voxels, sampled, two-sided: `validate.zero_set_hausdorff`) "
+        "between the grid's zero set and the *input* (the damaged triangles, as `validation.json`'s "
+        "`original_hausdorff` measures it; over a hole the zero set is a cap, about the hole's radius from "
+        "them) and the *intact* source (the mesh before the damage: the solid the input stands for). "
+        "The surface → zero set direction leaves out the surface points that lie inside the solid (the "
+        "surface's own winding number > 0.8 half a voxel off both sides: one sphere's faces inside the other, "
+        "an internal wall); their number is in brackets. Sign errors: the grid's side against the intact "
+        "source's winding number, at points 1.5 and 3 voxels off its surface and uniform in the box, more "
+        "than a voxel from it (the sheet: against `|d| − t/2`).",
         "",
-        "| case | path | repair s | sdf s | faces kept / original | Hausdorff (vox) | zero → orig | orig → zero "
-        "| zero → orig away from holes | sign errors / points |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| case | path | repair s | sdf s | faces kept / input | Hausdorff to input | zero → input "
+        "| input → zero | Hausdorff to intact | zero → intact | intact → zero | sign errors / points |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows + [{**t, "case": t["case"] + " (fTetWild)"} for t in tet]:
         lines.append(
             f"| {r['case']} | {r['path']} | {r['repair_s']:.2f} | {f(r['sdf_s'])} | {r['faces_kept']} / "
-            f"{r['faces_original']} | {f(r['hausdorff_voxels'])} | {f(r['zero_to_original_voxels'])} | "
-            f"{f(r['original_to_zero_voxels'])} | {f(r.get('zero_to_original_away_from_holes_voxels'))} | "
+            f"{r['faces_original']} | {pair(r, 'input')} | {pair(r, 'intact')} | "
             f"{r['sign_errors']} / {r['sign_points']} |")
     lines += ["", "fTetWild against the winding path on the hole cases (repair seconds): " + ", ".join(
         f"{t['case']} {t['repair_s']:.1f} s vs {t['repair_s'] / t['speedup_of_winding']:.2f} s "
         f"({t['speedup_of_winding']:.0f}×{', a lower bound: fTetWild timed out' if 'timed out' in t['path'] else ''})"
         for t in tet) + "."]
+    for r in rows:
+        if r.get("zero_to_offset_voxels") is not None:
+            lines.append(f"{r['case']}: a shell {r['shell_thickness_voxels']:g} voxels thick, so its zero set lies "
+                         f"{r['shell_thickness_voxels'] / 2:g} voxels off the sheet; against that offset, at most "
+                         f"{r['zero_to_offset_voxels']:.2f} voxels.")
     (RESULTS / "repair.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

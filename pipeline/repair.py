@@ -174,11 +174,46 @@ class RepairReport:
 # --- cleaning -----------------------------------------------------------------------------------
 
 
+def cancel_opposite_faces(F: np.ndarray) -> tuple[np.ndarray, int]:
+    """Remove the pairs of faces of F (m, 3) on the same three vertices wound opposite ways;
+    returns (F (k, 3), number of faces removed).
+
+    Such a pair is a wall of zero thickness — two solids glued face to face, each closed, give
+    their shared face once each way. Its two winding numbers cancel exactly, so removing both
+    leaves the union's boundary, closed and manifold. Removing one of them (pymeshlab's
+    duplicate-face filter does) leaves a wall inside the solid with three faces on each of its
+    edges, which no later filter can turn back into the union. Faces repeated the same way are
+    left to that filter: one copy of them is the surface.
+    """
+    if len(F) == 0:
+        return F, 0
+    key = np.sort(F, axis=1)
+    # +1 when F's cyclic order is an even permutation of the sorted one (a rotation of it)
+    even = np.any([np.all(np.roll(F, r, axis=1) == key, axis=1) for r in range(3)], axis=0)
+    sign = np.where(even, 1, -1)
+    _, group = np.unique(key, axis=0, return_inverse=True)
+    group = group.reshape(-1)
+    order = np.lexsort((sign, group))  # by group, the reversed copies first
+    g, sg = group[order], sign[order]
+    n_neg = np.bincount(group, weights=sign < 0).astype(np.int64)
+    n_pos = np.bincount(group, weights=sign > 0).astype(np.int64)
+    pairs = np.minimum(n_neg, n_pos)
+    start = np.searchsorted(g, np.arange(len(n_neg)))  # first of each group in `order`
+    rank = np.arange(len(F)) - start[g]  # position in the group: reversed copies 0 … n_neg − 1
+    rank_pos = rank - n_neg[g]  # same-way copies 0 … n_pos − 1
+    drop_sorted = np.where(sg < 0, rank < pairs[g], rank_pos < pairs[g])
+    keep = np.ones(len(F), bool)
+    keep[order[drop_sorted]] = False
+    return F[keep], int((~keep).sum())
+
+
+
+
 def _pymeshlab_clean(
     V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Weld (unless ``weld`` is False: tetwild's split vertices must stay apart), drop
-    duplicate/null faces and unreferenced vertices, cut non-manifold edges and
+    """Weld (unless ``weld`` is False: tetwild's split vertices must stay apart), remove
+    internal walls (:func:`cancel_opposite_faces`), drop duplicate/null faces and unreferenced vertices, cut non-manifold edges and
     vertices, close holes of up to ``cfg.max_hole_edges`` edges, orient coherently."""
     import pymeshlab
 
@@ -188,6 +223,12 @@ def _pymeshlab_clean(
         ms.meshing_merge_close_vertices(
             threshold=pymeshlab.PercentageValue(100.0 * cfg.merge_tolerance)
         )
+    welded = ms.current_mesh()
+    kept, cancelled = cancel_opposite_faces(welded.face_matrix().astype(np.int64))
+    if cancelled:
+        log.info("removed %d coincident faces wound opposite ways (internal walls)", cancelled)
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=welded.vertex_matrix().copy(),
+                                   face_matrix=kept.astype(np.int32)))
     ms.meshing_remove_duplicate_faces()
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()

@@ -23,8 +23,9 @@ stage converts to world units, float16 node values and quantized bricks):
 
 With ``shell_thickness_voxels = t > 0`` (``sdf.open_surfaces: shell`` on a mesh that repair
 kept open) the field is ``|unsigned distance| − t/2``: the surface, sheet or not, becomes a
-solid ``t`` voxels thick. The native engine bakes with the band widened by ``t/2`` and takes
-``|v| − t/2`` of every value it returns (:func:`shell_of`).
+solid ``t`` voxels thick. A shell needs no sign: the native engine bakes the mesh together with
+its reverse (every face twice, once each way; :func:`unsigned_mesh`), with the band widened by
+``t/2``, and takes ``|v| − t/2`` of every value it returns (:func:`shell_of`).
 """
 
 from __future__ import annotations
@@ -538,6 +539,19 @@ def estimate_memory_mb(n_faces: int, resolution: int, area: float = 6.0, band_vo
     return (nb * per_brick + nodes + mesh + base) / 1e6
 
 
+def unsigned_mesh(F: np.ndarray) -> np.ndarray:
+    """F (m, 3) and its reverse, (2m, 3): what the native kernel bakes for a shell.
+
+    Every edge is then used equally often each way, so the kernel takes the mesh for closed,
+    and the two copies' winding numbers cancel exactly (their crossings along every lattice
+    line, and the tree's dipoles): w = 0 everywhere, every sign comes from the crossing walk
+    with no tree query per sample, and ``|v|`` is the unsigned distance. A sheet's sign
+    otherwise falls back to the tree at every sample of every brick (w ≈ ½ on both sides):
+    the bench's wavy sheet (12.8 k faces, 128³) took 11.3 s of signs, 0.19 s in all this way.
+    """
+    return np.ascontiguousarray(np.concatenate([F, F[:, ::-1]]))
+
+
 def shell_of(sparse: SparseSdf, half_voxels: float, band_voxels: float) -> SparseSdf:
     """The shell ``|d| − t/2`` (``half_voxels`` = t/2) of a grid baked with the band widened by
     ``half_voxels``; ``band_voxels`` is the shell's own band (the baked one less ``half_voxels``).
@@ -597,7 +611,8 @@ def compute_sdf(V: np.ndarray, F: np.ndarray, cfg: Any, progress: Progress | Non
     half = 0.5 * float(shell_thickness_voxels)
     band = float(cfg.band_voxels) + half  # the band baked: a shell's band widened by t/2
     area = surface_area(V, F)
-    est = estimate_memory_mb(len(F), N, area, band, workers, engine)
+    baked_faces = 2 * len(F) if half > 0 and engine == "native" else len(F)  # unsigned_mesh
+    est = estimate_memory_mb(baked_faces, N, area, band, workers, engine)
     if est > cfg.mem_budget_mb:
         raise BakeError(path, "sdf",
                         f"estimated {est:.0f} MB exceeds the memory budget {cfg.mem_budget_mb} MB "
@@ -607,9 +622,11 @@ def compute_sdf(V: np.ndarray, F: np.ndarray, cfg: Any, progress: Progress | Non
              path, len(F), N, engine, workers, est)
     t0 = time.perf_counter()
     if engine == "native":
-        sparse = _bake_native(V, F, cfg, workers, progress, path, band)
         if half > 0:
-            sparse = shell_of(sparse, half, cfg.band_voxels)
+            sparse = shell_of(_bake_native(V, unsigned_mesh(F), cfg, workers, progress, path, band),
+                              half, cfg.band_voxels)
+        else:
+            sparse = _bake_native(V, F, cfg, workers, progress, path, band)
     else:
         with MeshOracle(V, F, workers=workers, progress=progress) as oracle:
             field: Callable[[np.ndarray], np.ndarray] = oracle

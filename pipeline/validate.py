@@ -388,16 +388,41 @@ def distance_to_zero_set(grid: Any, zero: np.ndarray, points: np.ndarray, steps:
     return np.minimum(nearest, newton)
 
 
+CLEAR_INSIDE = 0.8  # a winding number above this is clearly inside (the repair stage's threshold)
+INSIDE_OFFSET_VOXELS = 0.5  # inside_solid probes this far off each side of a surface point
+
+
+def inside_solid(points: np.ndarray, normals: np.ndarray, V: np.ndarray, F: np.ndarray,
+                 offset: float) -> np.ndarray:
+    """Which of the surface points (n, 3) of V, F (world) lie inside the solid the mesh bounds,
+    (n,) bool: the mesh's own winding number (libigl's fast one, ~1e-3 off) is clearly more
+    than ½ (> 0.8) on both sides, at ``p ± offset · normal`` (``normals`` (n, 3) unit, world).
+
+    Such a point is no part of the solid's boundary: a face of one component inside another
+    (interpenetrating parts: w = 1 and 2 on its sides), or an internal double wall (w = 1 and 1).
+    A point of the boundary has w ≈ 0 on its outer side — also next to a hole (w < ½ off the
+    cap) and on a flipped face (w = 1 outside, 0 inside) — and a sheet w ≈ ½ on both sides."""
+    import igl
+
+    V = np.ascontiguousarray(V, np.float64)
+    F = np.ascontiguousarray(F, np.int64)
+    P = np.ascontiguousarray(np.concatenate([points + offset * normals, points - offset * normals]))
+    w = np.asarray(igl.fast_winding_number(V, F, P), dtype=np.float64).reshape(2, -1)
+    return np.all(w > CLEAR_INSIDE, axis=0)
+
+
 def zero_set_hausdorff(grid: Any, V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator,
                        zero: np.ndarray | None = None) -> dict[str, Any]:
     """Sampled two-sided Hausdorff distance between the grid's zero set and the surface V
     (world), F — the original triangles, before repair. ``zero_to_mesh``: over ``n`` of the
     zero-set points (:func:`zero_set_points`), libigl's exact distance to the mesh;
-    ``mesh_to_zero``: over ``n`` area-uniform points of the mesh, :func:`distance_to_zero_set`.
+    ``mesh_to_zero``: over ``n`` area-uniform points of the mesh, :func:`distance_to_zero_set`,
+    leaving out the ``mesh_points_inside`` points that lie inside the solid
+    (:func:`inside_solid`, half a voxel off each side): a face of one part inside another, or an
+    internal wall, is not on the solid's boundary, and no sign could put the zero set there.
     World units, and ``*_voxels``. A hole that the winding number closes adds about its radius
-    to ``zero_to_mesh`` (the cap lies across the hole); a face inside the solid (an internal
-    wall) adds its distance to the zero set to ``mesh_to_zero``; a shell's zero set lies
-    ``t/2`` off the mesh."""
+    to ``zero_to_mesh`` (the cap lies across the hole); a shell's zero set lies ``t/2`` off the
+    mesh."""
     import igl
 
     h = float(grid.voxel_size)
@@ -408,12 +433,15 @@ def zero_set_hausdorff(grid: Any, V: np.ndarray, F: np.ndarray, n: int, rng: np.
     d2, _, _ = igl.point_mesh_squared_distance(pick, np.ascontiguousarray(V, np.float64),
                                                np.ascontiguousarray(F, np.int64))
     z2m = np.sqrt(np.maximum(d2, 0.0))
-    m2z = distance_to_zero_set(grid, zero, sample_surface(V, F, n, rng)[0])
-    out = {"zero_set_points": int(len(zero)),
+    on, normal = sample_surface(V, F, n, rng)
+    inside = inside_solid(on, normal, V, F, INSIDE_OFFSET_VOXELS * h)
+    m2z = distance_to_zero_set(grid, zero, on[~inside]) if (~inside).any() else np.zeros(1)
+    out = {"zero_set_points": int(len(zero)), "mesh_points": int(n), "mesh_points_inside": int(inside.sum()),
            "zero_to_mesh": float(z2m.max()), "mesh_to_zero": float(m2z.max()),
            "mean_zero_to_mesh": float(z2m.mean()), "mean_mesh_to_zero": float(m2z.mean())}
     out["hausdorff"] = max(out["zero_to_mesh"], out["mesh_to_zero"])
-    out.update({f"{k}_voxels": v / h for k, v in list(out.items()) if k != "zero_set_points"})
+    lengths = ("zero_to_mesh", "mesh_to_zero", "mean_zero_to_mesh", "mean_mesh_to_zero", "hausdorff")
+    out.update({f"{k}_voxels": out[k] / h for k in lengths})
     return out
 
 
