@@ -38,7 +38,15 @@ HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 sys.path.insert(0, str(HERE.parent / "tests"))
 
-from meshes import box_mesh, icosphere, triangle_soup  # noqa: E402
+from meshes import (  # noqa: E402
+    box_mesh,
+    double_wall,
+    flip_patches,
+    icosphere,
+    punch_holes,
+    triangle_soup,
+    wavy_sheet,
+)
 
 PADDING = 0.05  # repair.padding's default: the mesh's longest side spans 0.9 of the cube
 HOLE_DIAMETERS = (1, 2, 3, 4, 5, 6)  # voxels
@@ -56,52 +64,6 @@ def voxel_world(V: np.ndarray, resolution: int) -> float:
     return float((V.max(axis=0) - V.min(axis=0)).max()) / (1 - 2 * PADDING) / resolution
 
 
-def punch_holes(V, F, voxel, rng) -> tuple[np.ndarray, np.ndarray]:
-    """Remove the faces whose centroid lies within d/2 of a random vertex, for each diameter d
-    of HOLE_DIAMETERS (voxels); the centres are spread apart."""
-    centroid = V[F].mean(axis=1)
-    keep = np.ones(len(F), bool)
-    centres = []
-    while len(centres) < len(HOLE_DIAMETERS):
-        c = V[rng.integers(len(V))]
-        if all(np.linalg.norm(c - o) > 20 * voxel for o in centres):
-            centres.append(c)
-    for c, d in zip(centres, HOLE_DIAMETERS, strict=True):
-        keep &= np.linalg.norm(centroid - c, axis=1) > d / 2 * voxel
-    return V, F[keep]
-
-
-def flip_patches(V, F, fraction, voxel, rng) -> tuple[np.ndarray, np.ndarray]:
-    """Flip the faces within 4 voxels of random centres until ``fraction`` of them are flipped."""
-    centroid = V[F].mean(axis=1)
-    flip = np.zeros(len(F), bool)
-    while flip.mean() < fraction:
-        c = centroid[rng.integers(len(F))]
-        flip |= np.linalg.norm(centroid - c, axis=1) < 4 * voxel
-    F = F.copy()
-    F[flip] = F[flip][:, ::-1]
-    return V, F
-
-
-def double_wall() -> tuple[np.ndarray, np.ndarray]:
-    """Two closed unit boxes side by side: the face x = 1 twice, once each way."""
-    Va, Fa = box_mesh((0, 0, 0), (1, 1, 1))
-    Vb, Fb = box_mesh((1, 0, 0), (2, 1, 1))
-    V = np.vstack([Va, Vb])
-    U, inverse = np.unique(V, axis=0, return_inverse=True)
-    return U, inverse.reshape(-1)[np.vstack([Fa, Fb + len(Va)])]
-
-
-def wavy_sheet(n: int = 80) -> tuple[np.ndarray, np.ndarray]:
-    """An open sheet over [0, 1]², z = 0.08 sin(2πx) cos(πy): n² quads, 2 n² triangles."""
-    x, y = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1), indexing="ij")
-    V = np.c_[x.ravel(), y.ravel(), 0.08 * np.sin(2 * np.pi * x.ravel()) * np.cos(np.pi * y.ravel())]
-    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    a = (i * (n + 1) + j).ravel()
-    F = np.concatenate([np.c_[a, a + n + 1, a + n + 2], np.c_[a, a + n + 2, a + 1]])
-    return V, F
-
-
 def cases(resolution: int) -> dict[str, tuple[np.ndarray, np.ndarray, dict, tuple[np.ndarray, np.ndarray]]]:
     """name → (V, F) damaged, config overrides, (V, F) intact: the mesh before the damage,
     the reference of the solid the damaged one stands for."""
@@ -116,10 +78,10 @@ def cases(resolution: int) -> dict[str, tuple[np.ndarray, np.ndarray, dict, tupl
     two = (np.vstack([Va, Vb]), np.vstack([Fa, Fb + len(Va)]))
     sheet = wavy_sheet()
     return {
-        "sphere_holes": (*punch_holes(*sphere, vs, rng), {"repair": holes}, sphere),
-        "bunny_holes": (*punch_holes(*bun, vb, rng), {"repair": holes}, bun),
-        "sphere_flipped": (*flip_patches(*sphere5, 0.2, vs, rng), {}, sphere5),
-        "bunny_flipped": (*flip_patches(*bun, 0.2, vb, rng), {}, bun),
+        "sphere_holes": (*punch_holes(*sphere, HOLE_DIAMETERS, vs, rng), {"repair": holes}, sphere),
+        "bunny_holes": (*punch_holes(*bun, HOLE_DIAMETERS, vb, rng), {"repair": holes}, bun),
+        "sphere_flipped": (*flip_patches(*sphere5, 0.2, 4 * vs, rng), {}, sphere5),
+        "bunny_flipped": (*flip_patches(*bun, 0.2, 4 * vb, rng), {}, bun),
         "interpenetrating": (*two, {}, two),
         "bunny_soup": (*triangle_soup(*bun), {}, bun),
         "double_wall": (*double_wall(), {}, box_mesh((0, 0, 0), (2, 1, 1))),

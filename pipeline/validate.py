@@ -257,7 +257,9 @@ def field_check(
     Half of ``cfg.samples`` points are uniform in the box ``[box_lo, box_hi]``, half on the surface
     offset along the face normal by U(−band − shell_half, band + shell_half). All distances
     world units; errors reported in voxels. Conservativeness tolerance:
-    ``cfg.max_field_error_voxels`` voxels.
+    ``cfg.max_field_error_voxels`` voxels. Reported apart as ``*_open``, not judged: points where
+    the winding number is ambiguous (a hole's cap and rim), and in a shell the points within
+    half a voxel of the sheet (the kink of ``|d|``).
     """
 
     n_uniform = cfg.samples // 2
@@ -274,8 +276,15 @@ def field_check(
     # the sign closes it with), the signed field jumps from +d to −d: trilinear samples cannot
     # follow a jump, and the interpolated sign flips within a voxel of the cap, not on it. Those
     # points are reported apart (``*_open``), not judged. A closed mesh has none.
-    w = np.zeros(len(points)) if shell_half > 0 else _winding(points, V, F)
-    open_ = (w > 0.2) & (w < 0.8)
+    # A shell's field |d| − t/2 has a V-shaped kink on the sheet, deep inside the solid, which
+    # trilinear samples cut: at e voxels from a sheet that crosses the cell, the interpolated |d|
+    # exceeds e by up to (1 − e)²/2 — half a voxel on the sheet, 1/8 at e = ½, 1/32 on the zero
+    # set at the default t/2 = 0.75. Points within min(h/2, t/2) of the sheet are reported apart.
+    if shell_half > 0:
+        open_ = true + shell_half < min(0.5 * h, shell_half)
+    else:
+        w = _winding(points, V, F)
+        open_ = (w > 0.2) & (w < 0.8)
     in_band = (np.abs(true) <= band) & ~open_
     err = np.abs(stored[in_band] - true[in_band]) / h
     open_band = (np.abs(true) <= band) & open_

@@ -110,6 +110,53 @@ def flat_square() -> tuple[np.ndarray, np.ndarray]:
     return V, np.array([[0, 1, 2], [0, 2, 3]], np.int64)
 
 
+def punch_holes(V, F, diameters, unit: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Remove the faces whose centroid lies within d/2 · ``unit`` of a random vertex, for each
+    diameter d of ``diameters``; the centres are more than 20 ``unit`` apart."""
+    centroid = V[F].mean(axis=1)
+    keep = np.ones(len(F), bool)
+    centres = []
+    while len(centres) < len(diameters):
+        c = V[rng.integers(len(V))]
+        if all(np.linalg.norm(c - o) > 20 * unit for o in centres):
+            centres.append(c)
+    for c, d in zip(centres, diameters, strict=True):
+        keep &= np.linalg.norm(centroid - c, axis=1) > d / 2 * unit
+    return V, F[keep]
+
+
+def flip_patches(V, F, fraction: float, radius: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Flip the faces within ``radius`` of random face centroids until ``fraction`` of them are."""
+    centroid = V[F].mean(axis=1)
+    flip = np.zeros(len(F), bool)
+    while flip.mean() < fraction:
+        c = centroid[rng.integers(len(F))]
+        flip |= np.linalg.norm(centroid - c, axis=1) < radius
+    F = F.copy()
+    F[flip] = F[flip][:, ::-1]
+    return V, F
+
+
+def double_wall() -> tuple[np.ndarray, np.ndarray]:
+    """Two closed unit boxes side by side, welded: the face x = 1 twice, once each way (an
+    internal wall of zero thickness); the solid is the box [0, 2] × [0, 1]²."""
+    Va, Fa = box_mesh((0, 0, 0), (1, 1, 1))
+    Vb, Fb = box_mesh((1, 0, 0), (2, 1, 1))
+    V = np.vstack([Va, Vb])
+    U, inverse = np.unique(V, axis=0, return_inverse=True)
+    return U, inverse.reshape(-1)[np.vstack([Fa, Fb + len(Va)])]
+
+
+def wavy_sheet(n: int = 80) -> tuple[np.ndarray, np.ndarray]:
+    """An open sheet over [0, 1]², z = 0.08 sin(2πx) cos(πy): n² quads, 2 n² triangles."""
+    x, y = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1), indexing="ij")
+    V = np.c_[x.ravel(), y.ravel(), 0.08 * np.sin(2 * np.pi * x.ravel()) * np.cos(np.pi * y.ravel())]
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    a = (i * (n + 1) + j).ravel()
+    F = np.concatenate([np.c_[a, a + n + 1, a + n + 2], np.c_[a, a + n + 2, a + 1]])
+    return V, F
+
+
 def write_obj(path, V: np.ndarray, F: np.ndarray):
     """Write V (n, 3), F (m, 3) as a plain OBJ (1-based faces); returns ``path``."""
     path.write_bytes(obj_bytes(V, F))

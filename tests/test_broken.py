@@ -8,14 +8,26 @@ import json
 
 import numpy as np
 import pytest
-from meshes import flat_square, icosphere, open_box, sphere_with_hole, write_obj
+from meshes import (
+    box_mesh,
+    double_wall,
+    flat_square,
+    flip_patches,
+    icosphere,
+    open_box,
+    punch_holes,
+    sphere_with_hole,
+    triangle_soup,
+    wavy_sheet,
+    write_obj,
+)
 
 from sdfbake.pipeline import validate as val
 from sdfbake.pipeline.config import RepairConfig, SdfConfig, ValidateConfig, _merge, load_config
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.freshness import stage_section
-from sdfbake.pipeline.repair import repair, repair_file, winding_ambiguity
-from sdfbake.pipeline.sdf import compute_sdf
+from sdfbake.pipeline.repair import cancel_opposite_faces, repair, repair_file, winding_ambiguity
+from sdfbake.pipeline.sdf import compute_sdf, unsigned_mesh
 from sdfbake.pipeline.stages import run_chain
 
 OPEN = RepairConfig(max_hole_edges=0)  # cleaning leaves every hole open
@@ -104,6 +116,166 @@ def test_shell_of_a_square_against_its_closed_form(engine):
     assert ((v < 0) == (d < 0))[np.abs(d) > 0.5].all()
 
 
+# ---- each damaged case against its intact source (64³) -----------------------------------------
+#
+# The bench's cases (bench/bench_repair.py), smaller: the damaged mesh is repaired and baked as the
+# pipeline does; the grid (world frame) is measured against the mesh *before* the damage.
+
+N = 64
+PAD = 0.05  # repair.padding's default
+
+
+def _voxel(V):
+    """One voxel at N³ in the mesh's own units, once repair fits it into the cube."""
+    return float((V.max(axis=0) - V.min(axis=0)).max()) / (1 - 2 * PAD) / N
+
+
+def _bake_world(V, F, tmp_path, overrides=None):
+    """Repair (the config's defaults, ``overrides`` merged), bake at N³ and quantize to a 16-bit
+    grid in the world frame: (grid, repaired faces, report)."""
+    from sdfbake.pipeline.grid import load_grid
+    from sdfbake.pipeline.tile import quantize, write_grid
+
+    cfg = load_config(None, _merge({"sdf": {"resolution": N, "workers": 1}}, overrides or {}))
+    V2, F2, rep = repair(V, F, cfg.repair, "case", cfg.sdf.open_surfaces)
+    shell = cfg.sdf.shell_thickness_voxels if rep.path == "open" else 0.0
+    sparse = compute_sdf(V2, F2, cfg.sdf, shell_thickness_voxels=shell)
+    tensors, meta, _ = quantize(sparse, 16, np.asarray(rep.world_from_canonical))
+    write_grid(tmp_path / "g.safetensors", tensors, meta)
+    return load_grid(tmp_path / "g.safetensors"), F2, rep
+
+
+def _sign_errors(grid, V, F, shell_voxels=0.0):
+    """(errors, points): the grid's side against the mesh V, F's (w > ½; a shell's |d| < t/2)
+    at points 1.5 and 3 voxels off its surface and uniform in the box, more than a voxel from it."""
+    import igl
+
+    h = grid.voxel_size
+    rng = np.random.default_rng(1)
+    on, normal = val.sample_surface(V, F, 5000, rng)
+    lo, hi = grid.bounds
+    P = np.vstack([on + s * k * h * normal for s in (-1, 1) for k in (1.5, 3.0)]
+                  + [lo + rng.random((10000, 3)) * (hi - lo)])
+    d = np.sqrt(igl.point_mesh_squared_distance(P, V, F)[0])
+    if shell_voxels:
+        inside = d < shell_voxels / 2 * h
+    else:
+        inside = igl.winding_number(np.asarray(V, np.float64), np.asarray(F, np.int64), P) > 0.5
+    judged = (d > h) & np.all((P >= lo) & (P <= hi), axis=1)
+    return int(((grid.sample(P) < 0) != inside)[judged].sum()), int(judged.sum())
+
+
+def _hausdorff(grid, V, F):
+    return val.zero_set_hausdorff(grid, V, F, 5000, np.random.default_rng(0))
+
+
+def test_holes_take_the_winding_path_and_close_on_the_intact_surface(tmp_path):
+    """Holes 1–6 voxels across: every face kept, the zero set within a voxel of the sphere before
+    the holes (the caps' sagitta is r²/2R, a tenth of a voxel) and about a hole's radius from the
+    damaged triangles; no sign error against the intact sphere."""
+    intact = icosphere(5)
+    V, F = punch_holes(*intact, (1, 2, 3, 4, 5, 6), _voxel(intact[0]), np.random.default_rng(18))
+    assert len(F) < len(intact[1])
+    grid, F2, rep = _bake_world(V, F, tmp_path, {"repair": {"max_hole_edges": 0}})
+    assert rep.path == "winding" and len(F2) == len(F)
+    to_intact, to_input = _hausdorff(grid, *intact), _hausdorff(grid, V, F)
+    assert to_intact["hausdorff_voxels"] < 1.0
+    assert to_input["mesh_to_zero_voxels"] < 0.5 and 1.0 < to_input["zero_to_mesh_voxels"] < 4.0
+    assert _sign_errors(grid, *intact)[0] == 0
+
+
+def test_flipped_patches_are_reoriented(tmp_path):
+    """20 % of the faces flipped in patches: cleaning orients them back (the damaged mesh's own
+    winding number is ~0 behind a patch and 1 in front of it: no reference for the sign)."""
+    intact = icosphere(4)
+    V, F = flip_patches(*intact, 0.2, 4 * _voxel(intact[0]), np.random.default_rng(18))
+    grid, F2, rep = _bake_world(V, F, tmp_path)
+    assert rep.path == "clean" and len(F2) == len(F) and rep.after["orientation_consistent"]
+    errors, points = _sign_errors(grid, *intact)
+    assert errors == 0 and points > 20000
+    assert _hausdorff(grid, *intact)["hausdorff_voxels"] < 0.5
+    assert _sign_errors(grid, V, F)[0] > 100  # the damaged mesh's own sign is wrong behind patches
+
+
+def test_soup_is_welded(tmp_path):
+    intact = icosphere(4)
+    grid, F2, rep = _bake_world(*triangle_soup(*intact), tmp_path)
+    assert rep.path == "clean" and len(F2) == len(intact[1]) and rep.after["vertices"] == len(intact[0])
+    assert _sign_errors(grid, *intact)[0] == 0 and _hausdorff(grid, *intact)["hausdorff_voxels"] < 0.5
+
+
+def test_inside_solid_finds_the_faces_of_one_sphere_inside_the_other():
+    Va, Fa = icosphere(4)
+    Vb, Fb = icosphere(4, center=(0.8, 0.3, 0.0))
+    V, F = np.vstack([Va, Vb]), np.vstack([Fa, Fb + len(Va)])
+    on, normal = val.sample_surface(V, F, 4000, np.random.default_rng(0))
+    inside = val.inside_solid(on, normal, V, F, 0.01)
+    da, db = np.linalg.norm(on, axis=1), np.linalg.norm(on - [0.8, 0.3, 0.0], axis=1)
+    in_other = (da < 0.99) | (db < 0.99)  # well inside the other sphere
+    on_hull = (da > 1.01) | (db > 1.01)  # well outside the other sphere: on the union's boundary
+    assert inside[in_other].all() and not inside[on_hull].any()
+
+
+def test_interpenetrating_parts_are_measured_on_the_union(tmp_path):
+    """Two overlapping closed spheres: clean, signed as their union (w = 2 in the overlap counts
+    as inside). The faces of one inside the other are not on the union's zero set; the
+    Hausdorff distance to the input leaves them out and counts them."""
+    Va, Fa = icosphere(4)
+    Vb, Fb = icosphere(4, center=(0.8, 0.3, 0.0))
+    V, F = np.vstack([Va, Vb]), np.vstack([Fa, Fb + len(Va)])
+    grid, F2, rep = _bake_world(V, F, tmp_path)
+    assert rep.path == "clean" and len(F2) == len(F)
+    hd = _hausdorff(grid, V, F)
+    assert hd["hausdorff_voxels"] < 1.0
+    assert 0.1 < hd["mesh_points_inside"] / hd["mesh_points"] < 0.4  # ~30 % of the area is inside
+    assert _sign_errors(grid, V, F)[0] == 0
+
+
+def test_cancel_opposite_faces():
+    F = np.array([[0, 1, 2], [1, 0, 2], [2, 1, 0], [3, 4, 5], [3, 4, 5], [4, 5, 3], [5, 4, 3]])
+    kept, removed = cancel_opposite_faces(F)
+    # (0 1 2) once one way, twice the other: one pair cancels; (3 4 5) three times one way,
+    # once the other: one pair cancels, two copies stay for the duplicate filter
+    assert removed == 4 and len(kept) == 3
+    assert sorted(map(tuple, np.sort(kept, axis=1))) == [(0, 1, 2), (3, 4, 5), (3, 4, 5)]
+    assert cancel_opposite_faces(box_mesh()[1])[1] == 0
+
+
+def test_double_wall_becomes_the_union_box(tmp_path):
+    """Two boxes glued face to face: the shared face, once each way, is an internal wall.
+    Cleaning removes both copies (not one, which left the wall inside and a mesh 20 voxels off):
+    the 2 × 1 × 1 box, closed, with the intact box's own error at its corners."""
+    V, F = double_wall()
+    grid, F2, rep = _bake_world(V, F, tmp_path)
+    assert rep.path == "clean" and len(F2) == 20
+    assert rep.after["watertight"] and rep.after["components"] == 1
+    assert rep.after["volume"] / rep.scale**3 == pytest.approx(2.0)
+    intact = box_mesh((0, 0, 0), (2, 1, 1))
+    assert _sign_errors(grid, *intact)[0] == 0
+    assert _hausdorff(grid, *intact)["hausdorff_voxels"] < 1.0  # trilinear at the corners
+    hd = _hausdorff(grid, V, F)
+    assert hd["hausdorff_voxels"] < 1.0 and hd["mesh_points_inside"] > 0.1 * hd["mesh_points"]
+
+
+def test_open_sheet_shell_needs_no_sign_queries(tmp_path):
+    """A wavy sheet as a shell: baked as the sheet and its reverse, no winding-number query per
+    sample, the same unsigned distances as the signed bake, every sign against |d| − t/2 right."""
+    from sdfbake.renderer import _core
+
+    V, F = wavy_sheet(60)  # a rim of 240 edges: more than repair.max_hole_edges, left open
+    V2, F2, rep = repair(V, F, RepairConfig(), "sheet", open_surfaces="shell")
+    assert rep.path == "open" and len(F2) == len(F)
+    signed = _core.bake_sdf(V2, F2, N, 3.75, 8.0, 1)
+    both = _core.bake_sdf(V2, unsigned_mesh(F2), N, 3.75, 8.0, 1)
+    assert signed["stats"]["sample_queries"] > 0 and both["stats"]["sample_queries"] == 0
+    assert both["stats"]["boundary_edges"] == 0 and (both["brick_values"] >= 0).all()
+    assert np.array_equal(signed["brick_coord"], both["brick_coord"])
+    assert np.abs(np.abs(signed["brick_values"]) - both["brick_values"]).max() < 1e-5 / N  # float32 rounding
+    grid, _, _ = _bake_world(V, F, tmp_path, {"sdf": {"open_surfaces": "shell"}})
+    assert _sign_errors(grid, V, F, 1.5)[0] == 0
+    assert _hausdorff(grid, V, F)["hausdorff_voxels"] < 0.75 + 0.5  # t/2 off the sheet
+
+
 # ---- validation pieces -------------------------------------------------------------------------
 
 
@@ -152,23 +324,43 @@ def test_zero_set_of_a_holey_sphere_against_the_original(tmp_path):
 BASE = {"sdf": {"resolution": 64}, "render": {"frames": 3, "size": 96}, "tile": {"vdb": False}}
 
 
-@pytest.mark.parametrize("case", ["flat_square", "open_box", "holey_sphere"])
+def _interpenetrating():
+    Va, Fa = icosphere(3)
+    Vb, Fb = icosphere(3, center=(0.8, 0.3, 0.0))
+    return np.vstack([Va, Vb]), np.vstack([Fa, Fb + len(Va)])
+
+
+CHAIN_CASES = {  # mesh, repair path, shell
+    "flat_square": (flat_square, "open", True),
+    "open_box": (open_box, "open", True),
+    "wavy_sheet": (lambda: wavy_sheet(60), "open", True),
+    "holey_sphere": (small_hole_sphere, "winding", False),
+    "interpenetrating": (_interpenetrating, "clean", False),
+    "double_wall": (double_wall, "clean", False),
+}
+
+
+@pytest.mark.parametrize("case", list(CHAIN_CASES))
 def test_broken_meshes_bake_render_and_validate(case, tmp_path):
-    V, F = {"flat_square": flat_square, "open_box": open_box, "holey_sphere": small_hole_sphere}[case]()
+    mesh, path, shell = CHAIN_CASES[case]
+    V, F = mesh()
     extra = {"repair": {"max_hole_edges": 0}}  # pymeshlab would close the box's and the sphere's hole
-    if case != "holey_sphere":
+    if shell:
         extra["sdf"] = {"open_surfaces": "shell"}
     config = load_config(None, _merge(BASE, extra)).to_dict()
     src = write_obj(tmp_path / f"{case}.obj", V, F)
     status = run_chain(case, str(src), tmp_path / case, config, "validate", 2)
     assert status["status"] == "ok", (tmp_path / case / "error.json").read_text()
     d = tmp_path / case
-    repair_path = json.loads((d / "repair.json").read_text())["report"]["path"]
-    assert repair_path == ("winding" if case == "holey_sphere" else "open")
+    assert json.loads((d / "repair.json").read_text())["report"]["path"] == path
     v = json.loads((d / "validation.json").read_text())
     assert v["passed"], v["reasons"]
-    assert v["shell_thickness_voxels"] == (0.0 if case == "holey_sphere" else 1.5)
+    assert v["shell_thickness_voxels"] == (1.5 if shell else 0.0)
     assert v["original_hausdorff"]["mesh_to_zero_voxels"] < 1.0
+    inside = v["original_hausdorff"]["mesh_points_inside"]
+    assert (inside > 0) == (case in ("interpenetrating", "double_wall"))  # faces inside the solid
+    if not shell and case != "holey_sphere":
+        assert v["original_hausdorff_voxels"] < 1.0
     from sdfbake.pipeline.workflow import summary_row
 
     assert float(summary_row(case, src, d)["original_hausdorff_voxels"]) == pytest.approx(
