@@ -6,7 +6,9 @@ Pure core: :func:`mesh_stats`, :func:`winding_ambiguity`,
 :func:`repair_file` (file → ``repaired.ply`` + ``repair.json``). The paths, cheapest first
 (``RepairReport.path``):
 
-- ``clean``: pymeshlab cleaning gives a watertight, manifold, outward-oriented surface.
+- ``clean``: pymeshlab cleaning gives a watertight, manifold, outward-oriented surface. Before
+  it, faces on the same three vertices wound opposite ways (an internal wall between two solids
+  glued face to face) are removed in pairs (:func:`cancel_opposite_faces`).
 - ``winding``: cleaning leaves boundary edges (holes, rims, non-manifold cuts), but the
   generalized winding number of the cleaned mesh separates inside from outside clearly: at
   least ``repair.winding_min_clear`` of the probe points ``repair.winding_probe_distance`` off
@@ -164,6 +166,7 @@ class RepairReport:
     world_from_canonical: list[list[float]]
     after_clean: dict[str, Any] | None = None  # when tetwild ran: what cleaning alone gave
     flipped_components: int = 0
+    internal_wall_faces: int = 0  # faces removed in coincident opposite pairs (cancel_opposite_faces)
     timings: dict[str, float] = field(default_factory=dict)  # seconds
     winding: dict[str, Any] | None = None  # the ambiguity measured (winding_ambiguity), if it ran
 
@@ -210,11 +213,14 @@ def cancel_opposite_faces(F: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def _pymeshlab_clean(
-    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True,
+    counts: dict[str, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weld (unless ``weld`` is False: tetwild's split vertices must stay apart), remove
-    internal walls (:func:`cancel_opposite_faces`), drop duplicate/null faces and unreferenced vertices, cut non-manifold edges and
-    vertices, close holes of up to ``cfg.max_hole_edges`` edges, orient coherently."""
+    internal walls (:func:`cancel_opposite_faces`), drop duplicate/null faces and unreferenced
+    vertices, cut non-manifold edges and vertices, close holes of up to ``cfg.max_hole_edges``
+    edges, orient coherently (patches of flipped faces are turned back). ``counts`` gets
+    ``internal_wall_faces``: the faces removed in opposite pairs."""
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
@@ -225,6 +231,8 @@ def _pymeshlab_clean(
         )
     welded = ms.current_mesh()
     kept, cancelled = cancel_opposite_faces(welded.face_matrix().astype(np.int64))
+    if counts is not None:
+        counts["internal_wall_faces"] = cancelled
     if cancelled:
         log.info("removed %d coincident faces wound opposite ways (internal walls)", cancelled)
         ms.add_mesh(pymeshlab.Mesh(vertex_matrix=welded.vertex_matrix().copy(),
@@ -414,9 +422,10 @@ def _is_flat(V: np.ndarray) -> bool:
 
 
 def _clean_and_orient(
-    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True,
+    counts: dict[str, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    V2, F2 = _pymeshlab_clean(V, F, cfg, weld)
+    V2, F2 = _pymeshlab_clean(V, F, cfg, weld, counts)
     F2, flipped = orient_outward(V2, F2)
     return V2, F2, flipped
 
@@ -474,12 +483,16 @@ def repair(
     timings: dict[str, float] = {"stats_s": time.perf_counter() - t0}
 
     t = time.perf_counter()
-    V2, F2, flipped = _clean_and_orient(Vc, F, cfg)
+    counts: dict[str, int] = {}
+    V2, F2, flipped = _clean_and_orient(Vc, F, cfg, counts=counts)
     timings["clean_s"] = time.perf_counter() - t
     after = mesh_stats(V2, F2)
+    walls = counts.get("internal_wall_faces", 0)
     route, reason, after_clean, winding = (
         "clean", "pymeshlab cleaning gave a closed, oriented manifold", None, None,
     )  # fmt: skip
+    if walls:
+        reason += f" ({walls} faces of internal walls removed: coincident pairs wound opposite ways)"
     if flat:
         route, reason = "open", "flat: all vertices lie in one plane or line; baked as a shell"
         V2, F2, flipped = _clean_open(Vc, F, cfg, timings)
@@ -524,7 +537,7 @@ def repair(
         path=route, reason=reason, before=before, after=after, after_clean=after_clean,
         scale=float(scale), translation=[float(x) for x in translation],
         world_from_canonical=world_from_canonical(scale, translation).tolist(),
-        flipped_components=flipped, timings=timings, winding=winding,
+        flipped_components=flipped, internal_wall_faces=walls, timings=timings, winding=winding,
     )  # fmt: skip
     log.info("%s: repaired via %s in %.2fs: %d → %d faces", path, route, timings["total_s"],
              len(F), len(F2))  # fmt: skip

@@ -15,9 +15,12 @@ Two families of checks, both in **world units** (reported in voxels = world / ``
   sampled symmetric Hausdorff distance between the repaired and the original surface (what repair
   moved; reported, not judged), and between the grid's zero set and the original triangles
   (``original_hausdorff``: what a broken mesh became, holes closed by the winding number
-  included; reported, not judged).
+  included; the original's points inside the solid — a part's faces inside another part, an
+  internal wall — are left out of the original → zero set direction and counted; reported, not
+  judged).
 - *Shells* (``sdf.open_surfaces: shell``; ``sdf.json`` says ``shell_thickness_voxels`` = t): the
-  field is compared with ``|unsigned distance| − t/2``, and the renders with the exact offset
+  field is compared with ``|unsigned distance| − t/2`` (not judged within half a voxel of the
+  sheet, where trilinear samples cut the kink of ``|d|``), and the renders with the exact offset
   surface of the mesh at ``t/2`` as triangles (:func:`offset_surface`: the union of each face's
   prism, each edge's cylinder and each vertex's ball).
 

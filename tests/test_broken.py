@@ -247,7 +247,8 @@ def test_double_wall_becomes_the_union_box(tmp_path):
     the 2 × 1 × 1 box, closed, with the intact box's own error at its corners."""
     V, F = double_wall()
     grid, F2, rep = _bake_world(V, F, tmp_path)
-    assert rep.path == "clean" and len(F2) == 20
+    assert rep.path == "clean" and len(F2) == 20 and rep.internal_wall_faces == 4
+    assert "4 faces of internal walls removed" in rep.reason
     assert rep.after["watertight"] and rep.after["components"] == 1
     assert rep.after["volume"] / rep.scale**3 == pytest.approx(2.0)
     intact = box_mesh((0, 0, 0), (2, 1, 1))
