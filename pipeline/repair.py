@@ -214,10 +214,11 @@ def cancel_opposite_faces(F: np.ndarray) -> tuple[np.ndarray, int]:
 
 def _pymeshlab_clean(
     V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True,
-    counts: dict[str, int] | None = None,
+    counts: dict[str, int] | None = None, walls: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weld (unless ``weld`` is False: tetwild's split vertices must stay apart), remove
-    internal walls (:func:`cancel_opposite_faces`), drop duplicate/null faces and unreferenced
+    internal walls (:func:`cancel_opposite_faces`; not with ``walls`` False: a shell keeps one
+    side of a double-sided sheet), drop duplicate/null faces and unreferenced
     vertices, cut non-manifold edges and vertices, close holes of up to ``cfg.max_hole_edges``
     edges, orient coherently (patches of flipped faces are turned back). ``counts`` gets
     ``internal_wall_faces``: the faces removed in opposite pairs."""
@@ -230,7 +231,7 @@ def _pymeshlab_clean(
             threshold=pymeshlab.PercentageValue(100.0 * cfg.merge_tolerance)
         )
     welded = ms.current_mesh()
-    kept, cancelled = cancel_opposite_faces(welded.face_matrix().astype(np.int64))
+    kept, cancelled = cancel_opposite_faces(welded.face_matrix().astype(np.int64)) if walls else (None, 0)
     if counts is not None:
         counts["internal_wall_faces"] = cancelled
     if cancelled:
@@ -423,9 +424,9 @@ def _is_flat(V: np.ndarray) -> bool:
 
 def _clean_and_orient(
     V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True,
-    counts: dict[str, int] | None = None,
+    counts: dict[str, int] | None = None, walls: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    V2, F2 = _pymeshlab_clean(V, F, cfg, weld, counts)
+    V2, F2 = _pymeshlab_clean(V, F, cfg, weld, counts, walls)
     F2, flipped = orient_outward(V2, F2)
     return V2, F2, flipped
 
@@ -434,9 +435,10 @@ def _clean_open(
     V: np.ndarray, F: np.ndarray, cfg: RepairConfig, timings: dict[str, float]
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Cleaning for a shell bake: no hole is closed (a sheet's rim is not a hole; a cap over it
-    would double the sheet)."""
+    would double the sheet), and a sheet given once each way keeps one of its sides (its two
+    would cancel as an internal wall)."""
     t = time.perf_counter()
-    out = _clean_and_orient(V, F, dataclasses.replace(cfg, max_hole_edges=0))
+    out = _clean_and_orient(V, F, dataclasses.replace(cfg, max_hole_edges=0), walls=False)
     timings["clean_open_s"] = time.perf_counter() - t
     return out
 

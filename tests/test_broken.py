@@ -241,6 +241,17 @@ def test_cancel_opposite_faces():
     assert cancel_opposite_faces(box_mesh()[1])[1] == 0
 
 
+def test_double_sided_sheet_is_a_shell_of_one_side():
+    """A wavy sheet given once each way: as a solid it cancels to nothing (refused); as a shell
+    one side stays."""
+    V, F = wavy_sheet(20)
+    two = np.vstack([F, F[:, ::-1]])
+    with pytest.raises(BakeError, match="not watertight after cleaning"):
+        repair(V, two, RepairConfig(tetwild=False), "two-sided.obj")
+    V2, F2, rep = repair(V, two, RepairConfig(), "two-sided.obj", open_surfaces="shell")
+    assert rep.path == "open" and len(F2) == len(F)
+
+
 def test_double_wall_becomes_the_union_box(tmp_path):
     """Two boxes glued face to face: the shared face, once each way, is an internal wall.
     Cleaning removes both copies (not one, which left the wall inside and a mesh 20 voxels off):
