@@ -6,7 +6,9 @@ Pure core: :func:`mesh_stats`, :func:`winding_ambiguity`,
 :func:`repair_file` (file → ``repaired.ply`` + ``repair.json``). The paths, cheapest first
 (``RepairReport.path``):
 
-- ``clean``: pymeshlab cleaning gives a watertight, manifold, outward-oriented surface.
+- ``clean``: pymeshlab cleaning gives a watertight, manifold, outward-oriented surface. Before
+  it, faces on the same three vertices wound opposite ways (an internal wall between two solids
+  glued face to face) are removed in pairs (:func:`cancel_opposite_faces`).
 - ``winding``: cleaning leaves boundary edges (holes, rims, non-manifold cuts), but the
   generalized winding number of the cleaned mesh separates inside from outside clearly: at
   least ``repair.winding_min_clear`` of the probe points ``repair.winding_probe_distance`` off
@@ -179,6 +181,7 @@ class RepairReport:
     world_from_canonical: list[list[float]]
     after_clean: dict[str, Any] | None = None  # when tetwild ran: what cleaning alone gave
     flipped_components: int = 0
+    internal_wall_faces: int = 0  # faces removed in coincident opposite pairs (cancel_opposite_faces)
     timings: dict[str, float] = field(default_factory=dict)  # seconds
     winding: dict[str, Any] | None = None  # the ambiguity measured (winding_ambiguity), if it ran
 
@@ -189,12 +192,51 @@ class RepairReport:
 # --- cleaning -----------------------------------------------------------------------------------
 
 
+def cancel_opposite_faces(F: np.ndarray) -> tuple[np.ndarray, int]:
+    """Remove the pairs of faces of F (m, 3) on the same three vertices wound opposite ways;
+    returns (F (k, 3), number of faces removed).
+
+    Such a pair is a wall of zero thickness — two solids glued face to face, each closed, give
+    their shared face once each way. Its two winding numbers cancel exactly, so removing both
+    leaves the union's boundary, closed and manifold. Removing one of them (pymeshlab's
+    duplicate-face filter does) leaves a wall inside the solid with three faces on each of its
+    edges, which no later filter can turn back into the union. Faces repeated the same way are
+    left to that filter: one copy of them is the surface.
+    """
+    if len(F) == 0:
+        return F, 0
+    key = np.sort(F, axis=1)
+    # +1 when F's cyclic order is an even permutation of the sorted one (a rotation of it)
+    even = np.any([np.all(np.roll(F, r, axis=1) == key, axis=1) for r in range(3)], axis=0)
+    sign = np.where(even, 1, -1)
+    _, group = np.unique(key, axis=0, return_inverse=True)
+    group = group.reshape(-1)
+    order = np.lexsort((sign, group))  # by group, the reversed copies first
+    g, sg = group[order], sign[order]
+    n_neg = np.bincount(group, weights=sign < 0).astype(np.int64)
+    n_pos = np.bincount(group, weights=sign > 0).astype(np.int64)
+    pairs = np.minimum(n_neg, n_pos)
+    start = np.searchsorted(g, np.arange(len(n_neg)))  # first of each group in `order`
+    rank = np.arange(len(F)) - start[g]  # position in the group: reversed copies 0 … n_neg − 1
+    rank_pos = rank - n_neg[g]  # same-way copies 0 … n_pos − 1
+    drop_sorted = np.where(sg < 0, rank < pairs[g], rank_pos < pairs[g])
+    keep = np.ones(len(F), bool)
+    keep[order[drop_sorted]] = False
+    return F[keep], int((~keep).sum())
+
+
+
+
 def _pymeshlab_clean(
-    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True,
+    counts: dict[str, int] | None = None, walls: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Weld (unless ``weld`` is False: tetwild's split vertices must stay apart), drop
-    duplicate/null faces and unreferenced vertices, cut non-manifold edges and
-    vertices, close holes of up to ``cfg.max_hole_edges`` edges, orient coherently."""
+    """Weld (unless ``weld`` is False: tetwild's split vertices must stay apart), remove
+    internal walls (:func:`cancel_opposite_faces`; not with ``walls`` False: a shell keeps one
+    side of a double-sided sheet), drop duplicate/null faces and unreferenced
+    vertices, cut non-manifold edges and vertices, close holes of up to ``cfg.max_hole_edges``
+    edges, orient coherently (patches of flipped faces are turned back). ``counts`` gets
+    ``internal_wall_faces``: the faces removed in opposite pairs."""
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
@@ -203,6 +245,14 @@ def _pymeshlab_clean(
         ms.meshing_merge_close_vertices(
             threshold=pymeshlab.PercentageValue(100.0 * cfg.merge_tolerance)
         )
+    welded = ms.current_mesh()
+    kept, cancelled = cancel_opposite_faces(welded.face_matrix().astype(np.int64)) if walls else (None, 0)
+    if counts is not None:
+        counts["internal_wall_faces"] = cancelled
+    if cancelled:
+        log.info("removed %d coincident faces wound opposite ways (internal walls)", cancelled)
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=welded.vertex_matrix().copy(),
+                                   face_matrix=kept.astype(np.int32)))
     ms.meshing_remove_duplicate_faces()
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
@@ -388,9 +438,10 @@ def _is_flat(V: np.ndarray) -> bool:
 
 
 def _clean_and_orient(
-    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, weld: bool = True,
+    counts: dict[str, int] | None = None, walls: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    V2, F2 = _pymeshlab_clean(V, F, cfg, weld)
+    V2, F2 = _pymeshlab_clean(V, F, cfg, weld, counts, walls)
     F2, flipped = orient_outward(V2, F2)
     return V2, F2, flipped
 
@@ -399,9 +450,10 @@ def _clean_open(
     V: np.ndarray, F: np.ndarray, cfg: RepairConfig, timings: dict[str, float]
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Cleaning for a shell bake: no hole is closed (a sheet's rim is not a hole; a cap over it
-    would double the sheet)."""
+    would double the sheet), and a sheet given once each way keeps one of its sides (its two
+    would cancel as an internal wall)."""
     t = time.perf_counter()
-    out = _clean_and_orient(V, F, dataclasses.replace(cfg, max_hole_edges=0))
+    out = _clean_and_orient(V, F, dataclasses.replace(cfg, max_hole_edges=0), walls=False)
     timings["clean_open_s"] = time.perf_counter() - t
     return out
 
@@ -448,12 +500,16 @@ def repair(
     timings: dict[str, float] = {"stats_s": time.perf_counter() - t0}
 
     t = time.perf_counter()
-    V2, F2, flipped = _clean_and_orient(Vc, F, cfg)
+    counts: dict[str, int] = {}
+    V2, F2, flipped = _clean_and_orient(Vc, F, cfg, counts=counts)
     timings["clean_s"] = time.perf_counter() - t
     after = mesh_stats(V2, F2)
+    walls = counts.get("internal_wall_faces", 0)
     route, reason, after_clean, winding = (
         "clean", "pymeshlab cleaning gave a closed, oriented manifold", None, None,
     )  # fmt: skip
+    if walls:
+        reason += f" ({walls} faces of internal walls removed: coincident pairs wound opposite ways)"
     if flat:
         route, reason = "open", "flat: all vertices lie in one plane or line; baked as a shell"
         V2, F2, flipped = _clean_open(Vc, F, cfg, timings)
@@ -498,7 +554,7 @@ def repair(
         path=route, reason=reason, before=before, after=after, after_clean=after_clean,
         scale=float(scale), translation=[float(x) for x in translation],
         world_from_canonical=world_from_canonical(scale, translation).tolist(),
-        flipped_components=flipped, timings=timings, winding=winding,
+        flipped_components=flipped, internal_wall_faces=walls, timings=timings, winding=winding,
     )  # fmt: skip
     log.info("%s: repaired via %s in %.2fs: %d → %d faces", path, route, timings["total_s"],
              len(F), len(F2))  # fmt: skip

@@ -15,9 +15,12 @@ Two families of checks, both in **world units** (reported in voxels = world / ``
   sampled symmetric Hausdorff distance between the repaired and the original surface (what repair
   moved; reported, not judged), and between the grid's zero set and the original triangles
   (``original_hausdorff``: what a broken mesh became, holes closed by the winding number
-  included; reported, not judged).
+  included; the original's points inside the solid — a part's faces inside another part, an
+  internal wall — are left out of the original → zero set direction and counted; reported, not
+  judged).
 - *Shells* (``sdf.open_surfaces: shell``; ``sdf.json`` says ``shell_thickness_voxels`` = t): the
-  field is compared with ``|unsigned distance| − t/2``, and the renders with the exact offset
+  field is compared with ``|unsigned distance| − t/2`` (not judged within half a voxel of the
+  sheet, where trilinear samples cut the kink of ``|d|``), and the renders with the exact offset
   surface of the mesh at ``t/2`` as triangles (:func:`offset_surface`: the union of each face's
   prism, each edge's cylinder and each vertex's ball).
 
@@ -266,7 +269,9 @@ def field_check(
     Half of ``cfg.samples`` points are uniform in the box ``[box_lo, box_hi]``, half on the surface
     offset along the face normal by U(−band − shell_half, band + shell_half). All distances
     world units; errors reported in voxels. Conservativeness tolerance:
-    ``cfg.max_field_error_voxels`` voxels.
+    ``cfg.max_field_error_voxels`` voxels. Reported apart as ``*_open``, not judged: points where
+    the winding number is ambiguous (a hole's cap and rim), and in a shell the points within
+    half a voxel of the sheet (the kink of ``|d|``).
     """
 
     n_uniform = cfg.samples // 2
@@ -285,7 +290,14 @@ def field_check(
     # points are reported apart (``*_open``), not judged. A closed mesh has none. w is exact
     # wherever the fast estimate falls in (0.2, 0.8), so this split is the exact one's but
     # for points within the fast one's ~1e-3 of 0.2 or 0.8.
-    open_ = (w > 0.2) & (w < 0.8)
+    # A shell's field |d| − t/2 has a V-shaped kink on the sheet, deep inside the solid, which
+    # trilinear samples cut: at e voxels from a sheet that crosses the cell, the interpolated |d|
+    # exceeds e by up to (1 − e)²/2 — half a voxel on the sheet, 1/8 at e = ½, 1/32 on the zero
+    # set at the default t/2 = 0.75. Points within min(h/2, t/2) of the sheet are reported apart.
+    if shell_half > 0:
+        open_ = true + shell_half < min(0.5 * h, shell_half)
+    else:
+        open_ = (w > 0.2) & (w < 0.8)
     in_band = (np.abs(true) <= band) & ~open_
     err = np.abs(stored[in_band] - true[in_band]) / h
     open_band = (np.abs(true) <= band) & open_
@@ -426,16 +438,41 @@ def distance_to_zero_set(grid: Any, zero: np.ndarray, points: np.ndarray, steps:
     return np.minimum(nearest, newton)
 
 
+CLEAR_INSIDE = 0.8  # a winding number above this is clearly inside (the repair stage's threshold)
+INSIDE_OFFSET_VOXELS = 0.5  # inside_solid probes this far off each side of a surface point
+
+
+def inside_solid(points: np.ndarray, normals: np.ndarray, V: np.ndarray, F: np.ndarray,
+                 offset: float) -> np.ndarray:
+    """Which of the surface points (n, 3) of V, F (world) lie inside the solid the mesh bounds,
+    (n,) bool: the mesh's own winding number (libigl's fast one, ~1e-3 off) is clearly more
+    than ½ (> 0.8) on both sides, at ``p ± offset · normal`` (``normals`` (n, 3) unit, world).
+
+    Such a point is no part of the solid's boundary: a face of one component inside another
+    (interpenetrating parts: w = 1 and 2 on its sides), or an internal double wall (w = 1 and 1).
+    A point of the boundary has w ≈ 0 on its outer side — also next to a hole (w < ½ off the
+    cap) and on a flipped face (w = 1 outside, 0 inside) — and a sheet w ≈ ½ on both sides."""
+    import igl
+
+    V = np.ascontiguousarray(V, np.float64)
+    F = np.ascontiguousarray(F, np.int64)
+    P = np.ascontiguousarray(np.concatenate([points + offset * normals, points - offset * normals]))
+    w = np.asarray(igl.fast_winding_number(V, F, P), dtype=np.float64).reshape(2, -1)
+    return np.all(w > CLEAR_INSIDE, axis=0)
+
+
 def zero_set_hausdorff(grid: Any, V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator,
                        zero: np.ndarray | None = None) -> dict[str, Any]:
     """Sampled two-sided Hausdorff distance between the grid's zero set and the surface V
     (world), F — the original triangles, before repair. ``zero_to_mesh``: over ``n`` of the
     zero-set points (:func:`zero_set_points`), libigl's exact distance to the mesh;
-    ``mesh_to_zero``: over ``n`` area-uniform points of the mesh, :func:`distance_to_zero_set`.
+    ``mesh_to_zero``: over ``n`` area-uniform points of the mesh, :func:`distance_to_zero_set`,
+    leaving out the ``mesh_points_inside`` points that lie inside the solid
+    (:func:`inside_solid`, half a voxel off each side): a face of one part inside another, or an
+    internal wall, is not on the solid's boundary, and no sign could put the zero set there.
     World units, and ``*_voxels``. A hole that the winding number closes adds about its radius
-    to ``zero_to_mesh`` (the cap lies across the hole); a face inside the solid (an internal
-    wall) adds its distance to the zero set to ``mesh_to_zero``; a shell's zero set lies
-    ``t/2`` off the mesh."""
+    to ``zero_to_mesh`` (the cap lies across the hole); a shell's zero set lies ``t/2`` off the
+    mesh."""
     import igl
 
     h = float(grid.voxel_size)
@@ -446,12 +483,15 @@ def zero_set_hausdorff(grid: Any, V: np.ndarray, F: np.ndarray, n: int, rng: np.
     d2, _, _ = igl.point_mesh_squared_distance(pick, np.ascontiguousarray(V, np.float64),
                                                np.ascontiguousarray(F, np.int64))
     z2m = np.sqrt(np.maximum(d2, 0.0))
-    m2z = distance_to_zero_set(grid, zero, sample_surface(V, F, n, rng)[0])
-    out = {"zero_set_points": int(len(zero)),
+    on, normal = sample_surface(V, F, n, rng)
+    inside = inside_solid(on, normal, V, F, INSIDE_OFFSET_VOXELS * h)
+    m2z = distance_to_zero_set(grid, zero, on[~inside]) if (~inside).any() else np.zeros(1)
+    out = {"zero_set_points": int(len(zero)), "mesh_points": int(n), "mesh_points_inside": int(inside.sum()),
            "zero_to_mesh": float(z2m.max()), "mesh_to_zero": float(m2z.max()),
            "mean_zero_to_mesh": float(z2m.mean()), "mean_mesh_to_zero": float(m2z.mean())}
     out["hausdorff"] = max(out["zero_to_mesh"], out["mesh_to_zero"])
-    out.update({f"{k}_voxels": v / h for k, v in list(out.items()) if k != "zero_set_points"})
+    lengths = ("zero_to_mesh", "mesh_to_zero", "mean_zero_to_mesh", "mean_mesh_to_zero", "hausdorff")
+    out.update({f"{k}_voxels": out[k] / h for k in lengths})
     return out
 
 
