@@ -19,7 +19,8 @@ Pure core: :func:`mesh_stats`, :func:`winding_ambiguity`,
   fTetWild (pytetwild) wraps the mesh in a separate process that a wall-clock limit can kill,
   and the boundary of its tet mesh is cleaned again. Slow (tens of seconds), and it coarsens.
 - ``open``: with ``sdf.open_surfaces: shell``, a mesh that encloses no volume (flat, or open
-  with an ambiguous winding number) is kept as cleaned; the sdf stage bakes it as a thin shell.
+  with an ambiguous winding number, judged before any hole is closed so that a small sheet's
+  rim is not capped) is kept as cleaned; the sdf stage bakes it as a thin shell.
 
 Self-intersections are not searched for: the winding-number sign of the bake is right on
 them (2 inside two overlapping shells counts as inside), so none needs a wrap.
@@ -458,6 +459,27 @@ def _clean_open(
     return out
 
 
+def _open_sheet(
+    V: np.ndarray, F: np.ndarray, cfg: RepairConfig, timings: dict[str, float]
+) -> tuple[tuple[np.ndarray, np.ndarray, int], dict[str, Any], dict[str, Any]] | None:
+    """For a shell bake, before any hole is closed: is the mesh an open surface (a sheet, a
+    leaf, a single-sided wall)? Cleaned without closing holes (:func:`_clean_open`), it has a
+    boundary and its winding number is ambiguous (:func:`winding_ambiguity` below
+    ``repair.winding_min_clear``): then it is returned (the cleaned mesh, its stats, the
+    ambiguity) to be baked as it is. None for a solid, with or without holes: closing a small
+    sheet's rim as a hole would bake the sheet and its cap as a solid."""
+    V2, F2, flipped = _clean_open(V, F, cfg, timings)
+    stats = mesh_stats(V2, F2)
+    if not len(F2) or stats["boundary_edges"] == 0:
+        return None
+    winding = winding_ambiguity(V2, F2, cfg.winding_probe_distance, cfg.winding_probes)
+    winding["min_clear"] = float(cfg.winding_min_clear)
+    timings["winding_s"] = winding["seconds"]
+    if winding["clear_fraction"] >= cfg.winding_min_clear:
+        return None
+    return (V2, F2, flipped), stats, winding
+
+
 def _tetwild_route(
     V: np.ndarray, F: np.ndarray, cfg: RepairConfig, path: str, timings: dict[str, float]
 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -499,6 +521,7 @@ def repair(
     Vc = V * scale + translation  # (n, 3) canonical
     timings: dict[str, float] = {"stats_s": time.perf_counter() - t0}
 
+    sheet = _open_sheet(Vc, F, cfg, timings) if shell and not flat else None
     t = time.perf_counter()
     counts: dict[str, int] = {}
     V2, F2, flipped = _clean_and_orient(Vc, F, cfg, counts=counts)
@@ -514,6 +537,13 @@ def repair(
         route, reason = "open", "flat: all vertices lie in one plane or line; baked as a shell"
         V2, F2, flipped = _clean_open(Vc, F, cfg, timings)
         after = mesh_stats(V2, F2)
+    elif sheet is not None:
+        (V2, F2, flipped), after, winding = sheet
+        route = "open"
+        reason = (f"open: cleaned without closing holes it has {_describe(after)}, and the winding "
+                  f"number is clear at only {100 * winding['clear_fraction']:.2f} % of "
+                  f"{winding['probes']} probes {cfg.winding_probe_distance:g} off it (needs "
+                  f"{100 * cfg.winding_min_clear:g} %); baked as a shell")
     elif not is_closed_manifold(after):
         problem = _describe(after)
         if cfg.winding and len(F2):

@@ -252,6 +252,21 @@ def test_double_sided_sheet_is_a_shell_of_one_side():
     assert rep.path == "open" and len(F2) == len(F)
 
 
+@pytest.mark.parametrize("n", [12, 24, 60])
+def test_a_sheet_of_any_rim_is_a_shell_not_a_capped_solid(n):
+    """Shell mode decides "open" before holes are closed: a small sheet (a rim of 48 or 96
+    edges, under repair.max_hole_edges) is not capped into a solid. A sphere with small holes
+    in shell mode is still a solid (its winding number is clear): the clean or winding path."""
+    V, F = wavy_sheet(n)
+    V2, F2, rep = repair(V, F, RepairConfig(), "sheet.obj", open_surfaces="shell")
+    assert rep.path == "open" and len(F2) == len(F), rep.reason
+    assert rep.after["boundary_edges"] == 4 * n and rep.winding["clear_fraction"] < 0.99
+    intact = icosphere(5)
+    Vs, Fs = punch_holes(*intact, (2, 4), _voxel(intact[0]), np.random.default_rng(18))
+    _, _, solid = repair(Vs, Fs, RepairConfig(), "holes.obj", open_surfaces="shell")
+    assert solid.path in ("clean", "winding"), solid.reason
+
+
 def test_double_wall_becomes_the_union_box(tmp_path):
     """Two boxes glued face to face: the shared face, once each way, is an internal wall.
     Cleaning removes both copies (not one, which left the wall inside and a mesh 20 voxels off):
