@@ -1,4 +1,4 @@
-"""Repair benchmark: broken meshes without tetrahedralizing (issue 18).
+"""Repair benchmark: broken meshes without tetrahedralizing.
 
 Generated cases — a sphere and pymeshlab's bunny with holes 1–6 voxels across, with 20 % of
 their faces flipped in patches, two interpenetrating spheres, the bunny unwelded (a soup), two
