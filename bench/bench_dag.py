@@ -1,7 +1,8 @@
 """Time to DAG for large manifests: a dry run of the workflow on 10k and 100k meshes.
 
 The manifest names files that need not exist (a dry run reads none). Sharded (the default
-above batch.auto_shard_above meshes) and, for 10k, one job per mesh and stage for comparison.
+above batch.auto_shard_above meshes) and, for 10k, one job per mesh and stage (`batch.jobs: stage`,
+the cluster layout) for comparison.
 Results: bench/results/dag.json and bench/results/dag.md.
 
     .venv/bin/python bench/bench_dag.py
@@ -26,7 +27,7 @@ def dry_run(n: int, shard_size: int, tmp: Path) -> dict:
     manifest.write_text("".join(f"/data/meshes/m{i:06d}.obj\n" for i in range(n)))
     cfg = tmp / f"c{n}_{shard_size}.yaml"
     cfg.write_text(f"inputs: [{manifest}]\noutput: out{n}_{shard_size}\n"
-                   f"batch: {{shard_size: {shard_size}, auto_shard_above: 500}}\n")
+                   f"batch: {{shard_size: {shard_size}, auto_shard_above: 500, jobs: stage}}\n")
     cmd = [sys.executable, "-m", "snakemake", "-s", str(SNAKEFILE), "--configfile", str(cfg),
            "-n", "-c2", "--quiet", "all"]
     t0 = time.perf_counter()
