@@ -29,11 +29,6 @@ class CellSolver {
 public:
     explicit CellSolver(Interpolation interpolation) : interp_(interpolation) {}
 
-    float interp(const float c[8], const float f[3]) const {
-        return interp_ == Interpolation::Trilinear ? trilinear(c, f[0], f[1], f[2])
-                                                   : tetrahedral(c, f[0], f[1], f[2]);
-    }
-
     /// The ray's segment in a cell: its entry point x0 in cell coordinates, its length and
     /// (trilinear) the interpolant along it, the cubic k0 + k1 s + k2 s² + k3 s³.
     struct CellSegment {
@@ -77,8 +72,9 @@ public:
             g.k3 = dz * w2;
             const float len = g.len;
             if (no_root(g.k0, g.k1 * len, g.k2 * len * len, g.k3 * len * len * len)) return false;
+            return solve_segment<Interpolation::Trilinear>(d, c, g, t_in, hit);
         }
-        return solve_segment(o, d, cell, c, g, t_in, hit);
+        return solve_segment<Interpolation::Tetrahedral>(d, c, g, t_in, hit);
 #endif
     }
 
@@ -127,21 +123,37 @@ public:
             _mm_store_ps(aa, a);
             g.k0 = kk[0], g.k1 = kk[1], g.k2 = kk[2], g.k3 = kk[3];
             if (no_root(aa[0], aa[1], aa[2], aa[3])) return false;
+            alignas(16) float c[8];
+            _mm_store_ps(c, lo);
+            _mm_store_ps(c + 4, hi);
+            return solve_segment<Interpolation::Trilinear>(d, c, g, t_in, hit);
         }
         alignas(16) float c[8];
         _mm_store_ps(c, lo);
         _mm_store_ps(c + 4, hi);
-        return solve_segment(o, d, cell, c, g, t_in, hit);
+        return solve_segment<Interpolation::Tetrahedral>(d, c, g, t_in, hit);
     }
 #endif
 
-    /// solve_cell past the Bernstein test: the first sign change of the interpolant on the
-    /// segment, bracketed exactly between breakpoints where it is monotonic (trilinear: the
-    /// roots of the cubic's derivative) or linear (tetrahedral: the Kuhn planes x = y, y = z,
-    /// x = z).
-    __attribute__((noinline)) bool solve_segment(const float o[3], const float d[3], const int cell[3],
-                                                 const float c[8], const CellSegment& g, float t_in,
-                                                 Hit& hit) const {
+    /// solve_cell past the Bernstein test: the first root on the segment and the hit there. One
+    /// instance per interpolant and no solver object: nothing to branch on or keep live, and
+    /// first_root and finish, each called once, inline into it.
+    template <Interpolation I>
+    __attribute__((noinline)) static bool solve_segment(const float d[3], const float c[8], const CellSegment& g,
+                                                        float t_in, Hit& hit) {
+        float s;
+        if (!first_root<I>(d, c, g, s)) return false;
+        finish<I>(d, c, g.x0, s, t_in, hit);
+        return true;
+    }
+
+    /// The first sign change (f ≤ 0) of interpolant I of corners c along segment g (direction d):
+    /// its parameter root ∈ [0, g.len] (voxels from the segment's entry), or false where f > 0 on the
+    /// whole segment. Bracketed exactly between breakpoints where the interpolant is monotonic
+    /// (trilinear: the roots of the cubic's derivative) or linear (tetrahedral: the Kuhn planes
+    /// x = y, y = z, x = z); the trilinear cubic's root by newton().
+    template <Interpolation I>
+    static bool first_root(const float d[3], const float c[8], const CellSegment& g, float& root) {
         const float* x0 = g.x0;
         const float len = g.len, k0 = g.k0, k1 = g.k1, k2 = g.k2, k3 = g.k3;
         auto at = [&](float s, float f[3]) {
@@ -150,16 +162,20 @@ public:
         float bp[5];
         int nb = 0;
         bp[nb++] = 0;
-        if (interp_ == Interpolation::Trilinear) {
+        if constexpr (I == Interpolation::Trilinear) {
             // The derivative's Bernstein coefficients (u = s / len) of one sign: the cubic is
             // monotonic on the whole segment, so no breakpoints are needed.
             const float a1 = k1 * len, a2 = k2 * len * len, a3 = k3 * len * len * len;
             const float d0 = a1, d1 = a1 + a2, d2 = a1 + 2 * a2 + 3 * a3;
             if ((d0 >= 0 && d1 >= 0 && d2 >= 0) || (d0 <= 0 && d1 <= 0 && d2 <= 0)) {
-                if (k0 <= 0) return finish(o, d, cell, c, x0, 0.0f, t_in, hit);
+                if (k0 <= 0) {
+                    root = 0;
+                    return true;
+                }
                 const float f_len = ((k3 * len + k2) * len + k1) * len + k0;
                 if (f_len > 0) return false;
-                return finish(o, d, cell, c, x0, newton(k0, k1, k2, k3, 0.0f, len, k0, f_len), t_in, hit);
+                root = newton(k0, k1, k2, k3, 0.0f, len, k0, f_len);
+                return true;
             }
             // f'(s) = 3 k3 s² + 2 k2 s + k1
             const float qa = 3 * k3, qb = 2 * k2, qc = k1;
@@ -196,23 +212,28 @@ public:
         }
         bp[nb++] = len;
         auto eval = [&](float s) {
-            if (interp_ == Interpolation::Trilinear) return ((k3 * s + k2) * s + k1) * s + k0;
-            float f[3];
-            at(s, f);
-            return interp(c, f);
+            if constexpr (I == Interpolation::Trilinear) {
+                return ((k3 * s + k2) * s + k1) * s + k0;
+            } else {
+                float f[3];
+                at(s, f);
+                return tetrahedral(c, f[0], f[1], f[2]);
+            }
         };
         float sa = bp[0], fa = eval(sa);
-        if (fa <= 0) return finish(o, d, cell, c, x0, 0.0f, t_in, hit);
+        if (fa <= 0) {
+            root = 0;
+            return true;
+        }
         for (int i = 1; i < nb; ++i) {
             const float sb = bp[i], fb = eval(sb);
             if (fb <= 0) {
-                float s;
-                if (interp_ == Interpolation::Tetrahedral) {
-                    s = sa + (sb - sa) * (fa / (fa - fb));  // linear on this piece: exact
+                if constexpr (I == Interpolation::Tetrahedral) {
+                    root = sa + (sb - sa) * (fa / (fa - fb));  // linear on this piece: exact
                 } else {
-                    s = newton(k0, k1, k2, k3, sa, sb, fa, fb);
+                    root = newton(k0, k1, k2, k3, sa, sb, fa, fb);
                 }
-                return finish(o, d, cell, c, x0, s, t_in, hit);
+                return true;
             }
             sa = sb, fa = fb;
         }
@@ -246,19 +267,19 @@ public:
         return std::min(std::max(s, lo), hi);
     }
 
-    bool finish(const float[3], const float d[3], const int[3], const float c[8], const float x0[3], float s,
-                float t_in, Hit& hit) const {
+    /// The hit at segment parameter s: t and the interpolant's gradient there.
+    template <Interpolation I>
+    static void finish(const float d[3], const float c[8], const float x0[3], float s, float t_in, Hit& hit) {
         float f[3];
         for (int a = 0; a < 3; ++a) f[a] = std::min(std::max(x0[a] + s * d[a], 0.0f), 1.0f);
         float g[3];
-        if (interp_ == Interpolation::Trilinear)
+        if constexpr (I == Interpolation::Trilinear)
             trilinear_gradient(c, f[0], f[1], f[2], g);
         else
             tetrahedral(c, f[0], f[1], f[2], g);
         hit.hit = true;
         hit.t = t_in + s;
         for (int a = 0; a < 3; ++a) hit.n[a] = g[a];
-        return true;
     }
 
 private:
