@@ -1,7 +1,9 @@
-# Sanitizer build of the C++ grid ingestion (GridView::validate + the header-only Sampler), out
-# of tree and separate from the extension build:
+# Sanitizer builds of C++ tests, out of tree and separate from the extension build:
 #   cmake -S tests/cpp -B build/asan && cmake --build build/asan
-# tests/test_asan.py does exactly this in a temporary folder.
+# builds grid_ingest_fuzz, the grid ingestion's driver (GridView::validate + the header-only
+# Sampler; tests/test_asan.py does exactly this in a temporary folder), and
+#   cmake --build build/asan --target tracer_units
+# the unit tests of the tracer's pure pieces (tests/test_tracer_units.py).
 cmake_minimum_required(VERSION 3.18)
 project(sdfbake_sanitizer_tests LANGUAGES CXX)
 
@@ -16,3 +18,15 @@ target_include_directories(grid_ingest_fuzz PRIVATE "${SDFBAKE_ROOT}/renderer/in
 target_compile_options(grid_ingest_fuzz PRIVATE -g -O1 -fno-omit-frame-pointer
                        -fsanitize=${SDFBAKE_SANITIZERS} -fno-sanitize-recover=all)
 target_link_options(grid_ingest_fuzz PRIVATE -fsanitize=${SDFBAKE_SANITIZERS})
+
+# The tracer's pure pieces: the cell solve (a private header), the distance transforms (TBB),
+# the image pool. Not in `all`: the grid ingestion's build does not need TBB.
+find_package(TBB QUIET)
+if(TBB_FOUND)
+  add_executable(tracer_units EXCLUDE_FROM_ALL tracer_units.cpp "${SDFBAKE_ROOT}/renderer/src/image_pool.cpp")
+  target_include_directories(tracer_units PRIVATE "${SDFBAKE_ROOT}/renderer/include" "${SDFBAKE_ROOT}/renderer/src")
+  target_link_libraries(tracer_units PRIVATE TBB::tbb)
+  target_compile_options(tracer_units PRIVATE -g -O1 -fno-omit-frame-pointer
+                         -fsanitize=${SDFBAKE_SANITIZERS} -fno-sanitize-recover=all)
+  target_link_options(tracer_units PRIVATE -fsanitize=${SDFBAKE_SANITIZERS})
+endif()
