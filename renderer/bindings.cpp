@@ -334,6 +334,7 @@ void add_tracer_bindings(nb::module_& m) {
             return nb::make_tuple(to_numpy(std::move(brick), {n}), to_numpy(std::move(bound), {n}));
         },
         "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "points"_a,
+        "Test hook (tests/test_tracer.py): a pure piece of the tracer, exposed for its tests.\n"
         "For world points (n,3) float64: (stored brick index (n,) int32, -1 where none or outside\n"
         "the domain; that brick's Lipschitz bound (n,) float32 of its interpolant, dimensionless)\n"
         "(docs/TRACING.md, in-brick clearance).");
@@ -359,20 +360,25 @@ void add_tracer_bindings(nb::module_& m) {
             return to_numpy(std::move(out), {n, size_t(8)});
         },
         "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "bricks"_a, "offset"_a = 0.0,
+        "Test hook (tests/test_tracer.py): a pure piece of the tracer, exposed for its tests.\n"
         "Surface-cell masks of stored bricks (n,) int32 -> (n, 8) uint64: word lx, bit (ly << 3) | lz\n"
         "set where cell (lx, ly, lz) has a corner sample <= offset (a superset within float\n"
         "rounding; docs/TRACING.md, surface-cell walk).");
 
     m.def("frustum_back_cover", &sdfbake::frustum_back_cover, "R"_a, "a"_a, "k"_a, "t"_a,
+          "Test hook (tests/test_tracer.py): a pure piece of the tracer, exposed for its tests.\n"
           "Backward reach R - (a + k t) of an empty ball of radius R at centre parameter t: the\n"
           "frustum slab [t - s, t] lies inside it for s up to this (docs/TRACING.md).");
     m.def("frustum_step", &sdfbake::frustum_step, "R"_a, "a"_a, "k"_a, "t"_a,
+          "Test hook (tests/test_tracer.py): a pure piece of the tracer, exposed for its tests.\n"
           "Frustum advance (R - (a + k t)) / (1 + k) for an empty ball of radius R at centre\n"
           "parameter t; cross-section radius a + k t (docs/TRACING.md).");
     m.def("frustum_child_start", &sdfbake::frustum_child_start, "t"_a, "k"_a,
+          "Test hook (tests/test_tracer.py): a pure piece of the tracer, exposed for its tests.\n"
           "Centre parameter t - t (k^2 / 2 + 2e-7) where a perspective child frustum of cone slope\n"
           "k starts when its parent proved its frustum free up to t (docs/TRACING.md).");
     m.def("cone_slope_bound", &sdfbake::cone_slope_bound, "c_len"_a, "delta"_a,
+          "Test hook (tests/test_tracer.py): a pure piece of the tracer, exposed for its tests.\n"
           "Bound delta / (|c| - delta), c_len = |c|, on tan of the angle between the camera-frame ray\n"
           "c = (1, ca, cb) and any ray (1, a, b) within delta of (ca, cb); -1 unless delta < |c| / 2\n"
           "(docs/TRACING.md).");
@@ -409,6 +415,7 @@ void add_tracer_bindings(nb::module_& m) {
         },
         "eye"_a, "target"_a, "up"_a, "fov_deg"_a, "width"_a, "height"_a, "orthographic"_a, "ortho_height"_a,
         "x0"_a, "y0"_a, "x1"_a, "y1"_a,
+        "Test hook (tests/test_tracer.py): a pure piece of the tracer, exposed for its tests.\n"
         "Bounding cone of the pixel-centre rays of pixels [x0,x1) x [y0,y1): (origin, unit dir, a, k),\n"
         "world units; cross-section radius a + k t at centre-ray parameter t.");
 }
@@ -698,6 +705,7 @@ NB_MODULE(_core, m) {
             return d;
         },
         "vertices"_a, "faces"_a, "voxel_size"_a, "half_width_voxels"_a = 3.0, "path"_a = "",
+        "Benchmark peer (bench/bench_bake.py), not used by the pipeline.\n"
         "OpenVDB's tools::meshToLevelSet: vertices (n,3) float32/64 world units, faces (m,3)\n"
         "int32/64, voxel_size world units, band +-half_width_voxels. Returns {active_voxels,\n"
         "leaf_count, seconds (meshToLevelSet alone), write_seconds}; writes `path` if given.");
