@@ -4,7 +4,11 @@ Wall time on a shared 2-core machine spreads by 5–10 % from run to run; instru
 not. For each case (bunny grid, image size, the camera of bench_render.py, one thread) a child
 process renders the frame 2 and then 5 times under callgrind with its branch simulator; the
 difference of the inclusive counts of `sdfbake::render`, divided by 3, is one steady-state frame
-(the first render's table and brick-map builds cancel out). Writes
+(the first render's table and brick-map builds cancel out). The child is pinned to one CPU, so
+TBB starts no worker threads: otherwise workers take a varying share of the first render's
+distance transform, outside `sdfbake::render`'s inclusive count, and the result moves by up to
+1 % from run to run; pinned, a build's instruction counts agree to a few thousand (the
+mispredicts, which depend on addresses, to about 2 %). Writes
 bench/results/instructions.json and .md.
 
     .venv/bin/python bench/bench_instructions.py [--cases 256x512 512x512 ...] [--extension SO --out F]
@@ -31,6 +35,8 @@ log = logging.getLogger("bench_instructions")
 CHILD = """
 import os, sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+cpus = sorted(os.sched_getaffinity(0))
+os.sched_setaffinity(0, {{cpus[{slot} % len(cpus)]}})  # before TBB starts: no worker threads
 sys.path.insert(0, {bench!r})
 import bench_render as br
 if {extension!r}:
@@ -47,7 +53,7 @@ print(r.stats["total_queries_per_pixel"])
 def counts(n: int, size: int, renders: int, workdir: Path, extension: str) -> tuple[int, int, int]:
     """(instructions, conditional branches, mispredicts) inclusive in sdfbake::render."""
     out = workdir / f"cg.{n}.{size}.{renders}"
-    script = CHILD.format(bench=str(HERE), n=n, size=size, renders=renders, extension=extension)
+    script = CHILD.format(bench=str(HERE), n=n, size=size, renders=renders, extension=extension, slot=renders)
     subprocess.run(["valgrind", "--tool=callgrind", "--branch-sim=yes", f"--callgrind-out-file={out}",
                     sys.executable, "-c", script], check=True, capture_output=True)
     ann = subprocess.run(["callgrind_annotate", "--inclusive=yes", "--show-percs=no", "--show=Ir,Bc,Bcm", str(out)],
@@ -84,7 +90,7 @@ def main() -> int:
             rows.append({"resolution": n, "size": size, "instructions": ir, "branches": bc, "mispredicts": bcm,
                          "instructions_per_pixel": ir / size**2})
             log.info("%d³ %d²: %.1f M instructions, %.0f k mispredicts per frame", n, size, ir / 1e6, bcm / 1e3)
-    write_json(Path(args.out), {"method": "callgrind --branch-sim=yes; (5 renders − 2 renders) / 3",
+    write_json(Path(args.out), {"method": "callgrind --branch-sim=yes, one CPU; (5 renders − 2 renders) / 3",
                                 "extension": args.extension or "installed", "cases": rows})
     md = ["| grid | image | instructions / frame | per pixel | branches / frame | mispredicts / frame (callgrind) |",
           "|---|---|---|---|---|---|"]
