@@ -51,7 +51,6 @@ from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.frames import read_world_from_canonical, to_world
 from sdfbake.pipeline.grid import band_voxels
-from sdfbake.pipeline.processes import ForkedCall
 from sdfbake.pipeline.workflow import read_json
 
 log = logging.getLogger("sdfbake.validate")
@@ -654,12 +653,11 @@ def validate(
     def against_meshes() -> tuple[dict[str, Any], dict[str, float]]:
         """The field check and the original's distances: libigl, which holds the GIL."""
         phases, numbers = {}, {}
+        rng = np.random.default_rng(seed)  # its draws: the field's points, then the original's
         t_phase = time.perf_counter()
-        numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, np.random.default_rng([seed, 1]),
-                                   shell_half))
+        numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
         phases["field"] = time.perf_counter() - t_phase
         if original is not None:
-            rng = np.random.default_rng([seed, 2])
             t_phase = time.perf_counter()
             n = max(1000, cfg.samples // 2)
             hd = repair_hausdorff(V, F, original[0], original[1], n, rng)
@@ -673,10 +671,6 @@ def validate(
             phases["original_hausdorff"] = time.perf_counter() - t_phase
         return numbers, phases
 
-    # the mesh checks run in a forked child while the frames are compared here: libigl holds
-    # the GIL, so no thread of this process could overlap it (the child starts before this
-    # process has run the tracer's thread pool, and uses none itself)
-    meshes_job = ForkedCall(against_meshes) if threads > 1 else None
     if render_reference is None:
         render_reference = offset_surface(V, F, shell_half) if shell_half > 0 else (V, F)
     caster = ReferenceCaster(*render_reference)
@@ -702,14 +696,12 @@ def validate(
     if per_frame:
         numbers["iou_min_frame"] = per_frame[int(np.argmin([f["iou"] for f in per_frame]))]["frame"]
     phases["frames"] = time.perf_counter() - t_phase
-    t_phase = time.perf_counter()
-    mesh_numbers, mesh_phases = meshes_job.result() if meshes_job else against_meshes()
+    # libigl holds the GIL: these run after the frames, not beside them (a forked child beside
+    # the frames' two threads gained nothing on 2 cores: bunny 2.2–3.1 s against 2.6–2.9 s)
+    mesh_numbers, mesh_phases = against_meshes()
     numbers.update(mesh_numbers)
     numbers["shell_thickness_voxels"] = float(shell_thickness_voxels)
-    # in a child: its own phases ran beside the frames; "meshes_wait" is what was left after them
     phases.update(mesh_phases)
-    if meshes_job:
-        phases["meshes_wait"] = time.perf_counter() - t_phase
     numbers["seconds_by_phase"] = phases
     numbers["voxel_size"] = h
     numbers["resolution"] = int(grid.resolution)

@@ -271,22 +271,8 @@ def test_the_panel_shows_the_turntables_own_frames(good_dir, tmp_path):
     assert from_png.dtype == np.uint8 and np.array_equal(from_png, traced)
 
 
-def test_forked_call_returns_raises_and_reports_a_dead_child():
-    import os
-    import signal
-
-    from sdfbake.pipeline.processes import ForkedCall
-
-    big = np.arange(300_000, dtype=np.float64)  # more than a pipe holds at once
-    assert np.array_equal(ForkedCall(lambda: big * 2).result(), big * 2)
-    with pytest.raises(RuntimeError, match="ValueError: no such thing"):
-        ForkedCall(lambda: (_ for _ in ()).throw(ValueError("no such thing"))).result()
-    with pytest.raises(RuntimeError, match="without a result"):
-        ForkedCall(lambda: os.kill(os.getpid(), signal.SIGKILL)).result()
-
-
 def test_validation_numbers_do_not_depend_on_threads(good_dir):
-    """With 2 threads the mesh checks run in a forked child: the same numbers as in-line."""
+    """Frames compared on 1 or 2 threads: the same numbers."""
     one = val.validate_result_dir(good_dir, ValidateConfig(samples=4000), threads=1)
     two = val.validate_result_dir(good_dir, ValidateConfig(samples=4000), threads=2)
     for r in (one, two):
