@@ -131,7 +131,7 @@ def plot(result: dict, path: Path) -> None:
         ax.bar(names, vals, bottom=bottom, color=c, label=stage if stage != "overhead" else
                "process start, imports, forks (the chain job, measured on the bunny)")
         bottom += vals
-    ax.set_ylabel("seconds (one mesh, its stages on 2 cores)")
+    ax.set_ylabel("seconds (one mesh; in the batch, one core a chain job)")
     ax.set_title(f"Where a mesh's time goes: demo set and icospheres, 256³; demo wall "
                  f"{result['demo']['wall_seconds']:.0f} s for {len(result['demo']['meshes'])} meshes")
     ax.tick_params(axis="x", rotation=60, labelsize=8)

@@ -44,7 +44,8 @@ def bake(config: dict | Path, out: Path) -> float:
 def reference_floor(d: Path, frames: int) -> dict:
     """Seconds of the independent references alone, which hold the GIL (no thread overlaps
     them): Embree's scene and the compared frames' rays (embreex), and libigl's distances and
-    winding numbers at the field check's points."""
+    winding numbers at as many points as the field check takes (half uniform in the domain,
+    half on the surface; the field check's own are offset from it by up to the band)."""
     import numpy as np
 
     from sdfbake.pipeline import validate as val
