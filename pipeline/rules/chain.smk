@@ -7,12 +7,8 @@ import hashlib
 
 import yaml
 
-from sdfbake.pipeline.atomic import write_bytes
-
 CHAIN_CONFIG = f"{P}logs/workflow-config.yaml"
-_chain_config = yaml.safe_dump(CFG.to_dict(), sort_keys=True)
-if not Path(CHAIN_CONFIG).exists() or Path(CHAIN_CONFIG).read_text() != _chain_config:
-    write_bytes(Path(CHAIN_CONFIG), _chain_config.encode())
+write_if_changed(CHAIN_CONFIG, yaml.safe_dump(CFG.to_dict(), sort_keys=True))
 # what the stages run with (not the inputs or the output folder): a change reruns the chain
 _CHAIN_STAGES = {k: v for k, v in CFG.to_dict().items() if k not in ("inputs", "output")}
 CHAIN_PARAMS = hashlib.sha256(json.dumps(_CHAIN_STAGES, sort_keys=True).encode()).hexdigest()

@@ -63,6 +63,16 @@ def stage_cmd(stage):
     )
 
 
+def write_if_changed(path, text):
+    """Write ``text`` to ``path`` (atomically) unless it already holds it: its mtime then
+    stays, and so do the jobs that read it."""
+    from sdfbake.pipeline.atomic import write_bytes
+
+    p = Path(path)
+    if not p.exists() or p.read_text() != text:
+        write_bytes(p, text.encode())
+
+
 def finish_batch():
     # `sdfbake bake` writes the summary and the report itself once the engine has stopped
     if os.environ.get(wf.SUMMARY_BY_CALLER) != "1":

@@ -2,25 +2,16 @@
 # skipping the stages already complete, so the DAG stays small and a cluster sees few jobs.
 import yaml
 
-from sdfbake.pipeline.atomic import write_bytes
-
 SHARD_DIR = f"{P}shards"
-
-
-def _write_if_changed(path, text):
-    p = Path(path)
-    if not p.exists() or p.read_text() != text:
-        write_bytes(p, text.encode())
-
 
 _names = sorted(SOURCES)
 SHARDS = {
     f"{i // SHARD_SIZE:05d}": [[n, str(SOURCES[n])] for n in _names[i : i + SHARD_SIZE]]
     for i in range(0, len(_names), SHARD_SIZE)
 }
-_write_if_changed(f"{SHARD_DIR}/config.yaml", yaml.safe_dump(CFG.to_dict(), sort_keys=True))
+write_if_changed(f"{SHARD_DIR}/config.yaml", yaml.safe_dump(CFG.to_dict(), sort_keys=True))
 for _k, _meshes in SHARDS.items():
-    _write_if_changed(f"{SHARD_DIR}/{_k}.meshes.json", json.dumps(_meshes, indent=0))
+    write_if_changed(f"{SHARD_DIR}/{_k}.meshes.json", json.dumps(_meshes, indent=0))
 
 
 rule bake_shard:
