@@ -466,6 +466,33 @@ def band_voxels(grid: Any, default: float = 3.0) -> float:
     return v if v > 0 else default
 
 
+def codes_in_range(codes: np.ndarray, offset: np.ndarray, scale: np.ndarray, lo: float,
+                   hi: float) -> np.ndarray:
+    """Bool mask of ``codes`` (b, ...): which samples of each of the b bricks dequantize
+    (``offset + scale · code``, world units) into [lo, hi]. Integer codes are compared as
+    integers against each brick's bounds ⌈(lo − offset) / scale⌉ and ⌊(hi − offset) / scale⌋
+    (no float copy of the bricks); a brick of scale 0 is ``lo ≤ offset ≤ hi`` throughout."""
+    offset = np.asarray(offset, np.float64)
+    scale = np.asarray(scale, np.float64)
+    per_brick = (len(offset),) + (1,) * (codes.ndim - 1)
+    if not np.issubdtype(codes.dtype, np.integer):
+        v = offset.reshape(per_brick) + scale.reshape(per_brick) * codes
+        return (v >= lo) & (v <= hi)
+    info = np.iinfo(codes.dtype)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        safe = np.where(scale > 0, scale, 1.0)
+        first, last = np.ceil((lo - offset) / safe), np.floor((hi - offset) / safe)
+    constant_in = (lo <= offset) & (offset <= hi)
+    first = np.where(scale > 0, first, np.where(constant_in, info.min, info.max + 1))
+    last = np.where(scale > 0, last, np.where(constant_in, info.max, info.min - 1))
+    wide = np.int64 if info.bits >= 32 else np.int32
+    first = np.clip(first, info.min - 1, info.max + 1).astype(wide).reshape(per_brick)
+    last = np.clip(last, info.min - 1, info.max + 1).astype(wide).reshape(per_brick)
+    if info.bits >= 32:
+        codes = codes.astype(wide, copy=False)
+    return (codes >= first) & (codes <= last)
+
+
 def brick_coords_of(node_coord: np.ndarray, node_child: np.ndarray, n_bricks: int) -> np.ndarray:
     """(n_bricks, 3) int64 brick coordinates (x, y, z), from the node each brick hangs under."""
     node, lx, ly, lz = np.nonzero(node_child >= 0)

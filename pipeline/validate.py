@@ -50,7 +50,7 @@ from sdfbake.pipeline.atomic import atomic_path, write_json
 from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.frames import read_world_from_canonical, to_world
-from sdfbake.pipeline.grid import band_voxels
+from sdfbake.pipeline.grid import band_voxels, codes_in_range
 from sdfbake.pipeline.workflow import read_json
 
 log = logging.getLogger("sdfbake.validate")
@@ -396,19 +396,9 @@ def zero_set_points(grid: Any, chunk: int = 4096) -> np.ndarray:
 
 
 def _negative(codes: np.ndarray, offset: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """(b, 9, 9, 9) bool: ``offset + scale · code < 0`` for each brick's codes, compared as
-    integers where the codes are (code < ⌈−offset / scale⌉ for scale > 0; a brick of scale 0
-    is ``offset < 0`` throughout): no float copy of the bricks."""
-    if not np.issubdtype(codes.dtype, np.integer):
-        return (offset[:, None, None, None] + scale[:, None, None, None] * codes) < 0
-    info = np.iinfo(codes.dtype)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        first_not_negative = np.ceil(-offset / np.where(scale > 0, scale, 1.0))
-    bound = np.where(scale > 0, first_not_negative, np.where(offset < 0, info.max + 1, info.min))
-    wide = np.int64 if info.bits >= 32 else np.int32
-    bound = np.clip(bound, info.min, info.max + 1).astype(wide)
-    return codes.astype(wide, copy=False) < bound[:, None, None, None] if info.bits >= 32 \
-        else codes < bound[:, None, None, None]
+    """(b, 9, 9, 9) bool: ``offset + scale · code < 0`` for each brick's codes, without a float
+    copy of the bricks (:func:`~sdfbake.pipeline.grid.codes_in_range`)."""
+    return ~codes_in_range(codes, offset, scale, 0.0, np.inf)
 
 
 def distance_to_zero_set(grid: Any, zero: np.ndarray, points: np.ndarray, steps: int = 6) -> np.ndarray:
@@ -650,27 +640,6 @@ def validate(
     hi = lo + h * grid.resolution
     band = float(band_voxels(grid)) * h
 
-    def against_meshes() -> tuple[dict[str, Any], dict[str, float]]:
-        """The field check and the original's distances: libigl, which holds the GIL."""
-        phases, numbers = {}, {}
-        rng = np.random.default_rng(seed)  # its draws: the field's points, then the original's
-        t_phase = time.perf_counter()
-        numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
-        phases["field"] = time.perf_counter() - t_phase
-        if original is not None:
-            t_phase = time.perf_counter()
-            n = max(1000, cfg.samples // 2)
-            hd = repair_hausdorff(V, F, original[0], original[1], n, rng)
-            numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items() if k != "method"}}
-            numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
-            phases["repair_hausdorff"] = time.perf_counter() - t_phase
-            t_phase = time.perf_counter()
-            zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
-            numbers["original_hausdorff"] = zh
-            numbers["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
-            phases["original_hausdorff"] = time.perf_counter() - t_phase
-        return numbers, phases
-
     if render_reference is None:
         render_reference = offset_surface(V, F, shell_half) if shell_half > 0 else (V, F)
     caster = ReferenceCaster(*render_reference)
@@ -696,12 +665,26 @@ def validate(
     if per_frame:
         numbers["iou_min_frame"] = per_frame[int(np.argmin([f["iou"] for f in per_frame]))]["frame"]
     phases["frames"] = time.perf_counter() - t_phase
-    # libigl holds the GIL: these run after the frames, not beside them (a forked child beside
-    # the frames' two threads gained nothing on 2 cores: bunny 2.2–3.1 s against 2.6–2.9 s)
-    mesh_numbers, mesh_phases = against_meshes()
-    numbers.update(mesh_numbers)
+    # libigl holds the GIL: the mesh checks run after the frames, not beside them (a forked
+    # child beside the frames' two threads gained nothing on 2 cores: bunny 2.2–3.1 s against
+    # 2.6–2.9 s). One seeded stream: the field's points, then the original's.
+    rng = np.random.default_rng(seed)
+    t_phase = time.perf_counter()
+    numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
     numbers["shell_thickness_voxels"] = float(shell_thickness_voxels)
-    phases.update(mesh_phases)
+    phases["field"] = time.perf_counter() - t_phase
+    if original is not None:
+        t_phase = time.perf_counter()
+        n = max(1000, cfg.samples // 2)
+        hd = repair_hausdorff(V, F, original[0], original[1], n, rng)
+        numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items() if k != "method"}}
+        numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
+        phases["repair_hausdorff"] = time.perf_counter() - t_phase
+        t_phase = time.perf_counter()
+        zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
+        numbers["original_hausdorff"] = zh
+        numbers["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
+        phases["original_hausdorff"] = time.perf_counter() - t_phase
     numbers["seconds_by_phase"] = phases
     numbers["voxel_size"] = h
     numbers["resolution"] = int(grid.resolution)

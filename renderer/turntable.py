@@ -150,28 +150,15 @@ def surface_hull(grid: Any) -> np.ndarray:
     stored brick). The stored bricks' box corners when there are too few such samples."""
     from scipy.spatial import ConvexHull, QhullError
 
-    from sdfbake.pipeline.grid import brick_coords_of
+    from sdfbake.pipeline.grid import brick_coords_of, codes_in_range
 
     h, origin = float(grid.voxel_size), np.asarray(grid.origin, np.float64)
     t = grid.tensors
     scale = np.asarray(t["brick_scale"], np.float64)
     offset = np.asarray(t["brick_offset"], np.float64)
     data = np.asarray(t["brick_data"]).reshape(len(scale), -1)  # (b, 729), x slowest
-    # |offset + scale q| ≤ h  ⇔  q in [(−h − offset)/scale, (h − offset)/scale] (scale > 0): for
-    # the integer codes, [⌈lo⌉, ⌊hi⌋], compared in the codes' own type (no float copy of them)
-    safe = np.where(scale > 0, scale, 1.0)
-    if np.issubdtype(data.dtype, np.integer):
-        info = np.iinfo(data.dtype)
-        q_lo = np.clip(np.ceil((-h - offset) / safe), info.min - 1, info.max + 1)
-        q_hi = np.clip(np.floor((h - offset) / safe), info.min - 1, info.max + 1)
-        q_lo = np.where(scale > 0, q_lo, info.max + 1)  # an empty range: no sample of this brick
-        wide = np.int64 if info.bits >= 32 else np.int32
-        q_lo, q_hi = q_lo.astype(wide), q_hi.astype(wide)
-        code = data.astype(wide) if info.bits >= 32 else data
-        bi, si = np.nonzero((code >= q_lo[:, None]) & (code <= q_hi[:, None]))
-    else:
-        q_lo, q_hi = (-h - offset) / safe, (h - offset) / safe
-        bi, si = np.nonzero((data >= q_lo[:, None]) & (data <= q_hi[:, None]) & (scale > 0)[:, None])
+    # the samples with |offset + scale q| ≤ h of the bricks that vary (scale > 0)
+    bi, si = np.nonzero(codes_in_range(data, offset, scale, -h, h) & (scale > 0)[:, None])
     if len(bi) < 4:
         lo, hi = stored_bounds(grid)
         return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])

@@ -395,3 +395,22 @@ def test_fuzz_mutations_load_or_raise_grid_format_error(small_file, tmp_path_fac
     grid.sample(rng.uniform(lo - 0.1, hi + 0.1, (200, 3)))
     grid.to_dense()
     assert isinstance(grid, Grid)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+def test_codes_in_range_is_the_dequantized_test(dtype):
+    """The integer comparison of codes_in_range is the dequantized values' [lo, hi] test, with
+    bricks of scale 0 and codes exactly on a bound."""
+    from sdfbake.pipeline.grid import codes_in_range
+
+    rng = np.random.default_rng(5)
+    top = np.iinfo(dtype).max if np.issubdtype(dtype, np.integer) else 255
+    codes = rng.integers(0, top + 1, size=(30, 9, 9, 9)).astype(dtype)
+    offset = rng.normal(size=30) * 0.5
+    scale = np.abs(rng.normal(size=30)) * 2.0 / top
+    scale[:4] = 0.0
+    offset[:4] = [-0.3, -0.05, 0.05, 0.3]
+    offset[5] = -0.1 - scale[5] * 40  # code 40 lands exactly on lo = −0.1 (to rounding)
+    v = offset[:, None, None, None] + scale[:, None, None, None] * codes.astype(np.float64)
+    for lo, hi in ((-0.1, 0.1), (0.0, np.inf), (-np.inf, 0.2)):
+        assert np.array_equal(codes_in_range(codes, offset, scale, lo, hi), (v >= lo) & (v <= hi)), (lo, hi)
