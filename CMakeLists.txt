@@ -16,6 +16,8 @@ file(GLOB _openvdb_module_dirs /usr/lib/*/cmake/OpenVDB /usr/local/lib/cmake/Ope
 list(APPEND CMAKE_MODULE_PATH ${_openvdb_module_dirs})
 find_package(OpenVDB REQUIRED)
 find_package(TBB REQUIRED)
+# Validation's reference ray caster (Debian's libembree-dev).
+find_package(embree 3 CONFIG REQUIRED)
 
 # The C++ core: no Python in it, testable on its own.
 add_library(sdfbake_core STATIC
@@ -29,13 +31,14 @@ add_library(sdfbake_core STATIC
   renderer/src/bake.cpp
   renderer/src/winding.cpp
   renderer/src/quantize.cpp
+  renderer/src/reference.cpp
 )
 # The bake's AVX2 and portable kernels must round alike (bit-identical grids on either path), and
 # quantization must round as its numpy reference does: no FMA contraction in either.
 set_source_files_properties(renderer/src/bake.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off;-Wno-psabi")
 set_source_files_properties(renderer/src/quantize.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off")
 target_include_directories(sdfbake_core PUBLIC renderer/include)
-target_link_libraries(sdfbake_core PUBLIC OpenVDB::openvdb TBB::tbb)
+target_link_libraries(sdfbake_core PUBLIC OpenVDB::openvdb TBB::tbb embree)
 target_compile_options(sdfbake_core PRIVATE -O3 -fno-math-errno -Wall -Wextra)
 
 nanobind_add_module(_core NB_STATIC renderer/bindings.cpp)

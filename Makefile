@@ -4,7 +4,7 @@ SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
-APT_PACKAGES := g++ cmake make libopenvdb-dev libtbb-dev libboost-iostreams-dev \
+APT_PACKAGES := g++ cmake make libopenvdb-dev libtbb-dev libboost-iostreams-dev libembree-dev \
                 libegl1 libgl1-mesa-dri libglx-mesa0 libosmesa6 chromium
 JOBS ?= 2
 

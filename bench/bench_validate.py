@@ -42,11 +42,15 @@ def bake(config: dict | Path, out: Path) -> float:
 
 
 def reference_floor(d: Path, frames: int) -> dict:
-    """Seconds of the independent references alone, which hold the GIL (no thread overlaps
-    them): Embree's scene and the compared frames' rays (embreex), and libigl's distances and
-    winding numbers at as many points as the field check takes (half uniform in the domain,
-    half on the surface; the field check's own are offset from it by up to the band)."""
+    """Seconds of the independent references alone: Embree's scene and the compared frames' rays
+    from C++ (the caster validation uses, 2 threads, GIL released) and through embreex (Embree 4
+    from Python, one thread, GIL held: the caster validation used before), and libigl's
+    distances and winding numbers (GIL held) at as many points as the field check takes (half
+    uniform in the domain, half on the surface; the field check's own are offset from it by up
+    to the band)."""
     import numpy as np
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
 
     from sdfbake.pipeline import validate as val
     from sdfbake.pipeline.config import ValidateConfig
@@ -59,11 +63,18 @@ def reference_floor(d: Path, frames: int) -> dict:
     V = to_world(Vc, read_world_from_canonical(grid.metadata["world_from_canonical"]))
     cams = val.cameras_from_render_json(json.loads((d / "turntable" / "render.json").read_text()))
     cams = [cams[i] for i in val.compared_frames(len(cams), frames)]
+    rays = [val.camera_rays(cam) for cam in cams]
     t0 = time.perf_counter()
-    caster = val.ReferenceCaster(V, F)
-    for cam in cams:
-        caster.render(cam, val.camera_rays(cam))
+    caster = val.ReferenceCaster(V, F, threads=2)
+    for cam, r in zip(cams, rays):
+        caster.render(cam, r)
     embree_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    scene = rtcs.EmbreeScene()
+    mesh = TriangleMesh(scene, V.astype(np.float32), F.astype(np.int32))  # noqa: F841 (kept alive)
+    for o, di in rays:
+        scene.run(o.reshape(-1, 3), di.reshape(-1, 3), output=1)
+    embreex_s = time.perf_counter() - t0
     n = ValidateConfig().samples
     rng = np.random.default_rng(0)
     lo = np.asarray(grid.origin)
@@ -71,7 +82,7 @@ def reference_floor(d: Path, frames: int) -> dict:
                      val.sample_surface(V, F, n - n // 2, rng)[0]])
     t0 = time.perf_counter()
     val.signed_distance_and_winding(pts, V, F)
-    return {"embree_s": embree_s, "libigl_field_s": time.perf_counter() - t0}
+    return {"embree_s": embree_s, "embreex_s": embreex_s, "libigl_field_s": time.perf_counter() - t0}
 
 
 def per_mesh(d: Path) -> dict:
@@ -89,7 +100,8 @@ def per_mesh(d: Path) -> dict:
     return {"name": d.name, "bake_s": bake_s, "render_s": render_s, "validate_s": v["seconds"],
             "ratio": v["seconds"] / (bake_s + render_s), "passed": v["passed"],
             "iou_min": v["iou_min"], "depth_p99_voxels": v["depth_p99_voxels"],
-            "phases": v["seconds_by_phase"], "floor": reference_floor(d, v["frames"])}
+            "phases": v["seconds_by_phase"], "checks": v["seconds_by_check"],
+            "floor": reference_floor(d, v["frames"])}
 
 
 def main() -> None:
@@ -118,14 +130,19 @@ def main() -> None:
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['name']} | {r['bake_s']:.2f} | {r['render_s']:.2f} | {r['validate_s']:.2f} | "
               f"{r['ratio']:.2f} | {r['passed']} |" for r in rows]
-    phases = list(rows[0]["phases"])
-    lines += ["", "Where validation's seconds go (`seconds_by_phase` in validation.json), and the part the "
-              "independent references take on their own: Embree (embreex) and libigl hold the GIL, so "
-              "no thread overlaps them.", "",
-              "| mesh | " + " | ".join(phases) + " | Embree alone | libigl field alone |",
-              "|---|" + "---|" * (len(phases) + 2)]
-    lines += [f"| {r['name']} | " + " | ".join(f"{r['phases'][p]:.2f}" for p in phases)
-              + f" | {r['floor']['embree_s']:.2f} | {r['floor']['libigl_field_s']:.2f} |" for r in rows]
+    phases, checks = list(rows[0]["phases"]), list(rows[0]["checks"])
+    lines += ["", "Where validation's seconds go (`seconds_by_phase` in validation.json: inputs, the checks, "
+              "the images), each check's own wall seconds (`seconds_by_check`: the frames run beside the "
+              "mesh checks, so these overlap), and the independent references timed alone: Embree from "
+              "C++ (2 threads, the GIL released: what validation runs), Embree through embreex (1 thread, "
+              "the GIL held) and libigl's field (the GIL held).", "",
+              "| mesh | " + " | ".join(phases) + " | " + " | ".join(f"{c} (own)" for c in checks)
+              + " | Embree alone | embreex alone | libigl field alone |",
+              "|---|" + "---|" * (len(phases) + len(checks) + 3)]
+    lines += [f"| {r['name']} | " + " | ".join(f"{r['phases'][p]:.2f}" for p in phases) + " | "
+              + " | ".join(f"{r['checks'][c]:.2f}" for c in checks)
+              + f" | {r['floor']['embree_s']:.2f} | {r['floor']['embreex_s']:.2f}"
+              + f" | {r['floor']['libigl_field_s']:.2f} |" for r in rows]
     if demo:
         lines += ["", f"Default demo (`configs/default.yaml`, {demo['meshes']} meshes, from an empty "
                   f"folder): {demo['seconds']:.0f} s wall, {demo['ok']} of {demo['meshes']} pass validation."]

@@ -242,7 +242,7 @@ WARM_MODULES = {
     "samples": ("igl", "sdfbake.pipeline.samples"),
     "turntable": ("OpenImageIO", "PIL.Image", "PIL.ImageDraw", "scipy.spatial",
                   "sdfbake.renderer.turntable"),
-    "validate": ("igl", "embreex.rtcore_scene", "embreex.mesh_construction", "scipy.spatial",
+    "validate": ("igl", "scipy.spatial",
                  "OpenImageIO", "PIL.Image", "PIL.ImageDraw", "sdfbake.pipeline.validate"),
 }
 

@@ -3,7 +3,8 @@
 Two families of checks, both in **world units** (reported in voxels = world / ``voxel_size``):
 
 - *Renders.* The repaired mesh (``repaired.ply`` is in the canonical frame; ``world_from_canonical``
-  maps it to world) is ray cast by Embree (embreex) with exactly the turntable's cameras
+  maps it to world) is ray cast by Embree (Debian's libembree, from C++: :class:`ReferenceCaster`)
+  with exactly the turntable's cameras
   (``turntable/render.json`` → :class:`sdfbake.renderer.camera.Camera`; its rays from the
   tracer's own camera code, :func:`camera_rays`), and
   each of our frames (traced from the grid with those cameras: hit mask, depth ``t`` along the
@@ -77,32 +78,27 @@ class Frame:
 
 
 class ReferenceCaster:
-    """Embree scene of one triangle mesh: V (n, 3) world, F (m, 3)."""
+    """Embree's scene of one triangle mesh, V (n, 3) world, F (m, 3), built once
+    (``_core.ReferenceScene``: Debian's Embree from C++, reference.h); each cast runs on
+    ``threads`` TBB threads (0: all) with the GIL released, so it overlaps Python work."""
 
-    def __init__(self, V: np.ndarray, F: np.ndarray):
-        from embreex import rtcore_scene as rtcs
-        from embreex.mesh_construction import TriangleMesh
+    def __init__(self, V: np.ndarray, F: np.ndarray, threads: int = 1):
+        from sdfbake.renderer import _core
 
-        self.scene = rtcs.EmbreeScene()
-        # keep the arrays alive as long as the scene: Embree shares their memory
-        self._V = np.ascontiguousarray(V, dtype=np.float32)
-        self._F = np.ascontiguousarray(F, dtype=np.int32)
-        self._mesh = TriangleMesh(self.scene, self._V, self._F)
+        self.threads = int(threads)
+        self.scene = _core.ReferenceScene(np.ascontiguousarray(V, dtype=np.float32),
+                                          np.ascontiguousarray(F, dtype=np.int32))
 
     def render(self, camera: Any, rays: tuple[np.ndarray, np.ndarray] | None = None) -> Frame:
-        """Cast ``camera.rays()`` (or the given ``rays``: origins, unit directions, (H, W, 3)
-        each); the geometric normal, oriented toward the camera, where hit."""
-        origins, dirs = rays if rays is not None else camera.rays()
+        """Cast the camera's pixel-centre rays (:func:`camera_rays`, or the given ``rays``:
+        origins, unit directions, (H, W, 3) each): depth float32, inf where missed; the
+        geometric unit normal turned toward the camera where hit, 0 elsewhere."""
+        origins, dirs = rays if rays is not None else camera_rays(camera)
         h, w = origins.shape[:2]
-        o = np.ascontiguousarray(origins.reshape(-1, 3), dtype=np.float32)
-        d = np.ascontiguousarray(dirs.reshape(-1, 3), dtype=np.float32)
-        res = self.scene.run(o, d, output=1)
-        hit = res["primID"] >= 0
-        depth = np.full(hit.shape, np.inf)
-        depth[hit] = res["tfar"][hit]
-        normal = np.zeros((len(hit), 3))
-        normal[hit] = orient_toward(res["Ng"][hit], d[hit])
-        return Frame(hit.reshape(h, w), depth.reshape(h, w), normal.reshape(h, w, 3))
+        hit, depth, normal = self.scene.cast(np.ascontiguousarray(origins.reshape(-1, 3), dtype=np.float32),
+                                             np.ascontiguousarray(dirs.reshape(-1, 3), dtype=np.float32),
+                                             self.threads)
+        return Frame(hit.reshape(h, w).view(bool), depth.reshape(h, w), normal.reshape(h, w, 3))
 
 
 def camera_rays(camera: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -125,6 +121,20 @@ def orient_toward(normals: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     return np.where(flip[..., None], -n, n)
 
 
+def _cos_toward(a: np.ndarray, b: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Cosine of the angle between normals a and b (k, 3) once both are turned to face against
+    the rays ``dirs`` (k, 3) (:func:`orient_toward`): 0 where either is zero."""
+    a, b, dirs = (np.asarray(x, np.float64).T for x in (a, b, dirs))  # (3, k) views of the columns
+
+    def dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+    ab, norms = dot(a, b), np.sqrt(dot(a, a) * dot(b, b))
+    flip = (dot(a, dirs) > 0) != (dot(b, dirs) > 0)
+    cos = np.divide(ab, norms, out=np.zeros_like(ab), where=norms > 0)
+    return np.clip(np.where(flip, -cos, cos), -1.0, 1.0)
+
+
 def compare_frame(ours: Frame, ref: Frame, dirs: np.ndarray, voxel_size: float) -> tuple[dict[str, Any], np.ndarray]:
     """Metrics of one frame and its diff heatmap (H, W, 3) uint8.
 
@@ -132,42 +142,50 @@ def compare_frame(ours: Frame, ref: Frame, dirs: np.ndarray, voxel_size: float) 
     the same way before comparing). Depth errors are ``|t_ours − t_ref| / voxel_size``.
     """
     both = ours.hit & ref.hit
-    union = ours.hit | ref.hit
-    n_union = int(union.sum())
-    iou = float(both.sum() / n_union) if n_union else 1.0
-    err = np.abs(ours.depth[both] - ref.depth[both]) / voxel_size
-    n_ours = orient_toward(ours.normal[both], dirs[both])
-    n_ref = orient_toward(ref.normal[both], dirs[both])
-    cosang = np.clip(np.einsum("ij,ij->i", n_ours, n_ref), -1.0, 1.0)
+    n_union = int(np.count_nonzero(ours.hit | ref.hit))
+    idx = np.flatnonzero(both)  # index gathers: several times faster than boolean masks here
+    iou = float(len(idx) / n_union) if n_union else 1.0
+    err = np.abs(ours.depth.ravel().take(idx).astype(np.float64) - ref.depth.ravel().take(idx)) / voxel_size
+    ours_n, ref_n, d = (a.reshape(-1, 3).take(idx, axis=0) for a in (ours.normal, ref.normal, dirs))
+    cosang = _cos_toward(ours_n, ref_n, d)
     angle = np.degrees(np.arccos(cosang))
     metrics = {
         "iou": iou,
-        "pixels_ours": int(ours.hit.sum()),
-        "pixels_ref": int(ref.hit.sum()),
-        "pixels_both": int(both.sum()),
+        "pixels_ours": int(np.count_nonzero(ours.hit)),
+        "pixels_ref": int(np.count_nonzero(ref.hit)),
+        "pixels_both": int(len(idx)),
         "depth_mean_voxels": _stat(err, np.mean),
         "depth_p99_voxels": _stat(err, lambda a: np.percentile(a, 99)),
         "depth_max_voxels": _stat(err, np.max),
         "normal_mean_deg": _stat(angle, np.mean),
         "normal_p95_deg": _stat(angle, lambda a: np.percentile(a, 95)),
     }
-    full = np.zeros(ours.hit.shape)
-    full[both] = err
-    return metrics, diff_heatmap(full, both, ours.hit ^ ref.hit)
+    return metrics, _diff_heatmap_at(both.shape, idx, err, ours.hit ^ ref.hit)
 
 
 def diff_heatmap(err_voxels: np.ndarray, both: np.ndarray, mismatch: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8: depth error through 'inferno' (saturating at DIFF_CLIP_VOXELS) where both
     hit, cyan where only one hits, black elsewhere."""
-    from sdfbake.renderer.turntable import inferno
+    idx = np.flatnonzero(both)
+    return _diff_heatmap_at(both.shape, idx, np.asarray(err_voxels).ravel().take(idx), mismatch)
 
-    rgb = np.zeros(err_voxels.shape + (3,), dtype=np.uint8)
-    lut = inferno(np.linspace(0.0, 1.0, 256))  # the tracer's query heat map's colours
-    idx = np.clip(err_voxels / DIFF_CLIP_VOXELS * 255, 0, 255).astype(np.int64)
-    # a small floor so a perfect hit is still visibly "hit" (dark purple, not background black)
-    rgb[both] = lut[np.maximum(idx[both], 24)]
-    rgb[mismatch] = MISMATCH_RGB
-    return rgb
+
+_DIFF_LUT: np.ndarray | None = None  # 258 colours: 256 error levels, black, mismatch cyan
+
+
+def _diff_heatmap_at(shape: tuple[int, ...], idx: np.ndarray, err: np.ndarray, mismatch: np.ndarray) -> np.ndarray:
+    """:func:`diff_heatmap` from the errors at the flat pixel indices ``idx`` alone."""
+    global _DIFF_LUT
+    if _DIFF_LUT is None:
+        from sdfbake.renderer.turntable import inferno
+
+        lut = inferno(np.linspace(0.0, 1.0, 256))  # the tracer's query heat map's colours
+        # a small floor so a perfect hit is still visibly "hit" (dark purple, not background black)
+        _DIFF_LUT = np.vstack([lut[np.maximum(np.arange(256), 24)], [[0, 0, 0]], [MISMATCH_RGB]]).astype(np.uint8)
+    code = np.full(int(np.prod(shape)), 256, dtype=np.int16)
+    code[idx] = np.clip(err * (255.0 / DIFF_CLIP_VOXELS), 0, 255).astype(np.int16)
+    code[np.asarray(mismatch).ravel()] = 257
+    return _DIFF_LUT.take(code, axis=0).reshape(tuple(shape) + (3,))
 
 
 def shade(frame: Frame, dirs: np.ndarray) -> np.ndarray:
@@ -651,41 +669,54 @@ def validate(
         metrics, diff = compare_frame(frames[i], ref, rays[1], h)
         return {"frame": int(ids[i]), **metrics}, diff, ref
 
+    def mesh_checks() -> tuple[dict[str, Any], dict[str, float]]:
+        """The field against libigl and the Hausdorff distances: one seeded stream, the field's
+        points first, then the original's."""
+        out: dict[str, Any] = {}
+        took: dict[str, float] = {}
+        rng = np.random.default_rng(seed)
+        t = time.perf_counter()
+        out.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
+        out["shell_thickness_voxels"] = float(shell_thickness_voxels)
+        took["field"] = time.perf_counter() - t
+        if original is not None:
+            t = time.perf_counter()
+            n = max(1000, cfg.samples // 2)
+            hd = repair_hausdorff(V, F, original[0], original[1], n, rng)
+            out["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items() if k != "method"}}
+            out["repair_hausdorff_voxels"] = hd["hausdorff"] / h
+            took["repair_hausdorff"] = time.perf_counter() - t
+            t = time.perf_counter()
+            zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
+            out["original_hausdorff"] = zh
+            out["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
+            took["original_hausdorff"] = time.perf_counter() - t
+        return out, took
+
     phases: dict[str, float] = {}
     t_phase = time.perf_counter()
     per_frame, diffs, refs = [], [], {}
-    # Embree, OpenImageIO and most numpy kernels release the GIL: frames overlap in threads
-    with ThreadPoolExecutor(max(1, threads)) as pool:
+    # With 2 threads or more the mesh checks run on a thread of their own beside the frames: the
+    # frames' Embree casts and traces release the GIL, libigl holds it (but runs on every core).
+    # Results do not depend on the interleaving. (In a forked child instead, the checks took
+    # longer: libigl's own threads and the frames' then compete for the 2 cores.)
+    with ThreadPoolExecutor(1) as checks, ThreadPoolExecutor(max(1, threads)) as pool:
+        mesh = checks.submit(mesh_checks) if threads > 1 else None
         for i, (metrics, diff, ref) in enumerate(pool.map(one, range(len(cameras)))):
             per_frame.append(metrics)
             diffs.append(diff)
             if i in keep:
                 refs[i] = ref
+        frames_s = time.perf_counter() - t_phase
+        mesh_numbers, mesh_checks_s = mesh.result() if mesh is not None else mesh_checks()
     numbers: dict[str, Any] = summarize_frames(per_frame)
     if per_frame:
         numbers["iou_min_frame"] = per_frame[int(np.argmin([f["iou"] for f in per_frame]))]["frame"]
-    phases["frames"] = time.perf_counter() - t_phase
-    # libigl holds the GIL: the mesh checks run after the frames, not beside them (a forked
-    # child beside the frames' two threads gained nothing on 2 cores: bunny 2.2–3.1 s against
-    # 2.6–2.9 s). One seeded stream: the field's points, then the original's.
-    rng = np.random.default_rng(seed)
-    t_phase = time.perf_counter()
-    numbers.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
-    numbers["shell_thickness_voxels"] = float(shell_thickness_voxels)
-    phases["field"] = time.perf_counter() - t_phase
-    if original is not None:
-        t_phase = time.perf_counter()
-        n = max(1000, cfg.samples // 2)
-        hd = repair_hausdorff(V, F, original[0], original[1], n, rng)
-        numbers["repair_hausdorff"] = {**hd, **{f"{k}_voxels": v / h for k, v in hd.items() if k != "method"}}
-        numbers["repair_hausdorff_voxels"] = hd["hausdorff"] / h
-        phases["repair_hausdorff"] = time.perf_counter() - t_phase
-        t_phase = time.perf_counter()
-        zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
-        numbers["original_hausdorff"] = zh
-        numbers["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
-        phases["original_hausdorff"] = time.perf_counter() - t_phase
+    numbers.update(mesh_numbers)
+    phases["checks"] = time.perf_counter() - t_phase
     numbers["seconds_by_phase"] = phases
+    # each check's own wall seconds; with threads > 1 the frames overlap the others
+    numbers["seconds_by_check"] = {"frames": frames_s, **mesh_checks_s}
     numbers["voxel_size"] = h
     numbers["resolution"] = int(grid.resolution)
     numbers["per_frame"] = per_frame

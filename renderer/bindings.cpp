@@ -17,6 +17,7 @@
 #include "sdfbake/bake.h"
 #include "sdfbake/grid.h"
 #include "sdfbake/quantize.h"
+#include "sdfbake/reference.h"
 #include "sdfbake/winding.h"
 #include "sdfbake/tracer.h"
 #include "sdfbake/vdb_io.h"
@@ -76,6 +77,8 @@ AnyArray require_array(nb::handle obj, const std::string& what,
                                ", got " + shape_text(a)).c_str());
     }
     int64_t expected = 1;
+    for (size_t d = 0; d < a.ndim(); ++d)
+        if (a.shape(d) == 0) return a;  // no elements: nothing to be out of order (strides arbitrary)
     for (size_t d = a.ndim(); d-- > 0;) {
         if (a.shape(d) > 1 && a.stride(d) != expected)
             throw nb::type_error((what + ": expected a C-contiguous array (use np.ascontiguousarray)").c_str());
@@ -551,6 +554,46 @@ void add_bake_bindings(nb::module_& m) {
         "Generalized winding number of mesh (V, F) at points P (winding.h): the bake's sign oracle.\n"
         "V  #V by 3 float64, F  #F by 3 int64, P  #P by 3 float64 → #P float64. beta: opening\n"
         "angle of the dipole far field (2: the bake's; inf: every face summed exactly).");
+    nb::class_<sdfbake::ReferenceScene>(
+        m, "ReferenceScene",
+        "Validation's reference: Embree's scene of one triangle mesh (reference.h), built once,\n"
+        "cast many times. V  #V by 3 float32 world positions, F  #F by 3 int32.")
+        .def(
+            "__init__",
+            [](sdfbake::ReferenceScene* self, nb::handle V_obj, nb::handle F_obj) {
+                AnyArray V = require_array<float>(V_obj, "V", {-1, 3});
+                AnyArray F = require_array<int32_t>(F_obj, "F", {-1, 3});
+                const int64_t nv = int64_t(V.shape(0)), nf = int64_t(F.shape(0));
+                const int32_t* f = static_cast<const int32_t*>(F.data());
+                for (int64_t i = 0; i < 3 * nf; ++i)
+                    if (f[i] < 0 || f[i] >= nv) throw nb::value_error("F: vertex index out of range");
+                nb::gil_scoped_release release;
+                new (self) sdfbake::ReferenceScene(static_cast<const float*>(V.data()), nv, f, nf);
+            },
+            "V"_a, "F"_a)
+        .def_prop_ro("faces", &sdfbake::ReferenceScene::faces)
+        .def(
+            "cast",
+            [](const sdfbake::ReferenceScene& self, nb::handle O_obj, nb::handle D_obj, int threads) {
+                AnyArray O = require_array<float>(O_obj, "origins", {-1, 3});
+                const int64_t n = int64_t(O.shape(0));
+                AnyArray D = require_array<float>(D_obj, "dirs", {n, 3});
+                if (threads < 0) throw nb::value_error("threads must be >= 0 (0: all cores)");
+                const size_t rows = static_cast<size_t>(n);
+                std::vector<uint8_t> hit(rows);
+                std::vector<float> depth(rows), normal(3 * rows);
+                {
+                    nb::gil_scoped_release release;
+                    self.cast(static_cast<const float*>(O.data()), static_cast<const float*>(D.data()), rows,
+                              hit.data(), depth.data(), normal.data(), threads);
+                }
+                return nb::make_tuple(to_numpy(std::move(hit), {rows}), to_numpy(std::move(depth), {rows}),
+                                      to_numpy(std::move(normal), {rows, 3}));
+            },
+            "origins"_a, "dirs"_a, "threads"_a = 0,
+            "First hits of rays (origins, unit dirs: #R by 3 float32, t from 0), on `threads` TBB\n"
+            "threads (0: all), the GIL released: (hit #R uint8, depth #R float32 (inf where missed),\n"
+            "normal #R by 3 float32: the geometric unit normal turned against the ray, 0 where missed).");
     m.def("bake_has_avx2", &sdfbake::bake_has_avx2, "Whether the bake's AVX2 kernel runs on this CPU.");
     m.def("bake_clamp_voxels", &sdfbake::bake_clamp_voxels, "band_voxels"_a,
           "Stored samples are exact up to this many voxels from the surface, a bound beyond.");

@@ -315,9 +315,9 @@ def test_offset_surface_of_a_triangle_is_its_exact_offset():
     target = np.c_[rng.uniform(-0.2, 1.2, (500, 2)), np.zeros(500)]
     origin = target + [0.3, -0.2, 2.0]
     dirs = (target - origin) / np.linalg.norm(target - origin, axis=1, keepdims=True)
-    res = caster.scene.run(origin.astype(np.float32), dirs.astype(np.float32), output=1)
-    hit = res["primID"] >= 0
-    p = origin[hit] + res["tfar"][hit, None] * dirs[hit]
+    hit, depth, _ = caster.scene.cast(origin.astype(np.float32), dirs.astype(np.float32))
+    hit = hit.astype(bool)
+    p = origin[hit] + depth[hit, None] * dirs[hit]
     d = np.sqrt(val.exact_signed_distance(p, V, F, 0.0) ** 2)
     assert hit.sum() > 200 and np.abs(d - 0.1).max() < 0.1 * (1 - np.cos(np.pi / 8)) + 1e-4
 

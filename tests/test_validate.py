@@ -93,6 +93,82 @@ def test_embree_reference_matches_closed_form_sphere():
     assert val.compare_frame(ref, flipped, dirs, 0.01)[0]["normal_mean_deg"] < 1e-6
 
 
+def test_reference_scene_matches_embreex():
+    """The C++ caster (Debian's Embree 3) against embreex (Embree 4, its own build and binding):
+    the same hit masks and depths, normals to float rounding, any thread count alike."""
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
+
+    V, F = icosphere(3, 0.4, (0.1, -0.05, 0.0))
+    box = np.array([[x, y, z] for x in (-0.6, 0.6) for y in (-0.6, -0.5) for z in (-0.6, 0.6)])
+    Fb = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                   [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]) + len(V)
+    V, F = np.vstack([V, box]), np.vstack([F, Fb])
+    caster = val.ReferenceCaster(V, F, threads=1)
+    caster2 = val.ReferenceCaster(V, F, threads=2)
+    scene = rtcs.EmbreeScene()
+    mesh = TriangleMesh(scene, V.astype(np.float32), F.astype(np.int32))  # noqa: F841 (kept alive)
+    for cam in orbit((0, 0, 0), 0.8, 3, elevation_deg=25.0, size=81):
+        o, d = val.camera_rays(cam)
+        ref = caster.render(cam, (o, d))
+        res = scene.run(o.reshape(-1, 3), d.reshape(-1, 3), output=1)
+        hit = (res["primID"] >= 0).reshape(ref.hit.shape)
+        assert hit.any() and (~hit).any()
+        np.testing.assert_array_equal(ref.hit, hit)
+        np.testing.assert_array_equal(ref.depth[hit], res["tfar"].reshape(hit.shape)[hit])
+        assert np.isinf(ref.depth[~hit]).all() and (ref.normal[~hit] == 0).all()
+        ng = val.orient_toward(res["Ng"].reshape(-1, 3), d.reshape(-1, 3)).reshape(ref.normal.shape)
+        assert np.abs(ref.normal[hit] - ng[hit]).max() < 1e-6
+        two = caster2.render(cam, (o, d))
+        for a, b in ((ref.hit, two.hit), (ref.depth, two.depth), (ref.normal, two.normal)):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_reference_scene_rejects_bad_meshes():
+    from sdfbake.renderer import _core
+
+    V, F = icosphere(1, 1.0)
+    with pytest.raises(ValueError, match="vertex index out of range"):
+        _core.ReferenceScene(V.astype(np.float32), (F + len(V)).astype(np.int32))
+    with pytest.raises(TypeError, match="float32"):
+        _core.ReferenceScene(V.astype(np.float64), F.astype(np.int32))
+    empty = val.ReferenceCaster(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    frame = empty.render(orbit((0, 0, 0), 1.0, 1, size=16)[0])
+    assert not frame.hit.any() and np.isinf(frame.depth).all()
+
+
+def _compare_frame_plain(ours, ref, dirs, voxel_size):
+    """compare_frame's metrics written the plain way (orient both, then the angle)."""
+    both = ours.hit & ref.hit
+    err = np.abs(ours.depth[both].astype(np.float64) - ref.depth[both]) / voxel_size
+    cos = np.einsum("ij,ij->i", val.orient_toward(ours.normal[both], dirs[both]),
+                    val.orient_toward(ref.normal[both], dirs[both]))
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    return {"iou": both.sum() / (ours.hit | ref.hit).sum(), "depth_mean_voxels": err.mean(),
+            "depth_p99_voxels": np.percentile(err, 99), "depth_max_voxels": err.max(),
+            "normal_mean_deg": angle.mean(), "normal_p95_deg": np.percentile(angle, 95)}
+
+
+def test_compare_frame_equals_the_plain_formulas():
+    """Unnormalised, flipped and zero normals, float32 and float64 frames: the metrics agree with
+    the plain formulas, and the heat map with diff_heatmap of the full error image."""
+    rng = np.random.default_rng(3)
+    cam = orbit((0, 0, 0), 1.0, 1, size=64)[0]
+    _, dirs = cam.rays()
+    a = _sphere_frame(cam, np.zeros(3), 1.0)
+    b = _sphere_frame(cam, np.array([0.02, 0.0, 0.01]), 1.05)
+    a.normal = a.normal * rng.uniform(0.5, 2.0, a.hit.shape)[..., None] * rng.choice([-1, 1], a.hit.shape)[..., None]
+    a.normal[rng.random(a.hit.shape) < 0.01] = 0.0
+    b = val.Frame(b.hit, b.depth.astype(np.float32), (b.normal * 3).astype(np.float32))
+    m, heat = val.compare_frame(a, b, dirs, voxel_size=0.01)
+    for key, want in _compare_frame_plain(a, b, dirs, 0.01).items():
+        assert m[key] == pytest.approx(want, rel=1e-9, abs=1e-9), key
+    both = a.hit & b.hit
+    full = np.zeros(both.shape)
+    full[both] = np.abs(a.depth[both] - b.depth[both].astype(np.float64)) / 0.01
+    np.testing.assert_array_equal(heat, val.diff_heatmap(full, both, a.hit ^ b.hit))
+
+
 def test_compare_frame_detects_shift_and_scale():
     cam = orbit((0, 0, 0), 1.0, 1, size=96)[0]
     _, dirs = cam.rays()
@@ -276,7 +352,7 @@ def test_validation_numbers_do_not_depend_on_threads(good_dir):
     one = val.validate_result_dir(good_dir, ValidateConfig(samples=4000), threads=1)
     two = val.validate_result_dir(good_dir, ValidateConfig(samples=4000), threads=2)
     for r in (one, two):
-        for key in ("seconds", "seconds_inputs", "threads", "cost_ratio", "seconds_by_phase"):
+        for key in ("seconds", "seconds_inputs", "threads", "cost_ratio", "seconds_by_phase", "seconds_by_check"):
             r.pop(key)
     assert one == two
 
@@ -286,8 +362,10 @@ def test_good_grid_passes(good_dir):
     assert r["passed"], r["reasons"]
     assert r["iou_min"] > 0.98 and r["depth_p99_voxels"] < 1.0 and r["field_max_error_voxels"] < 0.5
     assert r["repair_hausdorff_voxels"] < 1e-6  # original = repaired mesh here
-    assert set(r["seconds_by_phase"]) >= {"inputs", "frames", "field", "images"}
+    assert set(r["seconds_by_phase"]) == {"inputs", "checks", "images"}
     assert sum(r["seconds_by_phase"].values()) <= r["seconds"]
+    assert set(r["seconds_by_check"]) == {"frames", "field", "repair_hausdorff", "original_hausdorff"}
+    assert max(r["seconds_by_check"].values()) <= r["seconds_by_phase"]["checks"]
     on_disk = json.loads((good_dir / "validation.json").read_text())
     for key in ("iou_min", "depth_p99_voxels", "field_max_error_voxels", "passed", "reasons", "seconds"):
         assert key in on_disk
