@@ -594,9 +594,11 @@ void add_bake_bindings(nb::module_& m) {
             "First hits of rays (origins, unit dirs: #R by 3 float32, t from 0), on `threads` TBB\n"
             "threads (0: all), the GIL released: (hit #R uint8, depth #R float32 (inf where missed),\n"
             "normal #R by 3 float32: the geometric unit normal turned against the ray, 0 where missed).");
-    m.def("bake_has_avx2", &sdfbake::bake_has_avx2, "Whether the bake's AVX2 kernel runs on this CPU.");
+    m.def("bake_has_avx2", &sdfbake::bake_has_avx2,
+          "Test hook (tests/test_bake.py): whether the bake's AVX2 kernel runs on this CPU.");
     m.def("bake_clamp_voxels", &sdfbake::bake_clamp_voxels, "band_voxels"_a,
-          "Stored samples are exact up to this many voxels from the surface, a bound beyond.");
+          "Test hook (tests/test_bake.py): stored samples are exact up to this many voxels from\n"
+          "the surface, a bound beyond.");
 }
 
 }  // namespace
