@@ -199,8 +199,12 @@ def validate_dict(data: dict[str, Any], source: str = "config") -> dict[str, Any
     return filled
 
 
-def from_dict(data: dict[str, Any], source: str = "config") -> Config:
-    filled = validate_dict(data, source)
+def from_dict(data: dict[str, Any], source: str = "config", schema_checked: bool = False) -> Config:
+    """The :class:`Config` of a mapping, validated against the schema unless
+    ``schema_checked`` (a mapping the workflow wrote from a validated config, e.g. a chain
+    job's: the check and its jsonschema import cost 0.2 s a job). The sections' own checks
+    run either way."""
+    filled = _fill_defaults(load_schema(), data) if schema_checked else validate_dict(data, source)
     kwargs: dict[str, Any] = {name: cls(**filled[name]) for name, cls in _SECTIONS.items()}
     split = kwargs["dataset"]
     if split.split_train + split.split_val > 1.0:

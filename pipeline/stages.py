@@ -136,7 +136,7 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
                 log.warning("%s: stage %s stopped by %s", d.name, stage,
                             signal.Signals(stop[0]).name)
                 return 128 + stop[0]
-            time.sleep(min(0.1, 0.01 + (time.monotonic() - t0) / 20))  # short stages end sooner
+            _wait_exit(child.pid, LIMIT_POLL_S)
             try:
                 tree = [psutil.Process(child.pid), *psutil.Process(child.pid).children(recursive=True)]
                 rss = sum(p.memory_info().rss for p in tree) / 2**20
@@ -166,6 +166,26 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
             signal.signal(sig, handler)
         if out:
             out.close()
+
+
+LIMIT_POLL_S = 0.1  # how often a stage's wall clock and memory are checked
+
+
+def _wait_exit(pid: int, timeout: float) -> None:
+    """Sleep up to ``timeout`` s, less if child ``pid`` ends first (Linux: a pidfd; elsewhere the
+    whole timeout): a stage's end is seen at once, not at the next limit check."""
+    import os
+    import select
+
+    try:
+        fd = os.pidfd_open(pid)
+    except (AttributeError, OSError):  # no pidfd (not Linux ≥ 5.3), or the pid is gone
+        time.sleep(timeout)
+        return
+    try:
+        select.select([fd], [], [], timeout)
+    finally:
+        os.close(fd)
 
 
 class _ForkedStage:
@@ -362,7 +382,9 @@ def run_chain(name: str, src: str, d: Path, config: dict, stop_after: str, threa
     from sdfbake.pipeline import freshness
     from sdfbake.pipeline.config import from_dict
 
-    cfg = from_dict(config, "config")  # once per mesh: the limits of every stage
+    # once per mesh: the limits of every stage (the workflow wrote the mapping from the config
+    # it validated)
+    cfg = from_dict(config, "config", schema_checked=True)
     log_dir = d / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     freshness.prune_stale(d, config, src, stop_after)
