@@ -58,3 +58,16 @@ def test_default_config_file_is_valid():
 
     cfg = C.load_config(Path(__file__).parents[1] / "configs" / "default.yaml")
     assert len(cfg.inputs) >= 8
+
+
+def test_a_workflow_written_config_reads_back_the_same_without_the_schema_check():
+    """A chain job reads the mapping the workflow wrote from a validated config with
+    ``schema_checked=True``: the same Config, and the sections' own checks still run."""
+    from pathlib import Path
+
+    cfg = C.load_config(Path(__file__).parents[1] / "configs" / "default.yaml")
+    assert C.from_dict(cfg.to_dict(), schema_checked=True) == cfg
+    bad = cfg.to_dict()
+    bad["dataset"] = {**bad["dataset"], "split_train": 0.9, "split_val": 0.5}
+    with pytest.raises(C.ConfigError, match="split_train"):
+        C.from_dict(bad, schema_checked=True)
