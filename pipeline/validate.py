@@ -698,8 +698,8 @@ def validate(
     per_frame, diffs, refs = [], [], {}
     # With 2 threads or more the mesh checks run on a thread of their own beside the frames: the
     # frames' Embree casts and traces release the GIL, libigl holds it (but runs on every core).
-    # Results do not depend on the interleaving. (In a forked child instead, the checks took
-    # longer: libigl's own threads and the frames' then compete for the 2 cores.)
+    # Results do not depend on the interleaving. (In a forked child instead, the whole took
+    # longer on 2 cores, libigl on all of them or on one: bunny 2.4–3.4 s against 2.1–2.4 s.)
     with ThreadPoolExecutor(1) as checks, ThreadPoolExecutor(max(1, threads)) as pool:
         mesh = checks.submit(mesh_checks) if threads > 1 else None
         for i, (metrics, diff, ref) in enumerate(pool.map(one, range(len(cameras)))):
