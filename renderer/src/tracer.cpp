@@ -942,13 +942,16 @@ private:
         // at the range: a bound reads as "unoccluded", never as an occluder. The first
         // ao_noise_ of a shortfall is the interpolant's error, not occlusion: at a convex edge
         // the zero set cuts the corner and the samples fall short by up to half a voxel.
+        // The four points are independent: one value4 call overlaps their lookups.
+        float p[4][3], value[4];
+        for (int k = 0; k < 4; ++k)
+            for (int a = 0; a < 3; ++a) p[k][a] = o[a] + hit.t * d[a] + n[a] * (0.25f * float(k + 1) * ao_range_);
+        s_.value4(p, opt_.interpolation, value);
+        ao_queries += 4;
         float occ = 0, w = 0.5f;
         for (int k = 1; k <= 4; ++k, w *= 0.5f) {
             const float dist = 0.25f * k * ao_range_;
-            float p[3];
-            for (int a = 0; a < 3; ++a) p[a] = o[a] + hit.t * d[a] + n[a] * dist;
-            const float v = std::min(s_.value(p, opt_.interpolation) - offset_, ao_range_);
-            ++ao_queries;
+            const float v = std::min(value[k - 1] - offset_, ao_range_);
             occ += w * std::min(std::max((dist - v - ao_noise_) / dist, 0.0f), 1.0f);
         }
         const float ao = std::min(std::max(1.0f - 1.6f * occ, 0.0f), 1.0f);

@@ -254,6 +254,58 @@ public:
                                                   : tetrahedral(c, f[0], f[1], f[2]);
     }
 
+    /// value() of four independent points, v[k] = value(p[k], interp) bit for bit. The points
+    /// inside the domain box (the common case: ambient-occlusion samples beside a hit) are
+    /// looked up side by side, each level of the tile → node → brick chain for all four before
+    /// the next, so the four chains' loads overlap instead of following one another; the others
+    /// go through value().
+    void value4(const float p[4][3], Interpolation interp, float v[4]) const {
+        bool inside[4];
+        int cell[4][3];
+        int64_t tile[4];
+        for (int k = 0; k < 4; ++k) {
+            // p in [0, N]^3 (false for NaN): value()'s box distance is 0 and locate's clamp
+            // reduces to the upper bound
+            inside[k] = p[k][0] >= 0.0f && p[k][0] <= float(n_) && p[k][1] >= 0.0f && p[k][1] <= float(n_) &&
+                        p[k][2] >= 0.0f && p[k][2] <= float(n_);
+            for (int a = 0; a < 3; ++a) {
+                const float x = std::floor(p[k][a]);
+                cell[k][a] = inside[k] ? std::min(int(x), n_ - 1) : 0;
+            }
+            tile[k] = (int64_t(cell[k][0] >> 6) * t_ + (cell[k][1] >> 6)) * t_ + (cell[k][2] >> 6);
+        }
+        int node[4];
+        for (int k = 0; k < 4; ++k) node[k] = g_.tile_child[tile[k]];
+        int64_t slot[4];
+        int brick[4];
+        for (int k = 0; k < 4; ++k) {
+            const int bx = cell[k][0] >> 3, by = cell[k][1] >> 3, bz = cell[k][2] >> 3;
+            slot[k] = int64_t(node[k]) * 512 + ((bx & 7) * 8 + (by & 7)) * 8 + (bz & 7);
+            brick[k] = node[k] >= 0 ? g_.node_child[slot[k]] : -1;
+        }
+        for (int k = 0; k < 4; ++k) {
+            if (!inside[k]) {
+                v[k] = value(p[k], interp);
+            } else if (node[k] < 0) {
+                v[k] = g_.tile_value[tile[k]] * inv_h_;
+            } else if (brick[k] < 0) {
+                v[k] = half_to_float(g_.node_value[slot[k]]) * inv_h_;
+            } else {
+                int l[3];
+                float f[3];
+                for (int a = 0; a < 3; ++a) {
+                    const float x = std::min(std::max(p[k][a] - float((cell[k][a] >> 3) * 8), 0.0f), 8.0f);
+                    l[a] = std::min(int(x), 7);
+                    f[a] = x - float(l[a]);
+                }
+                float c[8];
+                corners(brick[k], l[0], l[1], l[2], c);
+                v[k] = interp == Interpolation::Trilinear ? trilinear(c, f[0], f[1], f[2])
+                                                          : tetrahedral(c, f[0], f[1], f[2]);
+            }
+        }
+    }
+
     /// Cell (l, in [0, 8)) and fraction (f, in [0, 1]) of voxel point p inside brick region r.
     static void local(const Region& r, const float p[3], int l[3], float f[3]) {
         for (int a = 0; a < 3; ++a) {
