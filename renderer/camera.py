@@ -122,43 +122,54 @@ def framed_orbit(
     centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
     q = pts - centre
     radius = max(float(np.sqrt((q * q).sum(axis=1).max())), 1e-12)
+    if frames <= 0:
+        return []
     k = math.tan(math.radians(fov_deg) / 2.0)
     el = math.radians(elevation_deg)
-    cams = []
+    # every frame at once, one row each (the same float operations as frame by frame)
+    backs, fwds, rights, ups = [], [], [], []
     for f in range(frames):
         az = 2.0 * math.pi * f / frames
         back = np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
         fwd, right, up = Camera(tuple(back), (0.0, 0.0, 0.0)).basis()
-        x, y, z = q @ right, q @ up, q @ fwd  # camera-frame coordinates about the centre
-        shift = np.zeros(2)  # the target's offset in (right, up), world units
-        dist = radius / math.sin(math.atan(k * fill))  # the bounding sphere's fit: an upper bound
-        for _ in range(4):
-            dist = _fit_distance(x - shift[0], y - shift[1], z, k, fill, dist)
-            depth = z + dist
-            sx, sy = (x - shift[0]) / (depth * k), (y - shift[1]) / (depth * k)
-            # centre the image: move the view so the extremes are symmetric (small moves)
-            shift[0] += 0.5 * (sx.max() + sx.min()) * dist * k
-            shift[1] += 0.5 * (sy.max() + sy.min()) * dist * k
-        dist = _fit_distance(x - shift[0], y - shift[1], z, k, fill, dist)
-        target = centre + shift[0] * right + shift[1] * up
-        eye = target + dist * back
+        backs.append(back), fwds.append(fwd), rights.append(right), ups.append(up)
+    # (frames, n) camera-frame coordinates about the centre
+    x = np.stack([q @ r for r in rights])
+    y = np.stack([q @ u for u in ups])
+    z = np.stack([q @ w for w in fwds])
+    shift = np.zeros((frames, 2))  # each target's offset in (right, up), world units
+    dist = np.full(frames, radius / math.sin(math.atan(k * fill)))  # the bounding sphere's fit: an upper bound
+    for _ in range(4):
+        dist = _fit_distances(x - shift[:, :1], y - shift[:, 1:], z, k, fill, dist)
+        depth = z + dist[:, None]
+        sx, sy = (x - shift[:, :1]) / (depth * k), (y - shift[:, 1:]) / (depth * k)
+        # centre the image: move the view so the extremes are symmetric (small moves)
+        shift[:, 0] += 0.5 * (sx.max(axis=1) + sx.min(axis=1)) * dist * k
+        shift[:, 1] += 0.5 * (sy.max(axis=1) + sy.min(axis=1)) * dist * k
+    dist = _fit_distances(x - shift[:, :1], y - shift[:, 1:], z, k, fill, dist)
+    cams = []
+    for f in range(frames):
+        target = centre + shift[f, 0] * rights[f] + shift[f, 1] * ups[f]
+        eye = target + dist[f] * backs[f]
         cams.append(Camera(tuple(eye), tuple(target), (0.0, 1.0, 0.0), fov_deg, size, size))
     return cams
 
 
-def _fit_distance(x: np.ndarray, y: np.ndarray, z: np.ndarray, k: float, fill: float, hi: float) -> float:
-    """The eye distance D at which max(|x|, |y|) / ((z + D) k) = fill: points (x, y, z) in a
-    camera frame about the target (z along the view), square image, tan(fov/2) = k. The ratio
-    falls as D grows (every z + D > 0), so bisection between a near D and a far one."""
+def _fit_distances(x: np.ndarray, y: np.ndarray, z: np.ndarray, k: float, fill: float, hi: np.ndarray) -> np.ndarray:
+    """Per row (one frame each), the eye distance D at which max(|x|, |y|) / ((z + D) k) = fill:
+    points (x, y, z) (frames, n) in a camera frame about the target (z along the view), square
+    image, tan(fov/2) = k; hi (frames,) a far D to start from. The ratio falls as D grows (every
+    z + D > 0), so bisection between a near D and a far one, all rows in step."""
     need = np.maximum(np.abs(x), np.abs(y))
-    lo = float(max(0.0, (-z).max())) * (1 + 1e-9) + 1e-12  # the eye in front of every point
-    hi = max(hi, lo * 2.0)
-    while (need / ((z + hi) * k)).max() > fill:
-        hi *= 2.0
+    lo = np.maximum(0.0, (-z).max(axis=1)) * (1 + 1e-9) + 1e-12  # the eye in front of every point
+    hi = np.maximum(hi, lo * 2.0)
+    while True:
+        far = (need / ((z + hi[:, None]) * k)).max(axis=1) > fill
+        if not far.any():
+            break
+        hi = np.where(far, hi * 2.0, hi)
     for _ in range(40):  # to 1e-12 of the bracket
         mid = 0.5 * (lo + hi)
-        if (need / ((z + mid) * k)).max() > fill:
-            lo = mid
-        else:
-            hi = mid
+        near = (need / ((z + mid[:, None]) * k)).max(axis=1) > fill
+        lo, hi = np.where(near, mid, lo), np.where(near, hi, mid)
     return hi
