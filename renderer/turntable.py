@@ -312,8 +312,10 @@ def render_turntable(
     mode : "frustum" | "pixel" | None
         Overrides ``cfg.mode``.
     threads : int
-        Tracer threads, 0 = all cores. Frames are encoded on two more threads while the next
-        frame is traced (Pillow and OpenImageIO release the GIL).
+        Tracer threads, 0 = all cores. Frames are encoded on two more threads (Pillow and
+        OpenImageIO release the GIL): EXR frames while the next frame is traced; PNG frames too,
+        unless the GIF is written, when they wait for the end of tracing and fill the other
+        thread beside the GIF's palette search (they are kept for the GIF anyway).
     progress : callable(done, total), optional
         Called after each frame.
 
@@ -344,12 +346,13 @@ def render_turntable(
     frames, thumbs, pending = [], [], []
     heat = None
     encode_s = 0.0
+    hold_png = "png" in outputs and "gif" in outputs
     with ThreadPoolExecutor(2) as pool:
         for i, cam in enumerate(cams):
             r = render(grid, cam, mode=mode, threads=threads, ao=bool(cfg.ambient_occlusion),
                        samples=int(cfg.samples))
             rgb = _to_u8(r.rgb)
-            if "png" in outputs:
+            if "png" in outputs and not hold_png:
                 pending.append(pool.submit(_png, out_dir / f"frame_{i:03d}.png", rgb))
             if "exr" in outputs:
                 pending.append(pool.submit(_exr, out_dir / f"frame_{i:03d}.exr", r, compression))
@@ -377,6 +380,8 @@ def render_turntable(
         if heat is not None and "heatmap" in outputs:
             pending.append(pool.submit(_heatmap, out_dir / "queries_heatmap.png", heat,
                                        f"pixel-level queries, frame 0 ({mode})"))
+        if hold_png:
+            pending += [pool.submit(_png, out_dir / f"frame_{i:03d}.png", rgb) for i, rgb in enumerate(thumbs)]
         for f in pending:
             f.result()  # re-raises an encoder's error
         encode_s = time.perf_counter() - t_traced
