@@ -1211,6 +1211,41 @@ bool is_edge(const RenderImages& img, int x, int y) {
         }
     return false;
 }
+
+/// is_edge of every pixel of row y, into out[0, width). Inner pixels without its bounds checks:
+/// the eight coverage tests at once, then, where all nine are missed, no shade test (a missed
+/// pixel holds the background colour, one for all), else the four neighbours' shade tests.
+void edge_row(const RenderImages& img, int y, uint8_t* out) {
+    const int w = img.width, h = img.height;
+    if (y == 0 || y == h - 1 || w < 3) {
+        for (int x = 0; x < w; ++x) out[x] = is_edge(img, x, y);
+        return;
+    }
+    out[0] = is_edge(img, 0, y), out[w - 1] = is_edge(img, w - 1, y);
+    const uint8_t* m0 = img.mask.data() + size_t(y - 1) * w;  // rows y − 1, y, y + 1
+    const uint8_t* m1 = m0 + w;
+    const uint8_t* m2 = m1 + w;
+    const float* c = img.rgb.data() + 3 * size_t(y) * w;
+    const float* up = c - 3 * size_t(w);
+    const float* down = c + 3 * size_t(w);
+    for (int x = 1; x < w - 1; ++x) {
+        const uint8_t m = m1[x];
+        const int coverage = (m0[x - 1] ^ m) | (m0[x] ^ m) | (m0[x + 1] ^ m) | (m1[x - 1] ^ m) | (m1[x + 1] ^ m) |
+                             (m2[x - 1] ^ m) | (m2[x] ^ m) | (m2[x + 1] ^ m);
+        if (coverage != 0 || m == 0) {
+            out[x] = coverage != 0;
+            continue;
+        }
+        bool shade = false;
+        for (int a = 0; a < 3; ++a) {
+            const size_t i = 3 * size_t(x) + a;
+            const float v = c[i];
+            shade |= (std::fabs(up[i] - v) > kEdgeContrast) | (std::fabs(c[i - 3] - v) > kEdgeContrast) |
+                     (std::fabs(c[i + 3] - v) > kEdgeContrast) | (std::fabs(down[i] - v) > kEdgeContrast);
+        }
+        out[x] = shade;
+    }
+}
 }  // namespace
 
 std::string render(const GridView& grid, const Camera& cam, const RenderOptions& opt, RenderImages& img,
@@ -1259,7 +1294,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     std::vector<uint8_t> edge;
     auto find_edges = [&](const tbb::blocked_range<int>& rows) {
         for (int y = rows.begin(); y != rows.end(); ++y)
-            for (int x = 0; x < cam.width; ++x) edge[size_t(y) * cam.width + x] = is_edge(img, x, y);
+            edge_row(img, y, edge.data() + size_t(y) * cam.width);
     };
     tbb::enumerable_thread_specific<TileCounters> aa_counters;
     auto resample = [&](const tbb::blocked_range<int>& rows) {
