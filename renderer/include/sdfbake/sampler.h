@@ -17,6 +17,7 @@
 
 #if defined(__SSE2__)
 #include <emmintrin.h>
+#include <xmmintrin.h>
 #endif
 
 #include "sdfbake/grid.h"
@@ -283,6 +284,33 @@ public:
             slot[k] = int64_t(node[k]) * 512 + ((bx & 7) * 8 + (by & 7)) * 8 + (bz & 7);
             brick[k] = node[k] >= 0 ? g_.node_child[slot[k]] : -1;
         }
+#if defined(__SSE2__)
+        if (interp == Interpolation::Trilinear && inside[0] && inside[1] && inside[2] && inside[3] &&
+            brick[0] >= 0 && brick[1] >= 0 && brick[2] >= 0 && brick[3] >= 0) {
+            // all four in stored bricks: their trilinear blends in the four lanes of each
+            // register (the scalar form's operations, lane by lane)
+            __m128 lo[4], hi[4];
+            alignas(16) float f[3][4];
+            for (int k = 0; k < 4; ++k) {
+                int l[3];
+                for (int a = 0; a < 3; ++a) {
+                    const float x = std::min(std::max(p[k][a] - float((cell[k][a] >> 3) * 8), 0.0f), 8.0f);
+                    l[a] = std::min(int(x), 7);
+                    f[a][k] = x - float(l[a]);
+                }
+                corners_affine(brick[k], l[0], l[1], l[2], brick_offset_voxels(brick[k]), brick_scale_voxels(brick[k]),
+                               lo[k], hi[k]);
+            }
+            _MM_TRANSPOSE4_PS(lo[0], lo[1], lo[2], lo[3]);  // lo[i]: corner i of the four points
+            _MM_TRANSPOSE4_PS(hi[0], hi[1], hi[2], hi[3]);  // hi[i]: corner 4 + i
+            const __m128 x = _mm_load_ps(f[0]), y = _mm_load_ps(f[1]), z = _mm_load_ps(f[2]);
+            auto lerp = [](__m128 a, __m128 b, __m128 t) { return _mm_add_ps(a, _mm_mul_ps(_mm_sub_ps(b, a), t)); };
+            const __m128 c00 = lerp(lo[0], hi[0], x), c01 = lerp(lo[1], hi[1], x);
+            const __m128 c10 = lerp(lo[2], hi[2], x), c11 = lerp(lo[3], hi[3], x);
+            _mm_storeu_ps(v, lerp(lerp(c00, c10, y), lerp(c01, c11, y), z));
+            return;
+        }
+#endif
         for (int k = 0; k < 4; ++k) {
             if (!inside[k]) {
                 v[k] = value(p[k], interp);
