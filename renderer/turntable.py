@@ -173,17 +173,28 @@ def surface_hull(grid: Any) -> np.ndarray:
 
 
 def _column_extremes(lattice: np.ndarray, axis: int) -> np.ndarray:
-    """The points of ``lattice`` (n, 3) int that are the lowest or highest along ``axis`` in
-    their column (the same other two coordinates). A point between two others of its column
-    lies on the segment between them, so it is no vertex of the convex hull: the hull of what
-    is kept is the hull of all (Qhull then takes ~10× fewer points)."""
+    """The points of ``lattice`` (n, 3) int, coordinates in [−2^20, 2^20), that are the lowest
+    or highest along ``axis`` in their column (the same other two coordinates), in the order of
+    (column, ``axis``). A point between two others of its column lies on the segment between
+    them, so it is no vertex of the convex hull: the hull of what is kept is the hull of all
+    (Qhull then takes ~10× fewer points). Each point is one key, (column, then ``axis``) in
+    21-bit signed digits, sorted and decoded: no argsort and gather."""
     a, b = (x for x in range(3) if x != axis)
-    column = lattice[:, a] * (1 << 21) + lattice[:, b]  # lattice coordinates < 2^21
-    order = np.argsort(column * (1 << 21) + lattice[:, axis])
-    c = column[order]
-    change = c[1:] != c[:-1]
-    keep = np.r_[True, change] | np.r_[change, True]  # first and last of each column
-    return lattice[order[keep]]
+    lat = lattice.astype(np.int64, copy=False)
+    key = np.sort((lat[:, a] * (1 << 21) + lat[:, b]) * (1 << 21) + lat[:, axis])
+
+    def low_digit(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # (k's last signed digit, the rest)
+        d = ((k + (1 << 20)) & ((1 << 21) - 1)) - (1 << 20)
+        return d, (k - d) >> 21
+
+    along, column = low_digit(key)
+    change = column[1:] != column[:-1]
+    first_or_last = np.r_[True, change] | np.r_[change, True]
+    along, column = along[first_or_last], column[first_or_last]
+    out = np.empty((len(along), 3), lattice.dtype)
+    out[:, axis] = along
+    out[:, b], out[:, a] = low_digit(column)
+    return out
 
 
 OUTPUTS = ("png", "exr", "sheet", "gif", "heatmap")
