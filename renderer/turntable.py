@@ -173,17 +173,28 @@ def surface_hull(grid: Any) -> np.ndarray:
 
 
 def _column_extremes(lattice: np.ndarray, axis: int) -> np.ndarray:
-    """The points of ``lattice`` (n, 3) int that are the lowest or highest along ``axis`` in
-    their column (the same other two coordinates). A point between two others of its column
-    lies on the segment between them, so it is no vertex of the convex hull: the hull of what
-    is kept is the hull of all (Qhull then takes ~10× fewer points)."""
+    """The points of ``lattice`` (n, 3) int, coordinates in [−2^20, 2^20), that are the lowest
+    or highest along ``axis`` in their column (the same other two coordinates), in the order of
+    (column, ``axis``). A point between two others of its column lies on the segment between
+    them, so it is no vertex of the convex hull: the hull of what is kept is the hull of all
+    (Qhull then takes ~10× fewer points). Each point is one key, (column, then ``axis``) in
+    21-bit signed digits, sorted and decoded: no argsort and gather."""
     a, b = (x for x in range(3) if x != axis)
-    column = lattice[:, a] * (1 << 21) + lattice[:, b]  # lattice coordinates < 2^21
-    order = np.argsort(column * (1 << 21) + lattice[:, axis])
-    c = column[order]
-    change = c[1:] != c[:-1]
-    keep = np.r_[True, change] | np.r_[change, True]  # first and last of each column
-    return lattice[order[keep]]
+    lat = lattice.astype(np.int64, copy=False)
+    key = np.sort((lat[:, a] * (1 << 21) + lat[:, b]) * (1 << 21) + lat[:, axis])
+
+    def low_digit(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # (k's last signed digit, the rest)
+        d = ((k + (1 << 20)) & ((1 << 21) - 1)) - (1 << 20)
+        return d, (k - d) >> 21
+
+    along, column = low_digit(key)
+    change = column[1:] != column[:-1]
+    first_or_last = np.r_[True, change] | np.r_[change, True]
+    along, column = along[first_or_last], column[first_or_last]
+    out = np.empty((len(along), 3), lattice.dtype)
+    out[:, axis] = along
+    out[:, b], out[:, a] = low_digit(column)
+    return out
 
 
 OUTPUTS = ("png", "exr", "sheet", "gif", "heatmap")
@@ -194,12 +205,28 @@ def _to_u8(rgb: np.ndarray) -> np.ndarray:
     return (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
-def _png(path: Path, rgb_u8: np.ndarray) -> None:
-    from PIL import Image
+PNG_FILTER_UP = 32  # libpng's PNG_FILTER_UP: each row less the one above
 
+
+def _png(path: Path, rgb_u8: np.ndarray) -> None:
+    """(H, W, 3) uint8 as an 8-bit RGB PNG through OpenImageIO: zlib level 1 and the "up" filter
+    on every row, 1.9× faster than Pillow at its level 1 for as many bytes (a 512² frame: 6.2
+    against 11.7 ms, 145 against 147 KiB)."""
+    import OpenImageIO as oiio
+
+    h, w, c = rgb_u8.shape
+    spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
+    spec.attribute("png:compressionLevel", 1)
+    spec.attribute("png:filter", PNG_FILTER_UP)
     with atomic_path(path) as tmp:
-        # zlib level 1: 2.6× faster than Pillow's default level 6 for 10 % more bytes
-        Image.fromarray(rgb_u8).save(tmp, format="PNG", compress_level=1)
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise OSError(f"{path}: OpenImageIO cannot write PNG: {oiio.geterror()}")
+        try:
+            if not out.open(str(tmp), spec) or not out.write_image(np.ascontiguousarray(rgb_u8)):
+                raise OSError(f"{path}: OpenImageIO failed: {out.geterror()}")
+        finally:
+            out.close()
 
 
 def _exr(path: Path, r: RenderResult, compression: str) -> None:
@@ -242,7 +269,7 @@ def inferno(t: np.ndarray) -> np.ndarray:
 
 
 def _heatmap(path: Path, queries: np.ndarray, title: str) -> None:
-    """The query counts in inferno, a colour bar with ticks, and a title (Pillow only)."""
+    """The query counts in inferno, a colour bar with ticks, and a title (drawn with Pillow)."""
     from PIL import Image, ImageDraw, ImageFont
 
     vmax = max(8.0, float(np.percentile(queries, 99.5)))
@@ -264,8 +291,7 @@ def _heatmap(path: Path, queries: np.ndarray, title: str) -> None:
         draw.line([(x_bar + bar_w, y), (x_bar + bar_w + 3, y)], fill=(0, 0, 0))
         label = f"{v:.0f}+" if v >= vmax else f"{v:.0f}"
         draw.text((x_bar + bar_w + 5, y), label, fill=(0, 0, 0), font=font, anchor="lm")
-    with atomic_path(path) as tmp:
-        img.save(tmp, format="PNG", compress_level=1)
+    _png(path, np.asarray(img))
 
 
 def render_turntable(
@@ -297,8 +323,10 @@ def render_turntable(
     mode : "frustum" | "pixel" | None
         Overrides ``cfg.mode``.
     threads : int
-        Tracer threads, 0 = all cores. Frames are encoded on two more threads while the next
-        frame is traced (Pillow and OpenImageIO release the GIL).
+        Tracer threads, 0 = all cores. Frames are encoded on two more threads (Pillow and
+        OpenImageIO release the GIL): EXR frames while the next frame is traced; PNG frames too,
+        unless the GIF is written, when they wait for the end of tracing and fill the other
+        thread beside the GIF's palette search (they are kept for the GIF anyway).
     progress : callable(done, total), optional
         Called after each frame.
 
@@ -329,12 +357,13 @@ def render_turntable(
     frames, thumbs, pending = [], [], []
     heat = None
     encode_s = 0.0
+    hold_png = "png" in outputs and "gif" in outputs
     with ThreadPoolExecutor(2) as pool:
         for i, cam in enumerate(cams):
             r = render(grid, cam, mode=mode, threads=threads, ao=bool(cfg.ambient_occlusion),
                        samples=int(cfg.samples))
             rgb = _to_u8(r.rgb)
-            if "png" in outputs:
+            if "png" in outputs and not hold_png:
                 pending.append(pool.submit(_png, out_dir / f"frame_{i:03d}.png", rgb))
             if "exr" in outputs:
                 pending.append(pool.submit(_exr, out_dir / f"frame_{i:03d}.exr", r, compression))
@@ -353,10 +382,17 @@ def render_turntable(
                 progress(i + 1, len(cams))
         t_traced = time.perf_counter()
         if thumbs:
-            pending.append(pool.submit(_write_sheet_and_gif, out_dir, thumbs, outputs))
+            # the GIF's palette search is the longest task: the sheet's PNG goes to the other thread
+            th, sheet = _contact_sheet(thumbs)
+            if "gif" in outputs:
+                pending.append(pool.submit(_gif, out_dir / "turntable.gif", th, sheet))
+            if "sheet" in outputs:
+                pending.append(pool.submit(_png, out_dir / "contact_sheet.png", np.asarray(sheet)))
         if heat is not None and "heatmap" in outputs:
             pending.append(pool.submit(_heatmap, out_dir / "queries_heatmap.png", heat,
                                        f"pixel-level queries, frame 0 ({mode})"))
+        if hold_png:
+            pending += [pool.submit(_png, out_dir / f"frame_{i:03d}.png", rgb) for i, rgb in enumerate(thumbs)]
         for f in pending:
             f.result()  # re-raises an encoder's error
         encode_s = time.perf_counter() - t_traced
@@ -407,9 +443,8 @@ def _remove_stale(out_dir: Path, frames: int, outputs: tuple[str, ...]) -> None:
             (out_dir / name).unlink()
 
 
-def _write_sheet_and_gif(out_dir: Path, thumbs: list[np.ndarray], outputs: tuple[str, ...]) -> None:
-    """The contact sheet (half-size frames, ⌈√n⌉ columns) and the GIF of the same thumbnails,
-    quantized once to one palette taken from the sheet (no per-frame palette search)."""
+def _contact_sheet(thumbs: list[np.ndarray]) -> tuple[list[Any], Any]:
+    """The half-size frames (Pillow images) and the contact sheet of them, ⌈√n⌉ columns."""
     from PIL import Image
 
     cols = math.ceil(math.sqrt(len(thumbs)))
@@ -419,11 +454,15 @@ def _write_sheet_and_gif(out_dir: Path, thumbs: list[np.ndarray], outputs: tuple
     sheet = Image.new("RGB", (cols * w, rows * h))
     for i, im in enumerate(th):
         sheet.paste(im, ((i % cols) * w, (i // cols) * h))
-    if "sheet" in outputs:
-        with atomic_path(out_dir / "contact_sheet.png") as tmp:
-            sheet.save(tmp, format="PNG", compress_level=1)
-    if "gif" in outputs:
-        palette = sheet.quantize(colors=256, method=Image.Quantize.MEDIANCUT)
-        frames = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in th]
-        with atomic_path(out_dir / "turntable.gif") as tmp:
-            frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=80, loop=0)
+    return th, sheet
+
+
+def _gif(path: Path, th: list[Any], sheet: Any) -> None:
+    """The GIF of the sheet's thumbnails ``th``, quantized once to one palette taken from the
+    sheet (no per-frame palette search)."""
+    from PIL import Image
+
+    palette = sheet.quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+    frames = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in th]
+    with atomic_path(path) as tmp:
+        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=80, loop=0)
