@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import os
 import platform
 import shutil
@@ -41,6 +42,7 @@ STAGE_OUTPUTS = [("no images", ()), ("png", ("png",)), ("exr", ("exr",)), ("shee
                  ("gif", ("gif",)), ("heatmap", ("heatmap",)),
                  ("default", ("png", "sheet", "gif", "heatmap")),
                  ("all", ("png", "exr", "sheet", "gif", "heatmap"))]
+PLAIN = "default outputs, AO off, 1 sample"  # the stage without the default shading's AO and AA
 SHADINGS = [("AO off, 1 sample", False, 1), ("AO on, 1 sample", True, 1),
             ("AO off, 4 samples", False, 4), ("AO on, 4 samples (default)", True, 4)]
 
@@ -130,6 +132,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--stage-repeats", type=int, default=2)
     args = ap.parse_args()
 
     from sdfbake import load_grid
@@ -158,14 +161,17 @@ def main() -> None:
                 r = trace_all(grid, cams, ao, s)
                 if label not in best or r["seconds"] < best[label]["seconds"]:
                     best[label] = r
-        stage = {}
-        for label, outputs in STAGE_OUTPUTS:
-            out = TMP / f"turntable_{name}"
-            shutil.rmtree(out, ignore_errors=True)
-            t0 = time.perf_counter()
-            render_turntable(grid, out, replace(cfg, outputs=outputs), threads=2)
-            stage[label] = time.perf_counter() - t0
-            shutil.rmtree(out, ignore_errors=True)
+        stage: dict[str, float] = {}
+        stage_cfgs = [(label, replace(cfg, outputs=outputs)) for label, outputs in STAGE_OUTPUTS]
+        stage_cfgs.append((PLAIN, replace(cfg, ambient_occlusion=False, samples=1)))
+        for _ in range(args.stage_repeats):  # alternating rounds, best of each
+            for label, stage_cfg in stage_cfgs:
+                out = TMP / f"turntable_{name}"
+                shutil.rmtree(out, ignore_errors=True)
+                t0 = time.perf_counter()
+                render_turntable(grid, out, stage_cfg, threads=2)
+                stage[label] = min(stage.get(label, math.inf), time.perf_counter() - t0)
+                shutil.rmtree(out, ignore_errors=True)
         rows.append({"mesh": name, "resolution": args.resolution, "framing_seconds": framing_s,
                      "configs": best, "stage_seconds": stage})
         print(f"{name}: " + ", ".join(f"{k}: {v['seconds']:.2f} s" for k, v in best.items())
@@ -174,7 +180,8 @@ def main() -> None:
     exr = exr_codecs(load_grid(baked(*MESHES[0], args.resolution)), cfg)
     result = {"exr": exr, "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                           "python": sys.version.split()[0]},
-              "frames": cfg.frames, "size": cfg.size, "threads": 2, "repeats": args.repeats, "meshes": rows}
+              "frames": cfg.frames, "size": cfg.size, "threads": 2, "repeats": args.repeats,
+              "stage_repeats": args.stage_repeats, "meshes": rows}
     (HERE / "results" / "turntable.json").write_text(json.dumps(result, indent=1) + "\n")
     (HERE / "results" / "turntable.md").write_text(markdown(result))
 
@@ -195,14 +202,16 @@ def markdown(result: dict) -> str:
         lines.append(f"| {row['mesh']} {row['resolution']}³ | " + " | ".join(cells)
                      + f" | {default['aa_pixels'] / max(default['hit_pixels'], 1):.1%}"
                      + f" | ×{default['seconds'] / base:.2f} |")
-    lines += ["", "The whole stage (`render_turntable`, default shading: AO on, 4 samples), seconds; "
-              "each output's cost is its run less the run without images:", "",
-              "| mesh | " + " | ".join(label for label, _ in STAGE_OUTPUTS) + " |",
-              "|---|" + "---|" * len(STAGE_OUTPUTS)]
+    lines += ["", "The whole stage (`render_turntable`, default shading: AO on, 4 samples), seconds, best of "
+              f"{result.get('stage_repeats', 1)} alternating rounds; each output's cost is its run less the "
+              "run without images. Last column: the default outputs with AO off and one sample.", "",
+              "| mesh | " + " | ".join(label for label, _ in STAGE_OUTPUTS) + f" | {PLAIN} |",
+              "|---|" + "---|" * (len(STAGE_OUTPUTS) + 1)]
     for row in result["meshes"]:
         st = row["stage_seconds"]
         base = st["no images"]
         cells = [f"{base:.2f}"] + [f"{st[k]:.2f} (+{st[k] - base:.2f})" for k, _ in STAGE_OUTPUTS[1:]]
+        cells.append(f"{st[PLAIN]:.2f}" if PLAIN in st else "–")
         lines.append(f"| {row['mesh']} | " + " | ".join(cells) + " |")
     lines += ["", "Framing (surface hull + 36 fitted cameras) per mesh: "
               + ", ".join(f"{r['mesh']} {1e3 * r['framing_seconds']:.0f} ms" for r in result["meshes"]) + ".",

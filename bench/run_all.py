@@ -119,10 +119,12 @@ def targets_table() -> list[str]:
     tt = _load("turntable")
     if tt:
         st = {m["mesh"]: m["stage_seconds"]["default"] for m in tt["meshes"]}
+        plain = [m["stage_seconds"][k] for m in tt["meshes"] for k in m["stage_seconds"] if "AO off" in k]
         worst = max(st, key=st.get)
         rows.append(f"| turntable | the whole stage ({tt['frames']} × {tt['size']}², default shading and outputs) "
-                    f"≤ 1.0 s on 2 cores | {min(st.values()):.2f}–{max(st.values()):.2f} s (worst: {worst}) "
-                    f"| {_verdict(max(st.values()) <= 1.0)} |")
+                    f"≤ 1.0 s on 2 cores | {min(st.values()):.2f}–{max(st.values()):.2f} s (worst: {worst})"
+                    + (f"; AO off, 1 sample: {min(plain):.2f}–{max(plain):.2f} s" if plain else "")
+                    + f" | {_verdict(max(st.values()) <= 1.0)} |")
     batch = _load("batch")
     if batch:
         wall, n = batch["demo"]["wall_seconds"], len(batch["demo"]["meshes"])
