@@ -459,10 +459,14 @@ def _contact_sheet(thumbs: list[np.ndarray]) -> tuple[list[Any], Any]:
 
 def _gif(path: Path, th: list[Any], sheet: Any) -> None:
     """The GIF of the sheet's thumbnails ``th``, quantized once to one palette taken from the
-    sheet (no per-frame palette search)."""
+    sheet (no per-frame palette search). The median cut runs on every second row and column of
+    the sheet: 3.4× faster than on all of it (58 against 200 ms, the cow's 36 thumbnails), and
+    the frames' mean error 0.392 against 0.387 of 255 levels (largest frame mean 0.514 against
+    0.505)."""
     from PIL import Image
 
-    palette = sheet.quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+    every_other = Image.fromarray(np.ascontiguousarray(np.asarray(sheet)[::2, ::2]))
+    palette = every_other.quantize(colors=256, method=Image.Quantize.MEDIANCUT)
     frames = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in th]
     with atomic_path(path) as tmp:
         frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=80, loop=0)

@@ -51,6 +51,12 @@ def test_turntable_outputs(tmp_path, grid):
             gif.seek(k)
             palettes.add(bytes(gif.getpalette() or b""))
         assert len(palettes - {b""}) == 1  # frames without a local palette use the global one
+        # each GIF frame is its PNG frame halved, within a few levels (one 256-colour palette)
+        for k in range(gif.n_frames):
+            gif.seek(k)
+            with Image.open(tmp_path / f"frame_{k:03d}.png") as png:
+                half = np.asarray(png.convert("RGB").reduce(2), np.int16)
+            assert np.abs(np.asarray(gif.convert("RGB"), np.int16) - half).mean() < 2.0
 
 
 def test_default_outputs_and_stale_files(tmp_path, grid):
