@@ -141,6 +141,8 @@ def main() -> None:
     from sdfbake.renderer.turntable import FRAME_FILL, render_turntable, stored_bounds, surface_hull
 
     cfg = RenderConfig()
+    import scipy.spatial  # noqa: F401 (Qhull's import is a process's, not the framing's: a chain job has it)
+
     rows = []
     for package, rel in MESHES:
         name = Path(rel).stem

@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from sdfbake.pipeline.atomic import atomic_path, write_json
+from sdfbake.pipeline.atomic import write_json
 from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.frames import read_world_from_canonical, to_world
@@ -814,10 +814,10 @@ def _to_uint8(rgb: np.ndarray) -> np.ndarray:
 
 
 def write_png(path: Path, rgb: np.ndarray) -> None:
-    from PIL import Image
+    """(H, W, 3) uint8 as a PNG, atomically: the turntable's writer (OpenImageIO, zlib level 1)."""
+    from sdfbake.renderer.turntable import write_png as png
 
-    with atomic_path(path) as tmp:
-        Image.fromarray(rgb).save(tmp, format="PNG", compress_level=1)  # speed over size
+    png(path, rgb)
 
 
 PANEL_TITLES = ("ours (sphere tracer)", "mesh reference (Embree)", "difference: depth error, voxels")

@@ -208,7 +208,7 @@ def _to_u8(rgb: np.ndarray) -> np.ndarray:
 PNG_FILTER_UP = 32  # libpng's PNG_FILTER_UP: each row less the one above
 
 
-def _png(path: Path, rgb_u8: np.ndarray) -> None:
+def write_png(path: Path, rgb_u8: np.ndarray) -> None:
     """(H, W, 3) uint8 as an 8-bit RGB PNG through OpenImageIO: zlib level 1 and the "up" filter
     on every row, 1.9× faster than Pillow at its level 1 for as many bytes (a 512² frame: 6.2
     against 11.7 ms, 145 against 147 KiB)."""
@@ -291,7 +291,7 @@ def _heatmap(path: Path, queries: np.ndarray, title: str) -> None:
         draw.line([(x_bar + bar_w, y), (x_bar + bar_w + 3, y)], fill=(0, 0, 0))
         label = f"{v:.0f}+" if v >= vmax else f"{v:.0f}"
         draw.text((x_bar + bar_w + 5, y), label, fill=(0, 0, 0), font=font, anchor="lm")
-    _png(path, np.asarray(img))
+    write_png(path, np.asarray(img))
 
 
 def render_turntable(
@@ -364,7 +364,7 @@ def render_turntable(
                        samples=int(cfg.samples))
             rgb = _to_u8(r.rgb)
             if "png" in outputs and not hold_png:
-                pending.append(pool.submit(_png, out_dir / f"frame_{i:03d}.png", rgb))
+                pending.append(pool.submit(write_png, out_dir / f"frame_{i:03d}.png", rgb))
             if "exr" in outputs:
                 pending.append(pool.submit(_exr, out_dir / f"frame_{i:03d}.exr", r, compression))
             if "sheet" in outputs or "gif" in outputs:
@@ -387,12 +387,12 @@ def render_turntable(
             if "gif" in outputs:
                 pending.append(pool.submit(_gif, out_dir / "turntable.gif", th, sheet))
             if "sheet" in outputs:
-                pending.append(pool.submit(_png, out_dir / "contact_sheet.png", np.asarray(sheet)))
+                pending.append(pool.submit(write_png, out_dir / "contact_sheet.png", np.asarray(sheet)))
         if heat is not None and "heatmap" in outputs:
             pending.append(pool.submit(_heatmap, out_dir / "queries_heatmap.png", heat,
                                        f"pixel-level queries, frame 0 ({mode})"))
         if hold_png:
-            pending += [pool.submit(_png, out_dir / f"frame_{i:03d}.png", rgb) for i, rgb in enumerate(thumbs)]
+            pending += [pool.submit(write_png, out_dir / f"frame_{i:03d}.png", rgb) for i, rgb in enumerate(thumbs)]
         for f in pending:
             f.result()  # re-raises an encoder's error
         encode_s = time.perf_counter() - t_traced
