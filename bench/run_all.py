@@ -137,8 +137,10 @@ def targets_table() -> list[str]:
                     f"| {_verdict(med + over <= 3)} |")
     if val:
         v = [r["validate_s"] for r in val["runs"]]
-        rows.append(f"| validation | ≤ 1.0 s per typical mesh (36 × 512², 12 compared) | {min(v):.2f}–{max(v):.2f} s "
-                    f"| {_verdict(max(v) <= 1.0)} |")
+        each = ", ".join(f"{r['name']} {r['validate_s']:.2f} s" for r in val["runs"])
+        n_ok = sum(x <= 1.0 for x in v)
+        verdict = _verdict(True) if n_ok == len(v) else f"**not met** (met on {n_ok} of {len(v)})"
+        rows.append(f"| validation | ≤ 1.0 s per typical mesh (36 × 512², 12 compared) | {each} | {verdict} |")
     if val:
         lo, hi = min(r["ratio"] for r in val["runs"]), max(r["ratio"] for r in val["runs"])
         rows.append(f"| validation | validation adds ≤ 50% to bake + render | {100 * lo:.0f}–{100 * hi:.0f}% "
