@@ -92,6 +92,15 @@ AnyArray require_array(nb::handle obj, const std::string& what, std::initializer
     return require_array(obj, what, {nb::dtype<T>()}, dtype_label<T>(), shape);
 }
 
+/// The faces F (#F by 3, checked by require_array) as indices, each checked to lie in [0, nv).
+template <typename I>
+const I* require_indices(const AnyArray& F, int64_t nv) {
+    const I* f = static_cast<const I*>(F.data());
+    for (size_t i = 0; i < 3 * size_t(F.shape(0)); ++i)
+        if (f[i] < 0 || int64_t(f[i]) >= nv) throw nb::value_error("F: vertex index out of range");
+    return f;
+}
+
 /// A GridView plus the arrays it borrows (kept alive, so the view is valid with the GIL off).
 struct BorrowedGrid {
     sdfbake::GridView view;
@@ -534,9 +543,7 @@ void add_bake_bindings(nb::module_& m) {
             AnyArray F = require_array<int64_t>(F_obj, "F", {-1, 3});
             AnyArray P = require_array<double>(P_obj, "P", {-1, 3});
             const int64_t nv = int64_t(V.shape(0)), nf = int64_t(F.shape(0));
-            const int64_t* f = static_cast<const int64_t*>(F.data());
-            for (int64_t i = 0; i < 3 * nf; ++i)
-                if (f[i] < 0 || f[i] >= nv) throw nb::value_error("F: vertex index out of range");
+            const int64_t* f = require_indices<int64_t>(F, nv);
             if (!(beta > 0)) throw nb::value_error("beta must be > 0");
             const size_t n = P.shape(0);
             std::vector<double> w(n);
@@ -564,9 +571,7 @@ void add_bake_bindings(nb::module_& m) {
                 AnyArray V = require_array<float>(V_obj, "V", {-1, 3});
                 AnyArray F = require_array<int32_t>(F_obj, "F", {-1, 3});
                 const int64_t nv = int64_t(V.shape(0)), nf = int64_t(F.shape(0));
-                const int32_t* f = static_cast<const int32_t*>(F.data());
-                for (int64_t i = 0; i < 3 * nf; ++i)
-                    if (f[i] < 0 || f[i] >= nv) throw nb::value_error("F: vertex index out of range");
+                const int32_t* f = require_indices<int32_t>(F, nv);
                 nb::gil_scoped_release release;
                 new (self) sdfbake::ReferenceScene(static_cast<const float*>(V.data()), nv, f, nf);
             },

@@ -218,15 +218,7 @@ def write_png(path: Path, rgb_u8: np.ndarray) -> None:
     spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
     spec.attribute("png:compressionLevel", 1)
     spec.attribute("png:filter", PNG_FILTER_UP)
-    with atomic_path(path) as tmp:
-        out = oiio.ImageOutput.create(str(tmp))
-        if out is None:
-            raise OSError(f"{path}: OpenImageIO cannot write PNG: {oiio.geterror()}")
-        try:
-            if not out.open(str(tmp), spec) or not out.write_image(np.ascontiguousarray(rgb_u8)):
-                raise OSError(f"{path}: OpenImageIO failed: {out.geterror()}")
-        finally:
-            out.close()
+    _write_image(path, spec, rgb_u8, "PNG")
 
 
 def _exr(path: Path, r: RenderResult, compression: str) -> None:
@@ -241,10 +233,18 @@ def _exr(path: Path, r: RenderResult, compression: str) -> None:
     spec = oiio.ImageSpec(w, h, len(EXR_CHANNELS), oiio.FLOAT)
     spec.channelnames = EXR_CHANNELS
     spec.attribute("compression", compression)
+    _write_image(path, spec, pixels, "EXR")
+
+
+def _write_image(path: Path, spec: Any, pixels: np.ndarray, kind: str) -> None:
+    """``pixels`` to ``path`` through OpenImageIO with ``spec``, atomically; OSError naming the
+    file when OpenImageIO cannot."""
+    import OpenImageIO as oiio
+
     with atomic_path(path) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None:
-            raise OSError(f"{path}: OpenImageIO cannot write EXR: {oiio.geterror()}")
+            raise OSError(f"{path}: OpenImageIO cannot write {kind}: {oiio.geterror()}")
         try:
             if not out.open(str(tmp), spec) or not out.write_image(np.ascontiguousarray(pixels)):
                 raise OSError(f"{path}: OpenImageIO failed: {out.geterror()}")
