@@ -2,7 +2,8 @@
 
 The exact cell solve (both interpolants, against a dense double reference and against affine
 fields' closed-form roots), the Bernstein no-root test, the brick lattice's distance transforms
-(against brute force, exactly) and the image pool. Built out of tree from tests/cpp/CMakeLists.txt
+(against brute force, exactly), the image pool and the sampler's four-point lookup (bit for bit
+the one-point one). Built out of tree from tests/cpp/CMakeLists.txt
 (target tracer_units; g++ directly when cmake is missing) with AddressSanitizer and UBSan, like
 the grid ingestion's driver (test_asan.py). ``--self-test`` feeds every checker wrong answers on
 purpose, so each test is shown able to fail. Skipped only when the compiler cannot build a
@@ -25,7 +26,7 @@ ENV = {"ASAN_OPTIONS": "detect_leaks=1:abort_on_error=0:halt_on_error=1",
        "UBSAN_OPTIONS": "print_stacktrace=1:halt_on_error=1"}  # fmt: skip
 TESTS = {"cell_solve_trilinear", "cell_solve_tetrahedral", "cell_solve_plane_trilinear",
          "cell_solve_plane_tetrahedral", "no_root", "distance_transform_1d", "squared_box_gaps",
-         "image_pool"}  # fmt: skip
+         "image_pool", "value4"}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +53,7 @@ def units(tmp_path_factory) -> Path:
         subprocess.run(
             [cxx, "-std=c++17", "-g", "-O1", *SANITIZE, f"-I{ROOT / 'renderer' / 'include'}",
              f"-I{ROOT / 'renderer' / 'src'}", str(CPP / "tracer_units.cpp"),
-             str(ROOT / "renderer" / "src" / "image_pool.cpp"), "-ltbb", "-o", str(build / "tracer_units")],
+             str(ROOT / "renderer" / "src" / "image_pool.cpp"), str(ROOT / "renderer" / "src" / "grid.cpp"), "-ltbb", "-o", str(build / "tracer_units")],
             check=True, capture_output=True,
         )  # fmt: skip
     return build / "tracer_units"

@@ -20,10 +20,11 @@ target_compile_options(grid_ingest_fuzz PRIVATE -g -O1 -fno-omit-frame-pointer
 target_link_options(grid_ingest_fuzz PRIVATE -fsanitize=${SDFBAKE_SANITIZERS})
 
 # The tracer's pure pieces: the cell solve (a private header), the distance transforms (TBB),
-# the image pool. Not in `all`: the grid ingestion's build does not need TBB.
+# the image pool, the sampler. Not in `all`: the grid ingestion's build does not need TBB.
 find_package(TBB QUIET)
 if(TBB_FOUND)
-  add_executable(tracer_units EXCLUDE_FROM_ALL tracer_units.cpp "${SDFBAKE_ROOT}/renderer/src/image_pool.cpp")
+  add_executable(tracer_units EXCLUDE_FROM_ALL tracer_units.cpp "${SDFBAKE_ROOT}/renderer/src/image_pool.cpp"
+                 "${SDFBAKE_ROOT}/renderer/src/grid.cpp")
   target_include_directories(tracer_units PRIVATE "${SDFBAKE_ROOT}/renderer/include" "${SDFBAKE_ROOT}/renderer/src")
   target_link_libraries(tracer_units PRIVATE TBB::tbb)
   target_compile_options(tracer_units PRIVATE -g -O1 -fno-omit-frame-pointer

@@ -8,12 +8,14 @@
 /// - the Bernstein no-root test (CellSolver::no_root) against dense sampling of the cubic;
 /// - the brick lattice's distance transforms (sdfbake/edt.h) against brute force, exactly;
 /// - the image pool (sdfbake/image.h): alignment, reuse of a freed block, zeroed fresh blocks,
-///   the pool's block limit.
+///   the pool's block limit;
+/// - the sampler's four-point lookup (Sampler::value4, ambient occlusion's) against value(),
+///   bit for bit, on a grid of stored, far and missing regions, points inside and outside it.
 ///
 /// Usage: tracer_units [--self-test]. Prints one `PASS name: ...` or `FAIL name: ...` line a
 /// test and exits 1 if any failed. --self-test instead hands every checker answers that are
 /// wrong on purpose (a root moved, a root reported where there is none and none where there is
-/// one, a gradient turned, one distance off by one, a pointer misaligned) and exits 1 unless
+/// one, a gradient turned, one distance off by one, a pointer misaligned, a value one ulp off) and exits 1 unless
 /// each checker rejects them: the tests can fail. Built by tests/test_tracer_units.py.
 #include <algorithm>
 #include <cmath>
@@ -481,6 +483,78 @@ void test_image_pool(bool self_test) {
         report("image_pool", error, "alignment, zeroed fresh blocks, reuse by size, the idle limit, ImageBuffer");
 }
 
+// ---- the sampler's four-point lookup ------------------------------------------------------------
+
+/// A 24³ grid in one tile: node 0 holds the 2×2×2 bricks of [0, 16)³ (seven stored, random codes,
+/// offsets and scales; one far), the tile's other slots are far bricks; 8 or 16 bits.
+struct SmallGrid {
+    std::vector<int32_t> tile_child{0};
+    std::vector<float> tile_value{5.0f};
+    std::vector<int32_t> node_child = std::vector<int32_t>(512, -1);
+    std::vector<uint16_t> node_value = std::vector<uint16_t>(512, 0x4400);  // 4.0 as a half
+    std::vector<uint8_t> d8;
+    std::vector<uint16_t> d16;
+    std::vector<float> offset, scale;
+    GridView view;
+
+    SmallGrid(int bits, std::mt19937& rng) {
+        int nb = 0;
+        for (int b = 0; b < 8; ++b)
+            if (b != 7) node_child[((b >> 2) * 8 + ((b >> 1) & 1)) * 8 + (b & 1)] = nb++;
+        std::uniform_int_distribution<int> code(0, bits == 8 ? 255 : 65535);
+        std::uniform_real_distribution<float> off(-3.0f, 0.0f), sc(0.001f, 0.03f);
+        for (int i = 0; i < 729 * nb; ++i) (bits == 8 ? d8.push_back(uint8_t(code(rng))) : d16.push_back(uint16_t(code(rng))));
+        for (int b = 0; b < nb; ++b) offset.push_back(off(rng)), scale.push_back(sc(rng) * (bits == 8 ? 1.0f : 0.004f));
+        view.resolution = 24, view.tiles = 1, view.n_nodes = 1, view.n_bricks = nb, view.bits = bits;
+        view.voxel_size = 0.5;
+        view.tile_child = tile_child.data(), view.tile_value = tile_value.data();
+        view.node_child = node_child.data(), view.node_value = node_value.data();
+        view.brick_data = bits == 8 ? static_cast<const void*>(d8.data()) : static_cast<const void*>(d16.data());
+        view.brick_offset = offset.data(), view.brick_scale = scale.data();
+    }
+};
+
+void test_value4(bool self_test) {
+    std::mt19937 rng(11);
+    std::string error;
+    size_t lookups = 0, all_stored = 0;
+    for (int bits : {8, 16}) {
+        const SmallGrid grid(bits, rng);
+        if (const std::string e = grid.view.validate(); !e.empty() && error.empty()) error = "the test grid: " + e;
+        const Sampler s(grid.view);
+        std::uniform_real_distribution<float> in(0.0f, 16.0f), wide(-2.0f, 26.0f), unit(0.0f, 1.0f);
+        for (int trial = 0; trial < 20000 && error.empty(); ++trial) {
+            float p[4][3];
+            for (auto& q : p)
+                for (float& x : q) {
+                    x = trial % 3 == 0 ? wide(rng) : in(rng);    // most in node 0's bricks
+                    if (unit(rng) < 0.1f) x = std::round(x);     // on cell and brick faces
+                }
+            if (trial % 97 == 0) p[trial % 4][trial % 3] = std::numeric_limits<float>::quiet_NaN();
+            for (Interpolation interp : {Interpolation::Trilinear, Interpolation::Tetrahedral}) {
+                float v[4];
+                s.value4(p, interp, v);
+                if (self_test && trial == 5) v[1] = std::nextafter(v[1], 1e9f);
+                bool stored = true;
+                for (int k = 0; k < 4; ++k) {
+                    const float want = s.value(p[k], interp);
+                    stored &= s.locate(p[k]).kind == RegionKind::Brick;
+                    ++lookups;
+                    if (std::memcmp(&want, &v[k], sizeof(float)) != 0 && error.empty())
+                        error = fmt("value4 differs from value() at (%g, %g, %g): ", p[k][0], p[k][1], p[k][2]) +
+                                fmt("%.9g against %.9g", v[k], want);
+                }
+                all_stored += stored;
+            }
+        }
+    }
+    if (self_test)
+        report("value4", error.empty() ? "a value one ulp off went unnoticed" : "", "a value one ulp off caught");
+    else
+        report("value4", error, fmt("%g lookups bit for bit value()'s, %g quadruples all in stored bricks",
+                                    double(lookups), double(all_stored)));
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -490,5 +564,6 @@ int main(int argc, char** argv) {
     test_distance_transform_1d(self_test);
     test_squared_box_gaps(self_test);
     test_image_pool(self_test);
+    test_value4(self_test);
     return g_failed ? 1 : 0;
 }
