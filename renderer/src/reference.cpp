@@ -26,13 +26,20 @@ std::string device_error(RTCDevice device, const char* what) {
 ReferenceScene::ReferenceScene(const float* V, int64_t nv, const int32_t* F, int64_t nf) : faces_(nf) {
     RTCDevice device = rtcNewDevice(nullptr);
     if (!device) throw std::runtime_error("Embree: cannot create a device");
-    device_ = device;
     RTCScene scene = rtcNewScene(device);
-    scene_ = scene;
+    // a constructor that throws runs no destructor: release what was made before throwing
+    auto fail = [&](const char* what) {
+        const std::string message = device_error(device, what);
+        if (scene) rtcReleaseScene(scene);
+        rtcReleaseDevice(device);
+        throw std::runtime_error(message);
+    };
+    if (!scene) fail("creating the scene");
     // Robust: rays through edges and vertices are not lost between neighbouring triangles.
     rtcSetSceneFlags(scene, RTC_SCENE_FLAG_ROBUST);
     if (nf > 0) {
         RTCGeometry geom = rtcNewGeometry(device, RTC_GEOMETRY_TYPE_TRIANGLE);
+        if (!geom) fail("creating the mesh");
         // Embree's own buffers: padded for its vector loads, alive as long as the scene.
         auto* vb = static_cast<float*>(rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3,
                                                                3 * sizeof(float), size_t(nv)));
@@ -40,7 +47,7 @@ ReferenceScene::ReferenceScene(const float* V, int64_t nv, const int32_t* F, int
                                                                   3 * sizeof(uint32_t), size_t(nf)));
         if (!vb || !ib) {
             rtcReleaseGeometry(geom);
-            throw std::runtime_error(device_error(device, "allocating the mesh buffers"));
+            fail("allocating the mesh buffers");
         }
         std::memcpy(vb, V, 3 * sizeof(float) * size_t(nv));
         for (int64_t i = 0; i < 3 * nf; ++i) ib[i] = uint32_t(F[i]);
@@ -49,8 +56,9 @@ ReferenceScene::ReferenceScene(const float* V, int64_t nv, const int32_t* F, int
         rtcReleaseGeometry(geom);
     }
     rtcCommitScene(scene);
-    if (rtcGetDeviceError(device) != RTC_ERROR_NONE)
-        throw std::runtime_error(device_error(device, "building the scene"));
+    if (rtcGetDeviceError(device) != RTC_ERROR_NONE) fail("building the scene");
+    device_ = device;
+    scene_ = scene;
 }
 
 ReferenceScene::~ReferenceScene() {
