@@ -700,8 +700,8 @@ def validate(
     # frames' Embree casts and traces release the GIL, libigl holds it (but runs on every core).
     # Results do not depend on the interleaving. (In a forked child instead, the whole took
     # longer on 2 cores, libigl on all of them or on one: bunny 2.4–3.4 s against 2.1–2.4 s.)
-    with ThreadPoolExecutor(1) as checks, ThreadPoolExecutor(max(1, threads)) as pool:
-        mesh = checks.submit(mesh_checks) if threads > 1 else None
+    with ThreadPoolExecutor(max(1, threads) + (threads > 1)) as pool:
+        mesh = pool.submit(mesh_checks) if threads > 1 else None  # first: a worker of its own
         for i, (metrics, diff, ref) in enumerate(pool.map(one, range(len(cameras)))):
             per_frame.append(metrics)
             diffs.append(diff)
@@ -811,13 +811,6 @@ class TracedFrames(Sequence):
 def _to_uint8(rgb: np.ndarray) -> np.ndarray:
     """Display RGB in [0, 1] (what the tracer writes) → 8 bits."""
     return (np.clip(np.nan_to_num(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
-
-
-def write_png(path: Path, rgb: np.ndarray) -> None:
-    """(H, W, 3) uint8 as a PNG, atomically: the turntable's writer (OpenImageIO, zlib level 1)."""
-    from sdfbake.renderer.turntable import write_png as png
-
-    png(path, rgb)
 
 
 PANEL_TITLES = ("ours (sphere tracer)", "mesh reference (Embree)", "difference: depth error, voxels")
@@ -942,6 +935,8 @@ def validate_result_dir(result_dir: str | Path, cfg: ValidateConfig | None = Non
     t_images = time.perf_counter()
     vdir = d / "validation"
     shading = {"ao": bool(render.get("ambient_occlusion", True)), "samples": int(render.get("samples", 1))}
+    from sdfbake.renderer.turntable import write_png
+
     with ThreadPoolExecutor(max(1, threads)) as pool:  # zlib and the tracer release the GIL
         writes = [pool.submit(write_png, vdir / f"diff_{fi:03d}.png", img)
                   for fi, img in zip(ids, diffs, strict=True)]
