@@ -119,7 +119,7 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
             previous[sig] = signal.signal(sig, lambda signum, frame: stop.append(signum))
     out = open(log_file, "ab") if log_file else None
     t0 = time.monotonic()
-    child = None
+    child = exit_fd = None
     try:
         from sdfbake.pipeline.processes import die_with_parent
 
@@ -128,6 +128,7 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
         else:
             child = subprocess.Popen(cmd, start_new_session=True, stdout=out, stderr=out,
                                      preexec_fn=die_with_parent)
+        exit_fd = _pidfd(child.pid)
         problem = None
         while child.poll() is None:
             if stop:
@@ -136,7 +137,7 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
                 log.warning("%s: stage %s stopped by %s", d.name, stage,
                             signal.Signals(stop[0]).name)
                 return 128 + stop[0]
-            _wait_exit(child.pid, LIMIT_POLL_S)
+            _wait_exit(exit_fd, LIMIT_POLL_S)
             try:
                 tree = [psutil.Process(child.pid), *psutil.Process(child.pid).children(recursive=True)]
                 rss = sum(p.memory_info().rss for p in tree) / 2**20
@@ -162,6 +163,8 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
     finally:
         if child is not None and child.poll() is None:  # an exception on the way out
             _stop_session(child, 0)
+        if exit_fd is not None:
+            os.close(exit_fd)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if out:
@@ -171,21 +174,26 @@ def run_supervised(stage: str, src: str, d: Path, section: dict, threads: int,
 LIMIT_POLL_S = 0.1  # how often a stage's wall clock and memory are checked
 
 
-def _wait_exit(pid: int, timeout: float) -> None:
-    """Sleep up to ``timeout`` s, less if child ``pid`` ends first (Linux: a pidfd; elsewhere the
-    whole timeout): a stage's end is seen at once, not at the next limit check."""
+def _pidfd(pid: int) -> int | None:
+    """A pidfd of child ``pid`` (readable once it ends), or None without one (not Linux ≥ 5.3)."""
     import os
-    import select
 
     try:
-        fd = os.pidfd_open(pid)
-    except (AttributeError, OSError):  # no pidfd (not Linux ≥ 5.3), or the pid is gone
+        return os.pidfd_open(pid)
+    except (AttributeError, OSError):
+        return None
+
+
+def _wait_exit(exit_fd: int | None, timeout: float) -> None:
+    """Sleep up to ``timeout`` s, less if the child of ``exit_fd`` (:func:`_pidfd`) ends first:
+    a stage's end is seen at once, not at the next limit check (without a pidfd, the whole
+    timeout)."""
+    import select
+
+    if exit_fd is None:
         time.sleep(timeout)
-        return
-    try:
-        select.select([fd], [], [], timeout)
-    finally:
-        os.close(fd)
+    else:
+        select.select([exit_fd], [], [], timeout)
 
 
 class _ForkedStage:
