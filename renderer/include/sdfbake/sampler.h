@@ -284,6 +284,14 @@ public:
             slot[k] = int64_t(node[k]) * 512 + ((bx & 7) * 8 + (by & 7)) * 8 + (bz & 7);
             brick[k] = node[k] >= 0 ? g_.node_child[slot[k]] : -1;
         }
+        // point k's cell (l, in [0, 8)) and fraction in its brick, as local() computes them
+        auto in_brick = [&](int k, int l[3], float f[3]) {
+            for (int a = 0; a < 3; ++a) {
+                const float x = std::min(std::max(p[k][a] - float((cell[k][a] >> 3) * 8), 0.0f), 8.0f);
+                l[a] = std::min(int(x), 7);
+                f[a] = x - float(l[a]);
+            }
+        };
 #if defined(__SSE2__)
         if (interp == Interpolation::Trilinear && inside[0] && inside[1] && inside[2] && inside[3] &&
             brick[0] >= 0 && brick[1] >= 0 && brick[2] >= 0 && brick[3] >= 0) {
@@ -293,11 +301,9 @@ public:
             alignas(16) float f[3][4];
             for (int k = 0; k < 4; ++k) {
                 int l[3];
-                for (int a = 0; a < 3; ++a) {
-                    const float x = std::min(std::max(p[k][a] - float((cell[k][a] >> 3) * 8), 0.0f), 8.0f);
-                    l[a] = std::min(int(x), 7);
-                    f[a][k] = x - float(l[a]);
-                }
+                float fk[3];
+                in_brick(k, l, fk);
+                for (int a = 0; a < 3; ++a) f[a][k] = fk[a];
                 corners_affine(brick[k], l[0], l[1], l[2], brick_offset_voxels(brick[k]), brick_scale_voxels(brick[k]),
                                lo[k], hi[k]);
             }
@@ -321,11 +327,7 @@ public:
             } else {
                 int l[3];
                 float f[3];
-                for (int a = 0; a < 3; ++a) {
-                    const float x = std::min(std::max(p[k][a] - float((cell[k][a] >> 3) * 8), 0.0f), 8.0f);
-                    l[a] = std::min(int(x), 7);
-                    f[a] = x - float(l[a]);
-                }
+                in_brick(k, l, f);
                 float c[8];
                 corners(brick[k], l[0], l[1], l[2], c);
                 v[k] = interp == Interpolation::Trilinear ? trilinear(c, f[0], f[1], f[2])
