@@ -44,7 +44,7 @@ def bake(config: dict | Path, out: Path) -> float:
 def reference_floor(d: Path, frames: int) -> dict:
     """Seconds of the independent references alone: Embree's scene and the compared frames' rays
     from C++ (the caster validation uses, 2 threads, GIL released) and through embreex (Embree 4
-    from Python, one thread, GIL held: the caster validation used before), and libigl's
+    from Python, one thread, GIL held: an independent binding of another Embree), and libigl's
     distances and winding numbers (GIL held) at as many points as the field check takes (half
     uniform in the domain, half on the surface; the field check's own are offset from it by up
     to the band)."""
