@@ -8,6 +8,10 @@ whatever is still alive after ``STOP_GRACE_S`` is killed — the CLI is a child 
 (:mod:`sdfbake.pipeline.processes`), so it finds every process of the bake. A second signal
 skips the grace. Then temporaries are swept, stale outputs pruned, and the summary of what
 finished is written; the engine's ``--rerun-incomplete`` makes the same command resume.
+
+With local chain jobs the bake first starts a fork server (:mod:`sdfbake.pipeline.forkserver`)
+that imports what the stages need; the jobs run their chains in forks of it. Its process and
+its chains carry the ``sdfbake.pipeline.stages`` command line too, so a stop reaches them.
 """
 
 from __future__ import annotations
@@ -79,7 +83,8 @@ def _sweep(out: Path, names: list[str]) -> None:
 
 
 def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[str, Any],
-             verbose: bool = False, quiet: bool = False, live: bool = False) -> BakeResult:
+             verbose: bool = False, quiet: bool = False, live: bool = False,
+             forkserver: bool = False) -> BakeResult:
     """Run the engine command ``cmd`` on the batch in ``out`` and write its summary.
 
     Parameters
@@ -94,6 +99,9 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
         The batch config with defaults filled in (what the stages receive).
     verbose, quiet, live : bool
         Echo the engine's log to stderr; print only failures; use the ``rich`` live view.
+    forkserver : bool
+        Run the chain jobs in forks of one warm server (:mod:`sdfbake.pipeline.forkserver`,
+        its log ``<out>/logs/forkserver.log``), started before the engine.
 
     Returns
     -------
@@ -114,6 +122,7 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
     processes.become_subreaper()
     view = (LiveView if live else LineView)(out, quiet=quiet)
     rc = 0
+    server = None
     try:
         for name, src in sources.items():  # nothing stale is taken for done
             prune_stale(out / name, config, src, stop_after)
@@ -122,10 +131,15 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
             log_file.flush()
             view.start(scan(out, names, stop_after, since, stages=stages))
             engine = None
+            if forkserver and not signals:
+                from sdfbake.pipeline import forkserver as fs
+
+                server = fs.start(stages, out / "logs" / "forkserver.log")
             if not signals:
                 engine = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                           stdin=subprocess.DEVNULL,
-                                          env={**os.environ, SUMMARY_BY_CALLER: "1"})
+                                          env={**os.environ, SUMMARY_BY_CALLER: "1",
+                                               **(server.env if server else {})})
                 pump = threading.Thread(target=_pump, args=(engine.stdout, log_file, verbose),
                                         daemon=True)
                 pump.start()
@@ -144,6 +158,8 @@ def run_bake(cmd: list[str], out: Path, sources: dict[str, Path], config: dict[s
         state = scan(out, names, stop_after, since, stages=stages)
         view.update(state)
     finally:
+        if server is not None:
+            server.stop()
         view.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)

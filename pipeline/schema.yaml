@@ -28,8 +28,10 @@ properties:
     properties:
       jobs:
         description: >
-          What one workflow job runs. chain = every stage of one mesh in one warm process (the
-          imports paid once a mesh; each stage still forks its own supervised process); stage =
+          What one workflow job runs. chain = every stage of one mesh in one warm process
+          (each stage still forks its own supervised process; `sdfbake bake` forks those
+          processes from one server that has imported what the stages need, so the imports
+          are paid once a bake, not once a mesh); stage =
           one job per mesh and stage, each with its own threads, mem_mb and runtime (what a
           cluster scheduler should see). auto = stage when `sdfbake bake` passes an
           --executor other than local to Snakemake, chain otherwise; set stage for a cluster

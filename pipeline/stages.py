@@ -468,8 +468,22 @@ def main(argv: list[str] | None = None) -> int:
     sh.add_argument("--config", type=Path, required=True, help="the workflow config (YAML)")
     sh.add_argument("--out", type=Path, required=True, help="<output>/shards/<k>.json")
     sh.add_argument("--threads", type=int, default=1)
+    sv = sub.add_parser("serve", help="a fork server for a local bake's chain jobs "
+                        "(sdfbake.pipeline.forkserver)")
+    sv.add_argument("--fd", type=int, required=True, help="the listening Unix socket")
+    sv.add_argument("--stages", default="", help="what to import first: stages, comma-separated")
     args = p.parse_args(argv)
+    if args.command == "chain":  # in a fork of the bake's warm server, when it has one
+        from sdfbake.pipeline.forkserver import run_remote
+
+        rc = run_remote(sys.argv[1:] if argv is None else list(argv))
+        if rc is not None:
+            return rc
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.command == "serve":
+        from sdfbake.pipeline.forkserver import serve
+
+        return serve(args.fd, [s for s in args.stages.split(",") if s])
     if args.command == "shard":
         return run_shard(args.shard_file, args.config, args.out, args.threads)
     if args.command == "chain":

@@ -152,9 +152,19 @@ def test_auto_job_layout_follows_the_executor(args, layout, monkeypatch):
     assert job_layout("stage", []) == "stage" and job_layout("chain", ["--executor", "slurm"]) == "chain"
 
 
+def _running(pid: int) -> bool:
+    import psutil
+
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
+
+
 def test_chain_and_stage_layouts_bake_the_same_grid(tmp_path):
-    """One warm process a mesh (forked stages) or one process a stage: bit-identical grids,
-    the same summary, and every stage's log and provenance record."""
+    """A chain a mesh (forked from the bake's warm server, its stages forks of the chain) or one
+    process a stage: bit-identical grids, the same summary, and every stage's log and
+    provenance record."""
     from meshes import box_mesh
 
     (tmp_path / "in").mkdir()
@@ -172,6 +182,11 @@ def test_chain_and_stage_layouts_bake_the_same_grid(tmp_path):
             assert (d / "logs" / f"{stage}.log").stat().st_size > 0
             assert (d / "provenance" / f"{stage}.json").exists()
         assert (d / "logs" / "chain.log").exists() == (jobs == "chain")
+        if jobs == "chain":  # forked from the bake's warm server, which is gone with the bake
+            assert "chain run by the fork server" in (d / "logs" / "chain.log").read_text()
+            ready = re.search(r"fork server ready \(pid (\d+)\)",
+                              (out / "logs" / "forkserver.log").read_text())
+            assert ready and not _running(int(ready[1]))
         shas[jobs] = json.loads((d / "bake.json").read_text())["grid_sha256"]
         rows = list(csv.DictReader(open(out / "summary.csv")))
         assert [r["status"] for r in rows] == ["stopped after tile"]

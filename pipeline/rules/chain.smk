@@ -1,6 +1,8 @@
 # Local batches (batch.jobs: chain): one job per mesh runs its whole chain in one warm process
-# (sdfbake.pipeline.stages chain): the interpreter and the imports are paid once a mesh, while
-# each stage still runs in its own supervised process under its own limits. Stages already
+# (sdfbake.pipeline.stages chain), while each stage still runs in its own supervised process
+# under its own limits. Under `sdfbake bake` that process is a fork of the bake's warm server
+# (sdfbake.pipeline.forkserver): the interpreter and the imports are paid once a bake; under
+# plain `snakemake` the job's own, once a mesh. Stages already
 # current are skipped (sdfbake.pipeline.freshness), so a changed config redoes only what it
 # changes.
 import hashlib
