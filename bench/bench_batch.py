@@ -5,9 +5,13 @@
    mesh the seconds each stage reports itself (repair.json/bake.json, render.json,
    validation.json).
 2. The same chain on generated icospheres of growing face counts (1.3 k – 82 k faces).
-3. The overhead of the stages' processes, both job layouts on the bunny: its chain as a local
-   run's job runs it (`python -m sdfbake.pipeline.stages chain ...`: one warm process, each
-   stage a supervised fork of it), and its five stages one by one as a cluster's jobs run them
+3. Each demo mesh alone through its chain job as `sdfbake bake` runs it (a fork of the bake's
+   warm server, `sdfbake.pipeline.forkserver`; 2 threads), one at a time, timed from outside:
+   the median demo mesh's wall.
+4. The overhead of the stages' processes, every job layout on the bunny: its chain as
+   `sdfbake bake` runs it (a fork of the warm server) and as plain `snakemake` runs it
+   (`python -m sdfbake.pipeline.stages chain ...` in a process of its own), each stage a
+   supervised fork of the chain; and its five stages one by one as a cluster's jobs run them
    (`batch.jobs: stage`: `python -m sdfbake.pipeline.stages STAGE ...`, a supervisor and its
    stage process each), timed from outside; overhead = that wall less the seconds the stages
    report. The demo is also baked once with `batch.jobs: stage`, for the ratio.
@@ -30,6 +34,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,28 +79,74 @@ def per_mesh(out: Path) -> list[dict]:
     return rows
 
 
-def stage_overhead(src: str, work: Path) -> dict[str, dict[str, float]]:
-    """One mesh's stages run as each job layout runs them, timed from outside: ``chain`` (one
-    warm process, forked stages) and each stage (a supervisor and a fresh stage process)."""
+def warm_server(work: Path) -> Any:
+    """A fork server as ``sdfbake bake`` starts one (every stage's imports), once it is ready:
+    in a bake it warms up while the engine builds its job graph."""
+    from sdfbake.pipeline import forkserver
+
+    log = work / "forkserver.log"
+    server = forkserver.start(STAGES, log)
+    deadline = time.monotonic() + 60
+    while "fork server ready" not in (log.read_text() if log.exists() else ""):
+        if time.monotonic() > deadline or server.proc.poll() is not None:
+            server.stop()
+            raise SystemExit(f"bench_batch: the fork server did not start; see {log}")
+        time.sleep(0.05)
+    return server
+
+
+def chain_job(path: str, d: Path, config: Path, env: dict[str, str]) -> dict[str, float]:
+    """One mesh's chain job (``python -m sdfbake.pipeline.stages chain``, 2 threads), timed from
+    outside: its wall, the seconds its stages report, and the difference."""
+    d.mkdir(parents=True)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "sdfbake.pipeline.stages", "chain", "--src", path, "--out-dir",
+                    str(d), "--config", str(config), "--threads", "2"],
+                   check=False, cwd=ROOT, capture_output=True, env={**os.environ, **env})
+    wall = time.perf_counter() - t0
+    own = sum(stage_seconds(d).values())
+    return {"wall": wall, "own": own, "overhead": wall - own}
+
+
+def chain_config(work: Path) -> Path:
     import yaml
 
+    from sdfbake.pipeline.config import load_config
+
+    p = work / "chain-config.yaml"
+    p.write_text(yaml.safe_dump(load_config(ROOT / "configs" / "default.yaml").to_dict()))
+    return p
+
+
+def demo_chains(demo: Path, work: Path) -> list[dict]:
+    """Each demo mesh alone through its whole chain, as ``sdfbake bake`` runs a mesh's job (a
+    fork of the warm server, 2 threads), one mesh at a time, timed from outside."""
+    import csv
+
+    config = chain_config(work)
+    rows = []
+    with warm_server(work) as server:
+        for r in csv.DictReader(open(demo / "summary.csv", encoding="utf-8")):
+            t = chain_job(r["source"], work / "alone" / r["name"], config, server.env)
+            rows.append({"mesh": r["name"], **t})
+    return rows
+
+
+def stage_overhead(src: str, work: Path) -> dict[str, dict[str, float]]:
+    """One mesh's stages run as each job layout runs them, timed from outside: ``chain_served``
+    (a fork of the bake's warm server, as ``sdfbake bake`` runs it), ``chain`` (the job's own
+    warm process, as plain ``snakemake`` runs it; forked stages either way) and each stage (a
+    supervisor and a fresh stage process)."""
     from sdfbake.pipeline.config import load_config
     from sdfbake.pipeline.freshness import stage_section
     from sdfbake.pipeline.sources import resolve_inputs
 
     cfg = load_config(ROOT / "configs" / "default.yaml").to_dict()
     path = str(next(iter(resolve_inputs([src]))).path)
-    out = {}
-    d = work / "chain" / "one"
-    d.mkdir(parents=True)
-    (work / "chain" / "config.yaml").write_text(yaml.safe_dump(cfg))
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "sdfbake.pipeline.stages", "chain", "--src", path, "--out-dir",
-                    str(d), "--config", str(work / "chain" / "config.yaml"), "--threads", "2"],
-                   check=True, cwd=ROOT, capture_output=True)
-    wall = time.perf_counter() - t0
-    own = sum(stage_seconds(d).values())
-    out["chain"] = {"wall": wall, "own": own, "overhead": wall - own}
+    config = chain_config(work)
+    with warm_server(work) as server:
+        out = {"chain_served": chain_job(path, work / "served" / "one", config, server.env)}
+    out["chain"] = chain_job(path, work / "chain" / "one", config, {})
     d = work / "one"
     d.mkdir(parents=True)
     sections = {"repair": "repair", "sdf": "sdf", "tile": "tile", "turntable": "render", "validate": "validate"}
@@ -121,7 +172,7 @@ def plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = result["demo"]["meshes"] + result["generated"]["meshes"]
-    overhead = result["overhead"]["chain"]["overhead"]
+    overhead = result["overhead"]["chain_served"]["overhead"]
     names = [r["mesh"] for r in rows]
     fig, ax = plt.subplots(figsize=(11, 4.8), dpi=110)
     bottom = np.zeros(len(rows))
@@ -129,7 +180,7 @@ def plot(result: dict, path: Path) -> None:
     for stage, c in zip([*STAGES, "overhead"], colours, strict=True):
         vals = np.array([overhead if stage == "overhead" else r["seconds"][stage] for r in rows])
         ax.bar(names, vals, bottom=bottom, color=c, label=stage if stage != "overhead" else
-               "process start, imports, forks (the chain job, measured on the bunny)")
+               "the job's start, forks, mesh loads (a served chain job, measured on the bunny)")
         bottom += vals
     ax.set_ylabel("seconds (one mesh; in the batch, one core a chain job)")
     ax.set_title(f"Where a mesh's time goes: demo set and icospheres, 256³; demo wall "
@@ -157,15 +208,27 @@ def markdown(result: dict) -> str:
         lines.append(f"| {r['mesh']} | {r['faces']} | " + " | ".join(f"{s[k]:.2f}" for k in STAGES)
                      + f" | {sum(s.values()):.2f} | {'pass' if r['passed'] else 'fail'} |")
     lines += ["", f"Generated icospheres: {gen['wall_seconds']:.1f} s wall for {len(gen['meshes'])} meshes.", "",
+              "Each demo mesh alone through its whole chain, as `sdfbake bake` runs a mesh's job (a fork "
+              "of the warm server, 2 threads), one at a time, timed from outside; overhead = the wall less "
+              "the seconds the stages report (the job's start, the forks, what the reports leave out, such "
+              "as the repair stage's mesh load):", "",
+              "| mesh | wall | the stages' own seconds | overhead |", "|---|---|---|---|"]
+    for r in demo["alone"]:
+        lines.append(f"| {r['mesh']} | {r['wall']:.2f} | {r['own']:.2f} | {r['overhead']:.2f} |")
+    lines += ["", f"Median demo mesh through its chain job: **{demo['median_alone_wall']:.2f} s**.", "",
               "The bunny's stages as each job layout runs them, timed from outside (2 threads):", "",
               "| job | wall | the stages' own seconds | overhead |", "|---|---|---|---|"]
-    c = ov["chain"]
-    lines.append(f"| chain (one warm process, forked stages) | {c['wall']:.2f} | {c['own']:.2f} | {c['overhead']:.2f} |")
+    for key, what in (("chain_served", "chain, a fork of the bake's warm server (`sdfbake bake`)"),
+                      ("chain", "chain, its own warm process (plain `snakemake`)")):
+        c = ov[key]
+        lines.append(f"| {what} | {c['wall']:.2f} | {c['own']:.2f} | {c['overhead']:.2f} |")
+    c = ov["chain_served"]
     for stage in STAGES:
         o = ov[stage]
         lines.append(f"| {stage} (its own supervisor and process) | {o['wall']:.2f} | {o['own']:.2f} | {o['overhead']:.2f} |")
     total = sum(ov[s]["overhead"] for s in STAGES)
-    lines += ["", f"Overhead of one mesh's stages: {c['overhead']:.1f} s in a chain job, {total:.1f} s as five "
+    lines += ["", f"Overhead of one mesh's stages: {c['overhead']:.1f} s in a served chain job, "
+              f"{ov['chain']['overhead']:.1f} s in a chain job of its own, {total:.1f} s as five "
               f"stage jobs (a bare `python -c pass`: {ov['python_start']['wall']:.2f} s). "
               "![where the time goes](results/batch.png)"]
     return "\n".join(lines) + "\n"
@@ -185,6 +248,7 @@ def main() -> None:
     try:
         wall = bake([], work / "demo", args.jobs, ROOT / "configs" / "default.yaml")
         demo_rows = per_mesh(work / "demo")
+        alone = demo_chains(work / "demo", work)
         stage_jobs = work / "stage-jobs.yaml"
         stage_jobs.write_text((ROOT / "configs" / "default.yaml").read_text() + "\nbatch: {jobs: stage}\n")
         wall_stage_jobs = bake([], work / "demo-stage-jobs", args.jobs, stage_jobs)
@@ -205,7 +269,8 @@ def main() -> None:
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
         "jobs": args.jobs,
         "demo": {"wall_seconds": wall, "wall_seconds_stage_jobs": wall_stage_jobs, "meshes": demo_rows,
-                 "median_chain_seconds": float(np.median([sum(r["seconds"].values()) for r in demo_rows]))},
+                 "median_chain_seconds": float(np.median([sum(r["seconds"].values()) for r in demo_rows])),
+                 "alone": alone, "median_alone_wall": float(np.median([r["wall"] for r in alone]))},
         "generated": {"wall_seconds": gen_wall, "meshes": gen_rows},
         "overhead": overhead,
     }

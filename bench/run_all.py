@@ -130,11 +130,10 @@ def targets_table() -> list[str]:
         wall, n = batch["demo"]["wall_seconds"], len(batch["demo"]["meshes"])
         rows.append(f"| workflow | `make demo`'s bake ({n} meshes, 256³, full chain) ≤ 40 s wall on 2 cores "
                     f"| {wall:.1f} s | {_verdict(wall <= 40)} |")
-        med = batch["demo"]["median_chain_seconds"]
-        over = batch["overhead"]["chain"]["overhead"]
-        rows.append(f"| workflow | median demo mesh ≤ 3 s through the whole chain | {med:.2f} s of its stages' "
-                    f"own seconds, plus {over:.1f} s of the chain job's process, imports and forks "
-                    f"| {_verdict(med + over <= 3)} |")
+        med = batch["demo"]["median_alone_wall"]
+        rows.append(f"| workflow | median demo mesh ≤ 3 s through the whole chain | {med:.2f} s: its chain "
+                    f"job's wall as `sdfbake bake` runs it (a fork of the warm server, 2 threads), "
+                    f"timed from outside | {_verdict(med <= 3)} |")
     if val:
         v = [r["validate_s"] for r in val["runs"]]
         each = ", ".join(f"{r['name']} {r['validate_s']:.2f} s" for r in val["runs"])
