@@ -52,8 +52,8 @@ def _ball(path: Path, subdivisions: int = 2, scale: float = 1.0) -> Path:
 @pytest.mark.parametrize("target", ["group", "sdfbake"])
 def test_sigint_stops_every_process_writes_the_summary_and_the_rerun_finishes(tmp_path, target):
     meshes = tmp_path / "in"
-    _ball(meshes / "a.obj", 4)
-    _ball(meshes / "b.obj", 4, 0.7)
+    _ball(meshes / "a.obj", 6)  # 82k faces: each stage long enough to be interrupted in
+    _ball(meshes / "b.obj", 6, 0.7)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sdfbake.pipeline.cli", "bake", str(meshes), "-o", str(out),
            "--resolution", "256", "--until", "tile", "-j", "2"]
