@@ -119,8 +119,9 @@ def cmd_bake(args: argparse.Namespace) -> int:
     write_bytes(configfile, yaml.safe_dump(data, sort_keys=False, allow_unicode=True).encode())
     cmd = workflow.snakemake_command(configfile, out, args.jobs or workflow.cpu_count(),
                                      ["--nolock", *args.snakemake_args])
-    # local chain jobs are forked from one warm server (sharded batches already run warm)
-    serve = data["batch"]["jobs"] == "chain" and cfg.batch.shard_size_for(len(sources)) <= 1
+    # chain jobs on this machine are forked from one warm server (shard jobs already run warm)
+    serve = (data["batch"]["jobs"] == "chain" and workflow.runs_locally(args.snakemake_args)
+             and cfg.batch.shard_size_for(len(sources)) <= 1)
     result = run_bake(cmd, out, sources, validate_dict(data, str(configfile)),
                       verbose=args.verbose, quiet=args.quiet, live=_live(args), forkserver=serve)
     return _report_bake(result, out, args.quiet)

@@ -66,12 +66,18 @@ SUMMARY_BY_CALLER = "SDFBAKE_SUMMARY_BY_CALLER"
 
 def job_layout(jobs: str, snakemake_args: list[str]) -> str:
     """``batch.jobs`` resolved: ``auto`` is ``stage`` when ``snakemake_args`` name an executor
-    that runs jobs elsewhere (``--executor slurm``, ``-e cluster-generic``, or a
-    ``--profile``/``--workflow-profile`` folder whose config.yaml does), else ``chain``."""
-    import yaml
-
+    that runs jobs elsewhere (:func:`runs_locally`), else ``chain``."""
     if jobs != "auto":
         return jobs
+    return "chain" if runs_locally(snakemake_args) else "stage"
+
+
+def runs_locally(snakemake_args: list[str]) -> bool:
+    """Whether Snakemake run with ``snakemake_args`` runs its jobs on this machine: no
+    ``--executor``/``-e`` other than local, and no ``--profile``/``--workflow-profile`` folder
+    whose config.yaml names one (a profile Snakemake finds elsewhere is taken for local)."""
+    import yaml
+
     executor = "local"
     args = [part for a in snakemake_args for part in (a.split("=", 1) if a.startswith("--") else [a])]
     for flag, value in zip(args, args[1:]):
@@ -83,7 +89,7 @@ def job_layout(jobs: str, snakemake_args: list[str]) -> str:
                     "executor", executor)
             except (OSError, yaml.YAMLError, AttributeError):
                 pass  # a named profile Snakemake finds elsewhere: its executor is unknown here
-    return "chain" if executor in LOCAL_EXECUTORS else "stage"
+    return executor in LOCAL_EXECUTORS
 
 
 # What a scheduler reserves before the mesh is known: the sdf stage's own estimate for a mesh

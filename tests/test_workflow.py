@@ -145,10 +145,11 @@ def test_plain_snakemake_writes_the_summary_unless_the_cli_does(tmp_path):
     (["--profile", "no-such-profile"], "chain"),
 ])
 def test_auto_job_layout_follows_the_executor(args, layout, monkeypatch):
-    from sdfbake.pipeline.workflow import job_layout
+    from sdfbake.pipeline.workflow import job_layout, runs_locally
 
     monkeypatch.chdir(Path(__file__).parents[1])
     assert job_layout("auto", args) == layout
+    assert runs_locally(args) == (layout == "chain")  # where `sdfbake bake` starts a fork server
     assert job_layout("stage", []) == "stage" and job_layout("chain", ["--executor", "slurm"]) == "chain"
 
 
