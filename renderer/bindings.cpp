@@ -225,7 +225,7 @@ void add_tracer_bindings(nb::module_& m) {
            std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
            int width, int height, bool orthographic, double ortho_height, const std::string& mode,
            const std::string& interpolation, int threads, double offset, bool ao, double ao_range_voxels,
-           int samples, int tile_size, double over_relaxation, sdfbake::TraceCache* cache) {
+           int samples, int tile_size, double over_relaxation, sdfbake::TraceCache* cache, bool aa_from_frustums) {
             BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin, /*validate=*/false);
             if (bits != 0 && bits != g.view.bits)
                 throw nb::value_error(("bits=" + std::to_string(bits) + " but brick_data holds " +
@@ -243,6 +243,7 @@ void add_tracer_bindings(nb::module_& m) {
             if (samples != 1 && samples != 4) throw nb::value_error("samples must be 1 or 4");
             if (!(ao_range_voxels > 0)) throw nb::value_error("ao_range_voxels must be positive");
             opt.samples = samples, opt.ao_range_voxels = ao_range_voxels;
+            opt.aa_from_frustums = aa_from_frustums;
             sdfbake::RenderImages img;
             sdfbake::RenderStats st;
             std::string err;
@@ -276,7 +277,7 @@ void add_tracer_bindings(nb::module_& m) {
         "orthographic"_a = false, "ortho_height"_a = 1.0, "mode"_a = "frustum", "interpolation"_a = "trilinear",
         "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "ao_range_voxels"_a = 3.0, "samples"_a = 1,
         "tile_size"_a = 16,
-        "over_relaxation"_a = 1.3, "cache"_a.none() = nb::none(),
+        "over_relaxation"_a = 1.3, "cache"_a.none() = nb::none(), "aa_from_frustums"_a = true,
         "Sphere-trace a grid (dict of FORMAT.md tensors, borrowed zero-copy; resolution N,\n"
         "voxel_size, origin world units; bits 0 = from brick_data's dtype) with the camera of\n"
         "renderer/camera.py. mode 'frustum' | 'pixel' | 'sphere' (plain sphere tracing, the baseline),\n"
@@ -285,6 +286,8 @@ void add_tracer_bindings(nb::module_& m) {
         "ao_range_voxels of the surface (the grid's band), samples 1 | 4 (rotated-grid samples on edge pixels),\n"
         "over_relaxation: frustum steps query this many safe steps ahead (1: plain; docs/TRACING.md),\n"
         "cache: a TraceCache for a grid whose arrays never change (tables and validation kept across renders).\n"
+        "aa_from_frustums: test hook; False traces the anti-aliasing samples from the eye, the reference\n"
+        "for their start where the pixel's frustums proved them free (docs/TRACING.md).\n"
         "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
         "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries, cell_steps,\n"
@@ -394,6 +397,24 @@ void add_tracer_bindings(nb::module_& m) {
           "Bound delta / (|c| - delta), c_len = |c|, on tan of the angle between the camera-frame ray\n"
           "c = (1, ca, cb) and any ray (1, a, b) within delta of (ca, cb); -1 unless delta < |c| / 2\n"
           "(docs/TRACING.md).");
+
+    m.def(
+        "cone_holds_image_point",
+        [](std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
+           int width, int height, bool orthographic, double ortho_height, int x0, int y0, int x1, int y1, double xs,
+           double ys) {
+            const sdfbake::Camera cam = make_camera(eye, target, up, fov_deg, width, height, orthographic, ortho_height);
+            if (!(0 <= x0 && x0 < x1 && x1 <= width && 0 <= y0 && y0 < y1 && y1 <= height))
+                throw nb::value_error("cone_holds_image_point: the pixel rectangle must lie inside the image");
+            const double aspect = double(width) / height;
+            return sdfbake::cone_holds_image_point(x0, y0, x1, y1, xs, ys, 2.0 * aspect / width, 2.0 / height, aspect,
+                                                   std::tan(fov_deg * M_PI / 360.0), orthographic);
+        },
+        "eye"_a, "target"_a, "up"_a, "fov_deg"_a, "width"_a, "height"_a, "orthographic"_a, "ortho_height"_a,
+        "x0"_a, "y0"_a, "x1"_a, "y1"_a, "xs"_a, "ys"_a,
+        "Test hook (tests/test_tracer.py): a pure piece of the tracer, exposed for its tests.\n"
+        "Whether the tracer's cone of pixels [x0,x1) x [y0,y1) holds the ray through image point\n"
+        "(xs, ys) (pixel units): where anti-aliasing samples may start (docs/TRACING.md).");
 
     m.def(
         "camera_rays",

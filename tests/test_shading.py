@@ -203,6 +203,54 @@ def test_antialiasing_changes_only_edge_colours(box_grid):
     assert mixed.sum() > 20
 
 
+def comb_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """Five thin slabs of rising height one behind another and a ball above them: silhouettes
+    over the background and over each other at many depths."""
+    parts = [box_mesh((0.3 * i, 0.0, 0.0), (0.3 * i + 0.06, 1.0, 0.6 + 0.1 * i)) for i in range(5)]
+    V, F = icosphere(3)
+    parts.append((V * 0.35 + [0.6, 1.3, 0.3], F))
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    return np.concatenate([v for v, _ in parts]), np.concatenate([f + o for (_, f), o in zip(parts, offsets)])
+
+
+def test_antialiasing_samples_start_where_the_frustums_proved_them_free(tmp_path, monkeypatch):
+    """Anti-aliasing samples start at their pixel's frustum stops (aa_from_frustums, the
+    default) instead of the eye: fewer queries, and the same picture — mask, depth, normal and
+    queries bitwise, colours within one display level (1/255) of the samples traced from the
+    eye but for at most 0.2 % of the resampled pixels: the walk from another start crosses the
+    same cells at parameters a few 1e-4 voxel apart (its DDA sums fewer increments), so a hit
+    on a cell face may take the other cell's gradient (the trilinear one jumps across faces),
+    and a contact within that of a cell face may flip (docs/TRACING.md). A start past a surface
+    would lose whole samples. Perspective and orthographic views, 16- and uneven 7-pixel tiles."""
+    from functools import partial
+
+    import sdfbake.renderer.turntable as tt
+
+    grid = bake_grid(*comb_mesh(), 96, tmp_path / "comb.safetensors")
+    core_render = tt._core.render
+    views = list(framed_orbit(surface_hull(grid), 3, 25.0, 40.0, 160))
+    c = views[1]
+    span = np.linalg.norm(np.subtract(c.eye, c.target))
+    views.append(Camera(c.eye, c.target, c.up, width=160, height=160, orthographic=True, ortho_height=0.8 * span))
+    queries = {True: 0, False: 0}
+    for i, cam in enumerate(views):
+        tile = 7 if i == 0 else 16
+        out = {}
+        for start in (True, False):
+            monkeypatch.setattr(tt._core, "render", partial(core_render, aa_from_frustums=start))
+            out[start] = render(grid, cam, samples=4, ao=True, tile_size=tile)
+            queries[start] += out[start].stats["aa_queries"]
+        new, old = out[True], out[False]
+        for key in ("mask", "depth", "normal", "queries"):
+            assert np.array_equal(getattr(new, key), getattr(old, key)), key
+        assert new.stats["aa_pixels"] == old.stats["aa_pixels"] > 500
+        levels = 255 * np.abs(new.rgb - old.rgb).max(axis=-1)
+        off = int((levels > 1).sum())
+        assert off <= 0.002 * new.stats["aa_pixels"], (i, off, levels.max())
+        assert levels.mean() < 1e-3
+    assert queries[True] < 0.8 * queries[False]
+
+
 def test_samples_must_be_1_or_4(box_grid):
     cam = Camera(eye=(3.0, 2.2, 4.1), target=(0, 0, 0), width=16, height=16)
     with pytest.raises(ValueError, match="samples must be 1 or 4"):

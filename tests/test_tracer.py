@@ -421,6 +421,72 @@ def test_child_frustums_start_where_the_parent_proof_covers_their_pixels():
     assert gap_at_t > 1e-6  # starting children at t would not be covered
 
 
+def _image_ray(cam: Camera, xs: float, ys: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ray through image point (xs, ys) (pixel units), as Camera.rays() makes pixel centres'."""
+    forward, right, up = cam.basis()
+    sx, sy = (2.0 * xs / cam.width - 1.0) * cam.width / cam.height, 1.0 - 2.0 * ys / cam.height
+    if cam.orthographic:
+        return np.asarray(cam.eye, np.float64) + cam.ortho_height / 2 * (sx * right + sy * up), forward
+    d = forward + math.tan(math.radians(cam.fov_deg) / 2) * (sx * right + sy * up)
+    return np.asarray(cam.eye, np.float64), d / np.linalg.norm(d)
+
+
+def test_cone_holds_image_point_only_for_rays_in_the_tracers_cone():
+    """Anti-aliasing samples start at a frustum's stop only where cone_holds_image_point says its
+    cone holds their ray. Brute force over random cameras (narrow, wide and orthographic) and
+    quadtree rectangles, and image points in and around them: a held point's ray makes an angle
+    with the centre ray within the cone the tracer marches (cone_slope_bound's slope where the
+    frustum is narrow enough for it, else the corner rays' — which holds the rectangle itself);
+    orthographic: its origin lies within the corner origins' distance. Points well outside are
+    refused, and the disk (not only the rectangle) is used."""
+    rng = np.random.default_rng(5)
+    held_outside_rect = 0
+    for trial in range(40):
+        ortho = trial % 4 == 3
+        fov = float(rng.choice([20.0, 40.0, 120.0, 170.0]))
+        w, h = int(rng.integers(16, 200)), int(rng.integers(16, 200))
+        cam = Camera(tuple(rng.normal(size=3) * 3), (0.0, 0.0, 0.0), fov_deg=fov, width=w, height=h,
+                     orthographic=ortho, ortho_height=2.0)
+        args = (cam.eye, cam.target, cam.up, cam.fov_deg, w, h, ortho, cam.ortho_height)
+        for _ in range(20):
+            size = int(2 ** rng.integers(1, 6))
+            x0, y0 = int(rng.integers(0, max(w - size, 1))), int(rng.integers(0, max(h - size, 1)))
+            x1, y1 = min(x0 + size, w), min(y0 + int(rng.choice([1, size])), h)
+            if (x1 - x0) * (y1 - y0) < 2:
+                continue
+            origin, cdir, a, k_corner = _core.frustum_cone(*args, x0, y0, x1, y1)
+            if k_corner > 5:  # corner rays near 90° off the centre ray: no cone holds the pixels
+                continue
+            # the tracer's slope: cone_slope_bound of the rectangle's half-diagonal (camera frame)
+            kf = math.tan(math.radians(fov) / 2)
+            sx, sy = 2.0 * (w / h) / w, 2.0 / h
+            ca, cb = kf * (sx * 0.5 * (x0 + x1) - w / h), kf * (1 - sy * 0.5 * (y0 + y1))
+            delta = kf * math.hypot(0.5 * sx * (x1 - x0 - 1), 0.5 * sy * (y1 - y0 - 1))
+            k_size = _core.cone_slope_bound(math.sqrt(1 + ca * ca + cb * cb), delta)
+            pts = np.c_[rng.uniform(x0 - 1.5, x1 + 1.5, 40), rng.uniform(y0 - 1.5, y1 + 1.5, 40)]
+            for xs, ys in pts:
+                held = _core.cone_holds_image_point(*args, x0, y0, x1, y1, float(xs), float(ys))
+                in_rect = x0 + 0.5 <= xs <= x1 - 0.5 and y0 + 0.5 <= ys <= y1 - 0.5
+                assert held or not in_rect
+                if not held:
+                    continue
+                held_outside_rect += not in_rect
+                o, d = _image_ray(cam, float(xs), float(ys))
+                if ortho:
+                    e = o - np.asarray(origin)
+                    assert np.linalg.norm(e - (e @ np.asarray(cdir)) * np.asarray(cdir)) <= a * (1 + 1e-9) + 1e-12
+                else:
+                    c = d @ np.asarray(cdir)
+                    tan = np.linalg.norm(np.cross(d, cdir)) / c
+                    assert c > 0 and tan <= (k_size if k_size >= 0 else k_corner) * (1 + 1e-9) + 1e-12
+                    if not in_rect:
+                        assert k_size >= 0  # the disk only where the size-only slope made the cone
+            # far outside the disk: refused
+            far = _core.cone_holds_image_point(*args, x0, y0, x1, y1, x1 + 0.5 * (x1 - x0) + 1.0, float(y1))
+            assert not far
+    assert held_outside_rect > 100
+
+
 def test_binding_errors(sphere_grid):
     g = sphere_grid
     bad = dict(g.tensors, brick_scale=g.tensors["brick_scale"].astype(np.float64))

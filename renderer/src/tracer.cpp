@@ -128,6 +128,21 @@ struct Ball {
     }
 };
 
+/// Where a frustum of the quadtree stopped (docs/TRACING.md "Anti-aliasing"): its cone is free
+/// of the rendered surface up to centre parameter t, and so is `ball`; `split`: its pixels went
+/// to four (or two) children, else to per-pixel tracing (or all missed: t beyond the domain).
+/// Kept per tile for the anti-aliasing pass, indexed in heap order (root 0, the children of
+/// node i at 4 i + 1 + quadrant, quadrants in the order of Tracer::split).
+struct FrustumStop {
+    Ball ball;
+    float t;
+    bool split;
+};
+
+/// Frustum levels of a tile whose longer side is n pixels: each split halves the sides (the
+/// larger half rounded up), and a single pixel is no frustum.
+inline int frustum_levels(int n) { return n > 1 ? 1 + frustum_levels((n + 1) / 2) : 0; }
+
 /// The five images of some pixels (a staging tile, or one background row).
 struct Pixels {
     std::vector<float> rgb, depth, normal;
@@ -178,6 +193,7 @@ private:
 /// Counters of one thread (integer sums: the totals do not depend on the thread count).
 struct TileCounters {
     Staging* out = nullptr;  // where this thread's pixels go
+    FrustumStop* stops = nullptr;  // the frustum stops of the tile it traces (anti-aliasing only)
     uint64_t frustum_queries = 0, frustums = 0, ao_queries = 0, pixel_queries = 0, hits = 0, cell_steps = 0;
     uint64_t aa_pixels = 0, aa_queries = 0;
     uint64_t histogram[kQueryHistogramBins] = {};
@@ -235,7 +251,14 @@ public:
             t_far_ = std::max(t_far_, float(t));
         }
         t_far_ += 1;
+        const int ts = opt.tile_size;
+        tiles_x_ = (cam.width + ts - 1) / ts;
+        int levels = frustum_levels(std::max(std::min(ts, cam.width), std::min(ts, cam.height)));
+        for (tile_stops_ = 0; levels > 0; --levels) tile_stops_ = 4 * tile_stops_ + 1;  // (4^levels − 1) / 3
     }
+
+    /// Frustums of one tile's quadtree at most (FrustumStop's heap order).
+    size_t tile_stops() const { return tile_stops_; }
 
     void render_tile(int x0, int y0, int x1, int y1, TileCounters& tc) const {
         if (opt_.mode != TraceMode::Frustum) {
@@ -249,12 +272,19 @@ public:
     /// Pixel (px, py)'s colour from four rotated-grid samples (offsets (±1/8, ±3/8) pixel and
     /// their quarter turns: four distinct rows and columns, so edges near horizontal, vertical
     /// and diagonal each get four coverage levels).
-    void antialias(int px, int py, float rgb[3], TileCounters& tc) const {
+    /// stops: the frame's frustum stops (tile after tile, tile_stops() each), where the samples
+    /// start (sample_starts); null: from the eye.
+    void antialias(int px, int py, const FrustumStop* stops, float rgb[3], TileCounters& tc) const {
         static constexpr double kOffsets[4][2] = {{-0.125, -0.375}, {0.375, -0.125}, {0.125, 0.375}, {-0.375, 0.125}};
+        double xs[4], ys[4];
+        for (int j = 0; j < 4; ++j) xs[j] = px + 0.5 + kOffsets[j][0], ys[j] = py + 0.5 + kOffsets[j][1];
+        float t[4] = {0, 0, 0, 0};
+        Ball ball[4];
+        if (stops) sample_starts(px, py, xs, ys, stops, t, ball);
         rgb[0] = rgb[1] = rgb[2] = 0;
-        for (const auto& off : kOffsets) {
+        for (int j = 0; j < 4; ++j) {
             float c[3];
-            sample_colour(px + 0.5 + off[0], py + 0.5 + off[1], c, tc);
+            sample_colour(xs[j], ys[j], t[j], ball[j], c, tc);
             for (int a = 0; a < 3; ++a) rgb[a] += 0.25f * c[a];
         }
     }
@@ -907,14 +937,20 @@ private:
     }
 
     /// The colour of image point (xs, ys) (pixel units, pixel centres at +0.5) traced on its
-    /// own from the eye: one sample of the anti-aliasing pass.
-    void sample_colour(double xs, double ys, float rgb[3], TileCounters& tc) const {
+    /// own from t_start, or further where `free_ball` holds the ray's point there (as
+    /// trace_and_shade): one sample of the anti-aliasing pass.
+    void sample_colour(double xs, double ys, float t_start, const Ball& free_ball, float rgb[3],
+                       TileCounters& tc) const {
         double wo[3], wd[3];
         rg_.ray(xs, ys, wo, wd);
         float o[3], d[3];
         for (int a = 0; a < 3; ++a) o[a] = float((wo[a] - g_.origin[a]) / h_), d[a] = float(wd[a]);
+        if (free_ball.r > 0) {
+            const float p[3] = {o[0] + t_start * d[0], o[1] + t_start * d[1], o[2] + t_start * d[2]};
+            t_start += free_ball.exit_along(p, d);
+        }
         uint32_t q = 0;
-        const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, 0.0f, q, tc);
+        const Hit hit = opt_.mode == TraceMode::Sphere ? trace_sphere(o, d, q) : trace(o, d, t_start, q, tc);
         tc.aa_queries += q;
         if (!hit.hit) {
             for (int a = 0; a < 3; ++a) rgb[a] = kBackground[a];
@@ -958,10 +994,44 @@ private:
         return (0.12f + 0.88f * lambert) * ao;
     }
 
+    // ---- where anti-aliasing samples start -----------------------------------------------
+    /// Where each of pixel (px, py)'s samples at image points (xs[j], ys[j]) may start: the stop
+    /// t (and ball) of the deepest frustum of the pixel's quadtree path whose cone, and its
+    /// ancestors' cones, hold the sample's ray (docs/TRACING.md "Anti-aliasing"); t stays 0
+    /// for a sample outside the tile's cone. The path ends at the frustum that handed the pixel
+    /// to per-pixel tracing (or missed).
+    void sample_starts(int px, int py, const double xs[4], const double ys[4], const FrustumStop* stops, float t[4],
+                       Ball ball[4]) const {
+        const int ts = opt_.tile_size, tx = px / ts, ty = py / ts;
+        const FrustumStop* tile = stops + (size_t(ty) * tiles_x_ + tx) * tile_stops_;
+        int x0 = tx * ts, y0 = ty * ts, x1 = std::min(x0 + ts, cam_.width), y1 = std::min(y0 + ts, cam_.height);
+        bool inside[4] = {true, true, true, true};
+        for (int node = 0; x1 - x0 > 1 || y1 - y0 > 1;) {
+            const FrustumStop& stop = tile[node];
+            bool any = false;
+            for (int j = 0; j < 4; ++j)
+                if (inside[j] && (inside[j] = cone_holds(x0, y0, x1, y1, xs[j], ys[j])))
+                    t[j] = stop.t, ball[j] = stop.ball, any = true;
+            if (!any || !stop.split) return;
+            // the child holding the pixel, as split() makes them
+            const int xm = (x1 - x0) > 1 ? (x0 + x1) / 2 : x1, ym = (y1 - y0) > 1 ? (y0 + y1) / 2 : y1;
+            node = 4 * node + 1 + (px >= xm) + 2 * (py >= ym);
+            (px >= xm ? x0 : x1) = xm;
+            (py >= ym ? y0 : y1) = ym;
+        }
+    }
+
+    /// Whether voxel_cone(x0, y0, x1, y1) holds the ray through image point (xs, ys).
+    bool cone_holds(int x0, int y0, int x1, int y1, double xs, double ys) const {
+        return cone_holds_image_point(x0, y0, x1, y1, xs, ys, 2.0 * rg_.aspect / cam_.width, 2.0 / cam_.height,
+                                      rg_.aspect, rg_.k, cam_.orthographic);
+    }
+
     // ---- recursive frustum tracing --------------------------------------------------------
     /// One frustum's march along its centre ray (docs/TRACING.md, "Recursive frustum tracing").
     struct March {
         int x0, y0, x1, y1;
+        int node;                   // its index among the tile's frustums (FrustumStop)
         float oc[3], dc[3], a0, k;  // voxel_cone
         float t, tq;                // proven empty up to t; the next query point
         Ball last;                  // the last ball that reached back to t (passed to children)
@@ -971,9 +1041,10 @@ private:
 
     /// Frustum [x0, x1) × [y0, y1) from t; where the parent's free ball holds its centre point
     /// at t, its first step comes from the ball inside that one (no query).
-    void march_begin(March& m, int x0, int y0, int x1, int y1, float t, const Ball& parent, TileCounters& tc) const {
+    void march_begin(March& m, int x0, int y0, int x1, int y1, int node, float t, const Ball& parent,
+                     TileCounters& tc) const {
         ++tc.frustums;
-        m.x0 = x0, m.y0 = y0, m.x1 = x1, m.y1 = y1;
+        m.x0 = x0, m.y0 = y0, m.x1 = x1, m.y1 = y1, m.node = node;
         voxel_cone(x0, y0, x1, y1, m.oc, m.dc, m.a0, m.k);
         // Perspective: a little before the parent's t, so that every pixel ray's part before the
         // child's proof lies in the parent's (frustum_child_start); orthographic centre rays
@@ -1049,21 +1120,23 @@ private:
 
     /// Recursive frustum tracing of pixels [x0, x1) × [y0, y1) from t (the tile: one frustum).
     void frustum(int x0, int y0, int x1, int y1, float t, TileCounters& tc) const {
-        const int rect[4] = {x0, y0, x1, y1};
-        march_all(&rect, 1, t, Ball(), tc);
+        const int rect[4] = {x0, y0, x1, y1}, root = 0;
+        march_all(&rect, &root, 1, t, Ball(), tc);
     }
 
     /// Frustums for rectangles {x0, y0, x1, y1} (single pixels are traced at once), all from t.
     /// Their marches are independent chains of queries (each query waits for the last one's
     /// result): stepping them in turn lets the core overlap them.
-    /// parent: the free ball the rectangles' frustum stopped with (r ≤ 0: none).
-    void march_all(const int (*rects)[4], int n_rects, float t, const Ball& parent, TileCounters& tc) const {
+    /// parent: the free ball the rectangles' frustum stopped with (r ≤ 0: none); nodes: their
+    /// indices among the tile's frustums.
+    void march_all(const int (*rects)[4], const int* nodes, int n_rects, float t, const Ball& parent,
+                   TileCounters& tc) const {
         March m[4];
         int n = 0;
         for (int r = 0; r < n_rects; ++r) {
             const int x0 = rects[r][0], y0 = rects[r][1], x1 = rects[r][2], y1 = rects[r][3];
             if (x1 - x0 == 1 && y1 - y0 == 1) trace_and_shade(x0, y0, t, tc, parent);
-            else march_begin(m[n++], x0, y0, x1, y1, t, parent, tc);
+            else march_begin(m[n++], x0, y0, x1, y1, nodes[r], t, parent, tc);
         }
         for (bool going = true; going;) {
             going = false;
@@ -1078,6 +1151,9 @@ private:
 
     /// A stopped march: its pixels miss, go to the walk, or to 4 children.
     void finish_march(const March& m, TileCounters& tc) const {
+        const bool walk = m.state == March::kMissed ||
+                          (m.x1 - m.x0 <= 4 && m.y1 - m.y0 <= 4 && m.a0 + m.k * m.t < kWalkBelow);
+        if (tc.stops) tc.stops[m.node] = {m.last, m.t, !walk};
         if (m.state == March::kMissed) {
             miss(m.x0, m.y0, m.x1, m.y1, tc);
             return;
@@ -1085,27 +1161,27 @@ private:
         // A small frustum (≤ 4×4 pixels) whose cross-section is already narrow (fine pixels) hands
         // its pixels to the walk here rather than to 2×2 frustums: they cross a few more cells
         // (bit tests), which costs less than the 2×2 level's queries near the surface.
-        if (m.x1 - m.x0 <= 4 && m.y1 - m.y0 <= 4 && m.a0 + m.k * m.t < kWalkBelow) {
+        if (walk) {
             for (int y = m.y0; y < m.y1; ++y)
                 for (int x = m.x0; x < m.x1; ++x) trace_and_shade(x, y, m.t, tc, m.last);
             return;
         }
-        split(m.x0, m.y0, m.x1, m.y1, m.t, m.last, tc);
+        split(m.x0, m.y0, m.x1, m.y1, m.node, m.t, m.last, tc);
     }
 
     /// The (up to 4) children of [x0, x1) × [y0, y1) (2 when one side is a single pixel),
     /// starting where the parent stopped: its frustum up to t is free.
-    void split(int x0, int y0, int x1, int y1, float t, const Ball& parent, TileCounters& tc) const {
+    void split(int x0, int y0, int x1, int y1, int node, float t, const Ball& parent, TileCounters& tc) const {
         const int xm = (x1 - x0) > 1 ? (x0 + x1) / 2 : x1, ym = (y1 - y0) > 1 ? (y0 + y1) / 2 : y1;
-        int kids[4][4];
+        int kids[4][4], nodes[4];
         int n = 0;
-        auto add = [&](int a0, int b0, int a1, int b1) {
+        auto add = [&](int quadrant, int a0, int b0, int a1, int b1) {
             if (a0 >= a1 || b0 >= b1) return;
             kids[n][0] = a0, kids[n][1] = b0, kids[n][2] = a1, kids[n][3] = b1;
-            ++n;
+            nodes[n++] = 4 * node + 1 + quadrant;
         };
-        add(x0, y0, xm, ym), add(xm, y0, x1, ym), add(x0, ym, xm, y1), add(xm, ym, x1, y1);
-        march_all(kids, n, t, parent, tc);
+        add(0, x0, y0, xm, ym), add(1, xm, y0, x1, ym), add(2, x0, ym, xm, y1), add(3, xm, ym, x1, y1);
+        march_all(kids, nodes, n, t, parent, tc);
     }
 
     /// Pixels [x0, x1) × [y0, y1) miss (no queries): row by row.
@@ -1142,6 +1218,8 @@ private:
     float footprint0_, footprint_slope_;
     float boundary_clearance_;
     float t_far_;
+    int tiles_x_ = 0;                // screen tiles per row
+    size_t tile_stops_ = 0;          // frustums of one tile's quadtree at most
     int nb_ = 0;                     // brick cells per axis
     std::shared_ptr<const BrickMap> map_;
     const int32_t* brick_ = nullptr;      // map_'s arrays
@@ -1273,6 +1351,11 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     const Tracer tracer(grid, cam, opt, cache);
     const int ts = opt.tile_size;
     const int ntx = (cam.width + ts - 1) / ts, nty = (cam.height + ts - 1) / ts;
+    // Where each tile's frustums stopped, for the anti-aliasing samples' start: written by the
+    // tile's march for every frustum it makes (and read only along such frustums' paths).
+    ImageBuffer<FrustumStop> stops;
+    if (opt.samples > 1 && opt.mode == TraceMode::Frustum && opt.aa_from_frustums)
+        stops.allocate(size_t(ntx) * nty * tracer.tile_stops());
     tbb::enumerable_thread_specific<TileCounters> counters;
     tbb::enumerable_thread_specific<Staging> staging;
     auto body = [&](const tbb::blocked_range<int>& range) {
@@ -1281,6 +1364,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
         tc.out = &out;
         for (int i = range.begin(); i != range.end(); ++i) {
             const int tx = i % ntx, ty = i / ntx;
+            tc.stops = stops.size() ? stops.data() + size_t(i) * tracer.tile_stops() : nullptr;
             const int x0 = tx * ts, y0 = ty * ts, x1 = std::min(x0 + ts, cam.width), y1 = std::min(y0 + ts, cam.height);
             out.begin(x0, y0, x1, y1);
             tracer.render_tile(x0, y0, x1, y1, tc);
@@ -1304,7 +1388,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
                 const size_t i = size_t(y) * cam.width + x;
                 if (!edge[i]) continue;
                 ++tc.aa_pixels;
-                tracer.antialias(x, y, img.rgb.data() + 3 * i, tc);
+                tracer.antialias(x, y, stops.size() ? stops.data() : nullptr, img.rgb.data() + 3 * i, tc);
             }
     };
     auto run = [&] {

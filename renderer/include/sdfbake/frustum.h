@@ -1,8 +1,9 @@
 /// @file frustum.h
 /// @brief Frustum geometry of recursive frustum tracing (docs/TRACING.md "Recursive frustum
 ///        tracing"): the bounding cone of a pixel rectangle, the conservative step and back
-///        cover of a frustum inside an empty ball, where a child frustum starts, and the
-///        size-only bound on a perspective cone's slope. Pure functions, unit-tested.
+///        cover of a frustum inside an empty ball, where a child frustum starts, the
+///        size-only bound on a perspective cone's slope, and which image points' rays a
+///        frustum's cone holds. Pure functions, unit-tested.
 #pragma once
 
 #include "sdfbake/camera.h"
@@ -38,6 +39,27 @@ inline float frustum_child_start(float t, float k) { return t - t * (0.5f * k * 
 /// δ < |c| / 2.
 inline double cone_slope_bound(double c_len, double delta) {
     return delta < 0.5 * c_len ? delta / (c_len - delta) : -1.0;
+}
+
+/// Whether the tracer's bounding cone of the pixel-centre rays of pixels [x0, x1) × [y0, y1)
+/// holds the ray through image point (xs, ys) (pixel units, pixel centres at +0.5): the point
+/// is in the rectangle of those pixel centres (the cone holds their rays, and its section by the
+/// image plane is convex), or within the rectangle's half-diagonal of its centre in the image
+/// plane where the cone is made for that disk — the orthographic cylinder, and perspective cones
+/// of slope cone_slope_bound, taken here only for δ² < 0.19 |c|², well off its δ < |c| / 2
+/// switch to corner rays. sx, sy: image-plane units per pixel along right and up (2 aspect /
+/// width, 2 / height); k_fov = tan(fov / 2) (perspective; the camera-frame ray is (1, a, b) with
+/// a = k_fov (sx xs − aspect), b = k_fov (1 − sy ys)).
+inline bool cone_holds_image_point(int x0, int y0, int x1, int y1, double xs, double ys, double sx, double sy,
+                                   double aspect, double k_fov, bool orthographic) {
+    const double ux = xs - 0.5 * (x0 + x1), uy = ys - 0.5 * (y0 + y1);
+    const double hx = 0.5 * (x1 - x0 - 1), hy = 0.5 * (y1 - y0 - 1);
+    if (ux <= hx && -ux <= hx && uy <= hy && -uy <= hy) return true;
+    const double r2 = (ux * sx) * (ux * sx) + (uy * sy) * (uy * sy), d2 = (hx * sx) * (hx * sx) + (hy * sy) * (hy * sy);
+    if (!(r2 <= d2)) return false;
+    if (orthographic) return true;
+    const double ca = k_fov * (sx * 0.5 * (x0 + x1) - aspect), cb = k_fov * (1 - sy * 0.5 * (y0 + y1));
+    return k_fov * k_fov * d2 < 0.19 * (1 + ca * ca + cb * cb);
 }
 
 /// The bounding cone of the pixel-centre rays of pixels [x0, x1) × [y0, y1), world units:

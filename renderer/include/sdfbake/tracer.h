@@ -45,6 +45,9 @@ struct RenderOptions {
     /// 1, or 4: pixels on an edge of the 1-sample image (coverage or shading contrast) get
     /// four rotated-grid samples, averaged (rgb only; depth, normal, mask stay the centre's).
     int samples = 1;
+    /// Anti-aliasing samples start where the frustums of their pixel proved their rays free
+    /// (false: traced from the eye; a test hook, the reference for that head start).
+    bool aa_from_frustums = true;
     int tile_size = 16;        ///< screen tile edge (pixels): the unit of threading and top frustum
     float split_margin = 0.25f;  ///< split when R ≤ ρ (1 + margin) + min_advance
     float over_relaxation = 1.3f;  ///< frustum steps: query ω × the safe step ahead (1: plain)
