@@ -6,8 +6,8 @@
    validation.json).
 2. The same chain on generated icospheres of growing face counts (1.3 k – 82 k faces).
 3. Each demo mesh alone through its chain job as `sdfbake bake` runs it (a fork of the bake's
-   warm server, `sdfbake.pipeline.forkserver`; 2 threads), one at a time, timed from outside:
-   the median demo mesh's wall.
+   warm server, `sdfbake.pipeline.forkserver`; 2 threads), one at a time, timed from outside,
+   best of 2 rounds: the median demo mesh's wall.
 4. The overhead of the stages' processes, every job layout on the bunny: its chain as
    `sdfbake bake` runs it (a fork of the warm server) and as plain `snakemake` runs it
    (`python -m sdfbake.pipeline.stages chain ...` in a process of its own), each stage a
@@ -118,18 +118,22 @@ def chain_config(work: Path) -> Path:
     return p
 
 
-def demo_chains(demo: Path, work: Path) -> list[dict]:
+def demo_chains(demo: Path, work: Path, rounds: int = 2) -> list[dict]:
     """Each demo mesh alone through its whole chain, as ``sdfbake bake`` runs a mesh's job (a
-    fork of the warm server, 2 threads), one mesh at a time, timed from outside."""
+    fork of the warm server, 2 threads), one mesh at a time, timed from outside; the best of
+    ``rounds`` rounds over the meshes (each from an empty folder)."""
     import csv
 
     config = chain_config(work)
-    rows = []
+    meshes = [(r["name"], r["source"]) for r in csv.DictReader(open(demo / "summary.csv", encoding="utf-8"))]
+    best: dict[str, dict] = {}
     with warm_server(work) as server:
-        for r in csv.DictReader(open(demo / "summary.csv", encoding="utf-8")):
-            t = chain_job(r["source"], work / "alone" / r["name"], config, server.env)
-            rows.append({"mesh": r["name"], **t})
-    return rows
+        for k in range(rounds):
+            for name, src in meshes:
+                t = chain_job(src, work / "alone" / f"{k}" / name, config, server.env)
+                if name not in best or t["wall"] < best[name]["wall"]:
+                    best[name] = {"mesh": name, **t}
+    return [best[name] for name, _ in meshes]
 
 
 def stage_overhead(src: str, work: Path) -> dict[str, dict[str, float]]:
@@ -209,7 +213,8 @@ def markdown(result: dict) -> str:
                      + f" | {sum(s.values()):.2f} | {'pass' if r['passed'] else 'fail'} |")
     lines += ["", f"Generated icospheres: {gen['wall_seconds']:.1f} s wall for {len(gen['meshes'])} meshes.", "",
               "Each demo mesh alone through its whole chain, as `sdfbake bake` runs a mesh's job (a fork "
-              "of the warm server, 2 threads), one at a time, timed from outside; overhead = the wall less "
+              "of the warm server, 2 threads), one at a time, timed from outside, best of 2 rounds; "
+              "overhead = the wall less "
               "the seconds the stages report (the job's start, the forks, what the reports leave out, such "
               "as the repair stage's mesh load):", "",
               "| mesh | wall | the stages' own seconds | overhead |", "|---|---|---|---|"]
@@ -227,6 +232,10 @@ def markdown(result: dict) -> str:
         o = ov[stage]
         lines.append(f"| {stage} (its own supervisor and process) | {o['wall']:.2f} | {o['own']:.2f} | {o['overhead']:.2f} |")
     total = sum(ov[s]["overhead"] for s in STAGES)
+    ghz = result.get("clock_ghz", {})
+    if all(ghz.get(k) for k in ("start", "after_demo", "end")):
+        lines += ["", f"The core's clock (`bench/clock_probe.py`) read {ghz['start']:.2f} GHz before the demo, "
+                  f"{ghz['after_demo']:.2f} GHz after it and {ghz['end']:.2f} GHz at the end of the run."]
     lines += ["", f"Overhead of one mesh's stages: {c['overhead']:.1f} s in a served chain job, "
               f"{ov['chain']['overhead']:.1f} s in a chain job of its own, {total:.1f} s as five "
               f"stage jobs (a bare `python -c pass`: {ov['python_start']['wall']:.2f} s). "
@@ -240,13 +249,17 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, help="keep the demo's results folder here (e.g. for bench/gallery.py)")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT / "tests"))
+    from clock_probe import ClockProbe  # bench/ is the script's folder, so on sys.path
     from meshes import icosphere
 
     from sdfbake.pipeline.meshio import save_ply
 
+    probe = ClockProbe()
+    clock = {"start": probe.ghz()}
     work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
     try:
         wall = bake([], work / "demo", args.jobs, ROOT / "configs" / "default.yaml")
+        clock["after_demo"] = probe.ghz()
         demo_rows = per_mesh(work / "demo")
         alone = demo_chains(work / "demo", work)
         stage_jobs = work / "stage-jobs.yaml"
@@ -260,6 +273,7 @@ def main() -> None:
         gen_wall = bake([str(gen_dir)], work / "gen", args.jobs, ROOT / "configs" / "default.yaml")
         gen_rows = sorted(per_mesh(work / "gen"), key=lambda r: r["faces"] or 0)
         overhead = stage_overhead("pkg:pymeshlab/tests/sample_meshes/bunny.obj", work)
+        clock["end"] = probe.ghz()
         if args.keep:
             shutil.rmtree(args.keep, ignore_errors=True)
             shutil.move(str(work / "demo"), str(args.keep))
@@ -268,6 +282,7 @@ def main() -> None:
     result = {
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
         "jobs": args.jobs,
+        "clock_ghz": clock,
         "demo": {"wall_seconds": wall, "wall_seconds_stage_jobs": wall_stage_jobs, "meshes": demo_rows,
                  "median_chain_seconds": float(np.median([sum(r["seconds"].values()) for r in demo_rows])),
                  "alone": alone, "median_alone_wall": float(np.median([r["wall"] for r in alone]))},
