@@ -138,9 +138,9 @@ def demo_chains(demo: Path, work: Path, rounds: int = 2) -> list[dict]:
 
 def stage_overhead(src: str, work: Path) -> dict[str, dict[str, float]]:
     """One mesh's stages run as each job layout runs them, timed from outside: ``chain_served``
-    (a fork of the bake's warm server, as ``sdfbake bake`` runs it), ``chain`` (the job's own
-    warm process, as plain ``snakemake`` runs it; forked stages either way) and each stage (a
-    supervisor and a fresh stage process)."""
+    (a fork of the bake's warm server, as ``sdfbake bake`` runs it) and ``chain`` (the job's own
+    warm process, as plain ``snakemake`` runs it; forked stages either way), best of 2
+    alternating rounds; and each stage (a supervisor and a fresh stage process)."""
     from sdfbake.pipeline.config import load_config
     from sdfbake.pipeline.freshness import stage_section
     from sdfbake.pipeline.sources import resolve_inputs
@@ -148,9 +148,13 @@ def stage_overhead(src: str, work: Path) -> dict[str, dict[str, float]]:
     cfg = load_config(ROOT / "configs" / "default.yaml").to_dict()
     path = str(next(iter(resolve_inputs([src]))).path)
     config = chain_config(work)
-    with warm_server(work) as server:
-        out = {"chain_served": chain_job(path, work / "served" / "one", config, server.env)}
-    out["chain"] = chain_job(path, work / "chain" / "one", config, {})
+    out: dict[str, dict[str, float]] = {}
+    with warm_server(work) as server:  # best of 2 alternating rounds, each from an empty folder
+        for k in range(2):
+            for key, env in (("chain_served", server.env), ("chain", {})):
+                t = chain_job(path, work / key / f"{k}", config, env)
+                if key not in out or t["wall"] < out[key]["wall"]:
+                    out[key] = t
     d = work / "one"
     d.mkdir(parents=True)
     sections = {"repair": "repair", "sdf": "sdf", "tile": "tile", "turntable": "render", "validate": "validate"}
@@ -221,7 +225,8 @@ def markdown(result: dict) -> str:
     for r in demo["alone"]:
         lines.append(f"| {r['mesh']} | {r['wall']:.2f} | {r['own']:.2f} | {r['overhead']:.2f} |")
     lines += ["", f"Median demo mesh through its chain job: **{demo['median_alone_wall']:.2f} s**.", "",
-              "The bunny's stages as each job layout runs them, timed from outside (2 threads):", "",
+              "The bunny's stages as each job layout runs them, timed from outside (2 threads; the two "
+              "chains best of 2 alternating rounds):", "",
               "| job | wall | the stages' own seconds | overhead |", "|---|---|---|---|"]
     for key, what in (("chain_served", "chain, a fork of the bake's warm server (`sdfbake bake`)"),
                       ("chain", "chain, its own warm process (plain `snakemake`)")):
