@@ -180,17 +180,20 @@ def plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = result["demo"]["meshes"] + result["generated"]["meshes"]
-    overhead = result["overhead"]["chain_served"]["overhead"]
+    # each demo mesh's own served-job overhead (alone, 2 threads); the bunny's for the icospheres
+    alone = {r["mesh"]: r["overhead"] for r in result["demo"].get("alone", [])}
+    bunny = result["overhead"]["chain_served"]["overhead"]
+    overhead = np.array([alone.get(r["mesh"], bunny) for r in rows])
     names = [r["mesh"] for r in rows]
     fig, ax = plt.subplots(figsize=(11, 4.8), dpi=110)
     bottom = np.zeros(len(rows))
     colours = ["#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#999999"]
     for stage, c in zip([*STAGES, "overhead"], colours, strict=True):
-        vals = np.array([overhead if stage == "overhead" else r["seconds"][stage] for r in rows])
+        vals = overhead if stage == "overhead" else np.array([r["seconds"][stage] for r in rows])
         ax.bar(names, vals, bottom=bottom, color=c, label=stage if stage != "overhead" else
-               "the job's start, forks, mesh loads (a served chain job, measured on the bunny)")
+               "the job's start, forks, mesh loads (its served chain job alone; icospheres: the bunny's)")
         bottom += vals
-    ax.set_ylabel("seconds (one mesh; in the batch, one core a chain job)")
+    ax.set_ylabel("seconds a mesh (batch: 1 core a job)")
     ax.set_title(f"Where a mesh's time goes: demo set and icospheres, 256³; demo wall "
                  f"{result['demo']['wall_seconds']:.0f} s for {len(result['demo']['meshes'])} meshes")
     ax.tick_params(axis="x", rotation=60, labelsize=8)
