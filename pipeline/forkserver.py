@@ -110,7 +110,7 @@ def serve(listener_fd: int, stages: list[str]) -> int:
     listening socket ``listener_fd``, until SIGTERM (or the bake's death: SIGKILL)."""
     import select
 
-    from sdfbake.pipeline.processes import die_with_parent
+    from sdfbake.pipeline.processes import die_with_parent, reap_orphans
     from sdfbake.pipeline.stages import warm_up
 
     die_with_parent()
@@ -121,7 +121,7 @@ def serve(listener_fd: int, stages: list[str]) -> int:
     uid = os.getuid()
     while True:
         ready, _, _ = select.select([listener], [], [], 1.0)
-        _reap()
+        reap_orphans()  # the chains that ended
         if not ready:
             continue
         try:
@@ -150,16 +150,6 @@ def serve(listener_fd: int, stages: list[str]) -> int:
         for fd in fds:
             os.close(fd)
         log.info("fork server: chain of %s in pid %d", request.get("argv"), child)
-
-
-def _reap() -> None:
-    while True:
-        try:
-            pid, _ = os.waitpid(-1, os.WNOHANG)
-        except ChildProcessError:
-            return
-        if pid == 0:
-            return
 
 
 def _receive(conn: socket.socket) -> tuple[dict, list[int]]:
@@ -194,6 +184,8 @@ def _run_job(conn: socket.socket, fds: list[int], request: dict) -> None:
     import threading
     import traceback
 
+    from sdfbake.pipeline.processes import exit_forked
+
     rc = 1
     try:
         for fd, stream in zip(fds, request["streams"], strict=True):
@@ -222,12 +214,7 @@ def _run_job(conn: socket.socket, fds: list[int], request: dict) -> None:
     except BaseException:
         traceback.print_exc()
     finally:
-        try:
-            for stream in (sys.stdout, sys.stderr):
-                stream.flush()
-            conn.sendall(_REPLY.pack(b"R", rc))
-        finally:
-            os._exit(rc)
+        exit_forked(rc, lambda: conn.sendall(_REPLY.pack(b"R", rc)))
 
 
 def _stop_when_closed(conn: socket.socket) -> None:

@@ -17,6 +17,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
+from typing import NoReturn
 
 import psutil
 
@@ -56,7 +57,8 @@ def descendants() -> list[psutil.Process]:
 
 
 def reap_orphans() -> None:
-    """Collect the exit status of adopted orphans so none stays a zombie."""
+    """Collect the exit status of every child that has ended (adopted orphans too), so none
+    stays a zombie."""
     while True:
         try:
             pid, _ = os.waitpid(-1, os.WNOHANG)
@@ -64,6 +66,22 @@ def reap_orphans() -> None:
             return
         if pid == 0:
             return
+
+
+def exit_forked(rc: int, last: Callable[[], None] | None = None) -> NoReturn:
+    """End a forked child: flush Python's stdout and stderr, call ``last`` (a failure of either
+    ignored), then ``os._exit(rc)`` — never back into the frames it shares with its parent."""
+    import sys
+
+    try:
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        if last is not None:
+            last()
+    except BaseException:
+        pass
+    finally:
+        os._exit(rc)
 
 
 def signal_all(sig: int, processes: list[psutil.Process]) -> None:

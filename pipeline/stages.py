@@ -226,11 +226,14 @@ class _ForkedStage:
 def _fork_stage(stage: str, src: str, d: Path, section: dict, threads: int, out: Any) -> _ForkedStage:
     """Fork a child that runs ``stage`` like ``python -m sdfbake.pipeline.stages STAGE`` would:
     in its own session, dying with this process, its output to ``out`` (an open log file or
-    None), exit status 0 or 1 (``error.json`` written). Call it from a process with no threads
-    of its own running (a chain or shard job's main loop)."""
+    None), exit status 0 or 1 (``error.json`` written). Call it from a process that runs no
+    native thread pool (a chain or shard job's main loop; a served chain's watcher thread only
+    waits, and a fork keeps no thread but the caller's)."""
     import os
     import signal
     import traceback
+
+    from sdfbake.pipeline.processes import die_with_parent, exit_forked
 
     fn = STAGES[stage][0]
     for stream in (sys.stdout, sys.stderr):
@@ -241,8 +244,6 @@ def _fork_stage(stage: str, src: str, d: Path, section: dict, threads: int, out:
     rc = 1
     try:  # the child: never returns into the caller's frames
         os.setsid()
-        from sdfbake.pipeline.processes import die_with_parent
-
         die_with_parent()
         signal.signal(signal.SIGINT, signal.default_int_handler)
         for sig in (signal.SIGTERM, signal.SIGHUP):
@@ -254,11 +255,7 @@ def _fork_stage(stage: str, src: str, d: Path, section: dict, threads: int, out:
     except BaseException:
         traceback.print_exc()
     finally:
-        try:
-            for stream in (sys.stdout, sys.stderr):
-                stream.flush()
-        finally:
-            os._exit(rc)
+        exit_forked(rc)
 
 
 # What each stage imports that costs time (0.1–0.4 s each): a chain or shard job imports them
