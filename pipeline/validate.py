@@ -247,23 +247,57 @@ def exact_signed_distance(points: np.ndarray, V: np.ndarray, F: np.ndarray,
     return signed_distance_and_winding(points, V, F, shell_half)[0]
 
 
+class MeshQueries:
+    """libigl's queries on one mesh V, F (world), each tree built once for all of them: the
+    exact squared distance (``igl.AABB``) and the fast winding number
+    (``igl.FastWindingNumberBVH``). Bit for bit what ``igl.point_mesh_squared_distance`` and
+    ``igl.fast_winding_number`` return, which build their tree anew on every call (the bunny's:
+    0.05 and 0.08 s)."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray):
+        self.V = np.ascontiguousarray(V, np.float64)
+        self.F = np.ascontiguousarray(F, np.int64)
+        self._aabb: Any = None
+        self._fwn: Any = None
+
+    def squared_distance(self, P: np.ndarray) -> np.ndarray:
+        import igl
+
+        if self._aabb is None:
+            self._aabb = igl.AABB()
+            self._aabb.init(self.V, self.F)
+        return self._aabb.squared_distance(self.V, self.F, np.ascontiguousarray(P, np.float64))[0]
+
+    def fast_winding_number(self, P: np.ndarray) -> np.ndarray:
+        import igl
+
+        if self._fwn is None:
+            self._fwn = igl.FastWindingNumberBVH()
+            self._fwn.init(self.V, self.F)
+        return np.asarray(self._fwn.winding_number(np.ascontiguousarray(P, np.float64)), np.float64)
+
+    def winding_number(self, P: np.ndarray) -> np.ndarray:
+        """The exact sum (no tree)."""
+        import igl
+
+        return np.asarray(igl.winding_number(self.V, self.F, np.ascontiguousarray(P, np.float64)), np.float64)
+
+
 def signed_distance_and_winding(points: np.ndarray, V: np.ndarray, F: np.ndarray,
-                                shell_half: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                                shell_half: float = 0.0, queries: MeshQueries | None = None
+                                ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`exact_signed_distance` (n,) and the winding number (n,) its sign was read from:
     exact wherever it lies within 0.3 of 1/2, libigl's fast one (error ~1e-3) elsewhere; zeros
-    for a shell (no sign)."""
-    import igl
-
-    V = np.ascontiguousarray(V, np.float64)
-    F = np.ascontiguousarray(F, np.int64)
+    for a shell (no sign). ``queries``: V, F's trees, when the caller keeps them."""
+    q = queries if queries is not None else MeshQueries(V, F)
     P = np.ascontiguousarray(points, np.float64)
-    d2, _, _ = igl.point_mesh_squared_distance(P, V, F)
+    d2 = q.squared_distance(P)
     if shell_half > 0:
         return np.sqrt(np.maximum(d2, 0.0)) - shell_half, np.zeros(len(P))
-    w = np.asarray(igl.fast_winding_number(V, F, P), dtype=np.float64)
+    w = q.fast_winding_number(P)
     near_half = np.abs(w - 0.5) < 0.3
     if near_half.any():
-        w[near_half] = igl.winding_number(V, F, np.ascontiguousarray(P[near_half]))
+        w[near_half] = q.winding_number(P[near_half])
     return np.where(w > 0.5, -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0)), w
 
 
@@ -278,10 +312,12 @@ def field_check(
     cfg: ValidateConfig,
     rng: np.random.Generator,
     shell_half: float = 0.0,
+    queries: MeshQueries | None = None,
 ) -> dict[str, Any]:
     """Compare ``sample(points (n, 3) world) -> (n,)`` with the exact signed distance
     (:func:`exact_signed_distance`) of the mesh V (world), F — of its shell
-    ``|d| − shell_half`` when ``shell_half`` (world) > 0.
+    ``|d| − shell_half`` when ``shell_half`` (world) > 0. ``queries``: V, F's trees
+    (:class:`MeshQueries`), when the caller keeps them.
 
     Half of ``cfg.samples`` points are uniform in the box ``[box_lo, box_hi]``, half on the surface
     offset along the face normal by U(−band − shell_half, band + shell_half). All distances
@@ -298,7 +334,7 @@ def field_check(
     reach = band + shell_half
     near = np.clip(on + normal * rng.uniform(-reach, reach, n_near)[:, None], box_lo, box_hi)
     points = np.vstack([uniform, near])
-    true, w = signed_distance_and_winding(points, V, F, shell_half)
+    true, w = signed_distance_and_winding(points, V, F, shell_half, queries)
     stored = np.asarray(sample(points), dtype=np.float64)
     h = voxel_size
     # Where the winding number is neither clearly 0 nor 1 (next to a hole's rim, across the cap
@@ -445,12 +481,14 @@ def distance_to_zero_set(grid: Any, zero: np.ndarray, points: np.ndarray, steps:
     return np.minimum(nearest, newton)
 
 
+# the original's queries may use the repaired mesh's trees when repair moved no vertex further
+SAME_SURFACE_VOXELS = 1e-9
 CLEAR_INSIDE = 0.8  # a winding number above this is clearly inside (the repair stage's threshold)
 INSIDE_OFFSET_VOXELS = 0.5  # inside_solid probes this far off each side of a surface point
 
 
 def inside_solid(points: np.ndarray, normals: np.ndarray, V: np.ndarray, F: np.ndarray,
-                 offset: float) -> np.ndarray:
+                 offset: float, queries: MeshQueries | None = None) -> np.ndarray:
     """Which of the surface points (n, 3) of V, F (world) lie inside the solid the mesh bounds,
     (n,) bool: the mesh's own winding number (libigl's fast one, ~1e-3 off) is clearly more
     than ½ (> 0.8) on both sides, at ``p ± offset · normal`` (``normals`` (n, 3) unit, world).
@@ -458,18 +496,17 @@ def inside_solid(points: np.ndarray, normals: np.ndarray, V: np.ndarray, F: np.n
     Such a point is no part of the solid's boundary: a face of one component inside another
     (interpenetrating parts: w = 1 and 2 on its sides), or an internal double wall (w = 1 and 1).
     A point of the boundary has w ≈ 0 on its outer side — also next to a hole (w < ½ off the
-    cap) and on a flipped face (w = 1 outside, 0 inside) — and a sheet w ≈ ½ on both sides."""
-    import igl
-
-    V = np.ascontiguousarray(V, np.float64)
-    F = np.ascontiguousarray(F, np.int64)
-    P = np.ascontiguousarray(np.concatenate([points + offset * normals, points - offset * normals]))
-    w = np.asarray(igl.fast_winding_number(V, F, P), dtype=np.float64).reshape(2, -1)
+    cap) and on a flipped face (w = 1 outside, 0 inside) — and a sheet w ≈ ½ on both sides.
+    ``queries``: V, F's trees (:class:`MeshQueries`), when the caller keeps them."""
+    q = queries if queries is not None else MeshQueries(V, F)
+    P = np.concatenate([points + offset * normals, points - offset * normals])
+    w = q.fast_winding_number(P).reshape(2, -1)
     return np.all(w > CLEAR_INSIDE, axis=0)
 
 
 def zero_set_hausdorff(grid: Any, V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator,
-                       zero: np.ndarray | None = None) -> dict[str, Any]:
+                       zero: np.ndarray | None = None, queries: MeshQueries | None = None
+                       ) -> dict[str, Any]:
     """Sampled two-sided Hausdorff distance between the grid's zero set and the surface V
     (world), F — the original triangles, before repair. ``zero_to_mesh``: over ``n`` of the
     zero-set points (:func:`zero_set_points`), libigl's exact distance to the mesh;
@@ -479,19 +516,17 @@ def zero_set_hausdorff(grid: Any, V: np.ndarray, F: np.ndarray, n: int, rng: np.
     internal wall, is not on the solid's boundary, and no sign could put the zero set there.
     World units, and ``*_voxels``. A hole that the winding number closes adds about its radius
     to ``zero_to_mesh`` (the cap lies across the hole); a shell's zero set lies ``t/2`` off the
-    mesh."""
-    import igl
-
+    mesh. ``queries``: the trees the distances and winding numbers are read from
+    (:class:`MeshQueries`; default V, F's own)."""
     h = float(grid.voxel_size)
+    q = queries if queries is not None else MeshQueries(V, F)
     zero = zero_set_points(grid) if zero is None else zero
     if len(zero) == 0:
         return {"zero_set_points": 0, "hausdorff": None, "hausdorff_voxels": None}
     pick = zero if len(zero) <= n else zero[rng.choice(len(zero), n, replace=False)]
-    d2, _, _ = igl.point_mesh_squared_distance(pick, np.ascontiguousarray(V, np.float64),
-                                               np.ascontiguousarray(F, np.int64))
-    z2m = np.sqrt(np.maximum(d2, 0.0))
+    z2m = np.sqrt(np.maximum(q.squared_distance(pick), 0.0))
     on, normal = sample_surface(V, F, n, rng)
-    inside = inside_solid(on, normal, V, F, INSIDE_OFFSET_VOXELS * h)
+    inside = inside_solid(on, normal, V, F, INSIDE_OFFSET_VOXELS * h, q)
     m2z = distance_to_zero_set(grid, zero, on[~inside]) if (~inside).any() else np.zeros(1)
     out = {"zero_set_points": int(len(zero)), "mesh_points": int(n), "mesh_points_inside": int(inside.sum()),
            "zero_to_mesh": float(z2m.max()), "mesh_to_zero": float(m2z.max()),
@@ -676,7 +711,8 @@ def validate(
         took: dict[str, float] = {}
         rng = np.random.default_rng(seed)
         t = time.perf_counter()
-        out.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half))
+        repaired_q = MeshQueries(V, F)
+        out.update(field_check(grid.sample, V, F, lo, hi, h, band, cfg, rng, shell_half, repaired_q))
         out["shell_thickness_voxels"] = float(shell_thickness_voxels)
         took["field"] = time.perf_counter() - t
         if original is not None:
@@ -687,7 +723,13 @@ def validate(
             out["repair_hausdorff_voxels"] = hd["hausdorff"] / h
             took["repair_hausdorff"] = time.perf_counter() - t
             t = time.perf_counter()
-            zh = zero_set_hausdorff(grid, original[0], original[1], n, rng)
+            # where repair kept the surface (its triangles, no vertex moved by more than
+            # SAME_SURFACE_VOXELS), the repaired mesh's trees serve the original's queries: its
+            # distances differ by at most that bound, its winding numbers as little
+            same = hd["method"] == "same triangles" and hd["hausdorff"] <= SAME_SURFACE_VOXELS * h
+            zh = zero_set_hausdorff(grid, original[0], original[1], n, rng,
+                                    queries=repaired_q if same else None)
+            zh["queried_mesh"] = "repaired" if same else "original"
             out["original_hausdorff"] = zh
             out["original_hausdorff_voxels"] = zh["hausdorff_voxels"]
             took["original_hausdorff"] = time.perf_counter() - t

@@ -214,6 +214,28 @@ def test_reference_distance_on_a_self_overlapping_mesh():
     np.testing.assert_allclose(val.exact_signed_distance(p, V, F), expect, atol=2e-3)
 
 
+def test_mesh_queries_are_libigls_per_call_results_bit_for_bit():
+    """One tree a mesh for every query (MeshQueries) returns exactly what libigl's functions
+    that rebuild it on each call return."""
+    import igl
+
+    V, F = icosphere(3, 0.4)
+    V = V + 0.5
+    P = np.random.default_rng(3).random((3000, 3))
+    q = val.MeshQueries(V, F)
+    d2, _, _ = igl.point_mesh_squared_distance(P, V, F.astype(np.int64))
+    assert np.array_equal(q.squared_distance(P), d2)
+    assert np.array_equal(q.squared_distance(P[:7]), d2[:7])  # the same tree, queried again
+    assert np.array_equal(q.fast_winding_number(P), igl.fast_winding_number(V, F.astype(np.int64), P))
+    # the exact sum is libigl's parallel reduction: its last bits vary from call to call
+    np.testing.assert_allclose(q.winding_number(P[:50]), igl.winding_number(V, F.astype(np.int64), P[:50]),
+                               rtol=0, atol=1e-12)
+    sd, w = val.signed_distance_and_winding(P, V, F, queries=q)
+    sd0, w0 = val.signed_distance_and_winding(P, V, F)
+    assert np.array_equal(sd, sd0)
+    np.testing.assert_allclose(w, w0, rtol=0, atol=1e-12)
+
+
 def test_hausdorff_of_known_offset():
     V, F = icosphere(4, 1.0)
     V2, F2 = icosphere(4, 1.1)
@@ -362,6 +384,21 @@ def test_good_grid_passes(good_dir):
     assert r["passed"], r["reasons"]
     assert r["iou_min"] > 0.98 and r["depth_p99_voxels"] < 1.0 and r["field_max_error_voxels"] < 0.5
     assert r["repair_hausdorff_voxels"] < 1e-6  # original = repaired mesh here
+    # ... so the original's zero-set distances came from the repaired mesh's trees: the same
+    # numbers as from the original's own (they differ by at most the vertex moves)
+    assert r["original_hausdorff"]["queried_mesh"] == "repaired"
+    from sdfbake.pipeline.frames import read_world_from_canonical, to_world
+    from sdfbake.pipeline.meshio import load_mesh
+
+    grid = load_grid(good_dir / "sdf.safetensors")
+    Vc, Fr = load_mesh(good_dir / "repaired.ply")
+    Vr = to_world(Vc, read_world_from_canonical(grid.metadata["world_from_canonical"]))
+    Vo, Fo = load_mesh(good_dir / "original.ply")
+    own = val.zero_set_hausdorff(grid, Vo, Fo, 3000, np.random.default_rng(1))
+    shared = val.zero_set_hausdorff(grid, Vo, Fo, 3000, np.random.default_rng(1),
+                                    queries=val.MeshQueries(Vr, Fr))
+    for k in ("zero_to_mesh", "mesh_to_zero", "mean_zero_to_mesh", "mean_mesh_to_zero"):
+        assert shared[k] == pytest.approx(own[k], rel=1e-9, abs=1e-12)
     assert set(r["seconds_by_phase"]) == {"inputs", "checks", "images"}
     assert sum(r["seconds_by_phase"].values()) <= r["seconds"]
     assert set(r["seconds_by_check"]) == {"frames", "field", "repair_hausdorff", "original_hausdorff"}
