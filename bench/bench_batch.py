@@ -247,7 +247,7 @@ def markdown(result: dict) -> str:
     lines += ["", f"Overhead of one mesh's stages: {c['overhead']:.1f} s in a served chain job, "
               f"{ov['chain']['overhead']:.1f} s in a chain job of its own, {total:.1f} s as five "
               f"stage jobs (a bare `python -c pass`: {ov['python_start']['wall']:.2f} s). "
-              "![where the time goes](results/batch.png)"]
+              "![where the time goes](bench/results/batch.png)"]
     return "\n".join(lines) + "\n"
 
 

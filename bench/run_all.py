@@ -25,6 +25,7 @@ BENCHES = [
     ("bench_turntable.py", "turntable", "Turntable: shading options and outputs"),
     ("bench_instructions.py", "instructions", "Tracer: instructions per frame, callgrind"),
     ("bench_validate.py", "validate", "Validation cost and the demo"),
+    ("bench_batch.py", "batch", "Workflow: batch throughput and per-mesh overhead"),
     ("bench_dag.py", "dag", "Workflow: time to DAG for large manifests"),
     ("bench_hostile.py", "hostile", "Workflow: hostile inputs and how each ended"),
     ("bench_resume.py", "resume", "Workflow: kill and resume"),
