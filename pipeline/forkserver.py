@@ -136,8 +136,8 @@ def serve(listener_fd: int, stages: list[str]) -> int:
                 raise PermissionError(f"a connection from uid {peer_uid} (pid {pid}) refused")
             request, fds = _receive(conn)
             conn.settimeout(None)
-        except (OSError, ValueError) as exc:
-            log.warning("fork server: a job's request dropped: %s", exc)
+        except (OSError, ValueError, KeyError, TypeError) as exc:  # nothing forked
+            log.warning("fork server: a job's request dropped: %r", exc)
             conn.close()
             continue
         for stream in (sys.stdout, sys.stderr):

@@ -145,15 +145,20 @@ def test_a_job_without_a_reachable_server_runs_its_chain_itself(tmp_path, inputs
     assert (d / "bake.json").exists()
 
 
-def test_the_server_refuses_a_request_without_its_streams(tmp_path, hanging_server):
-    """A connection that sends a request but not the streams it names is dropped (the job then
-    runs the chain itself), and the server serves on."""
+@pytest.mark.parametrize("payload", [
+    json.dumps({"argv": ["chain"], "cwd": "/", "env": {}, "umask": 0o22, "streams": [0, 1, 2]}).encode(),
+    json.dumps({"argv": ["chain"]}).encode(),  # no streams named
+    json.dumps([1, 2]).encode(),
+    b"not json",
+])
+def test_the_server_drops_a_bad_request_and_serves_on(tmp_path, hanging_server, payload):
+    """A request without the streams it names, or that is not a request, is dropped (a job
+    then runs its chain itself), and the server serves on."""
     server, env = hanging_server
     conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     conn.connect(env[forkserver.ENV])
-    payload = json.dumps({"argv": ["chain"], "cwd": "/", "env": {}, "umask": 0o22,
-                          "streams": [0, 1, 2]}).encode()
     conn.sendall(forkserver._LENGTH.pack(len(payload)) + payload)
     conn.settimeout(15)
     assert conn.recv(16) == b""  # dropped, nothing forked
+    time.sleep(0.2)
     assert server.poll() is None and psutil.Process(server.pid).children() == []
