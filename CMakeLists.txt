@@ -30,6 +30,7 @@ add_library(sdfbake_core STATIC
   renderer/src/image_pool.cpp
   renderer/src/bake.cpp
   renderer/src/winding.cpp
+  renderer/src/obj_read.cpp
   renderer/src/quantize.cpp
   renderer/src/reference.cpp
 )

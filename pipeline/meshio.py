@@ -156,43 +156,21 @@ def _fan(poly: list[int]) -> list[tuple[int, int, int]]:
 
 def _read_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     text = _text(path, data, "OBJ")
-    fast = _read_obj_plain(text)
+    fast = _read_obj_plain(data)
     return fast if fast is not None else _read_obj_checked(path, text)
 
 
-_OBJ_SLASHES = re.compile(r"/\S*")
-_OBJ_V = re.compile(r"^v (.*)$", re.M)
-_OBJ_F = re.compile(r"^f (.*)$", re.M)
-# a line that does not start with a statement's letter or '#', or whose v/f is followed by a tab
-_OBJ_NOT_STATEMENT = re.compile(r"^(?:[^A-Za-z#\n]|[vf]\t)", re.M)
-
-
-def _read_obj_plain(text: str) -> tuple[np.ndarray, np.ndarray] | None:
+def _read_obj_plain(data: bytes | str) -> tuple[np.ndarray, np.ndarray] | None:
     """The common OBJ — ``v x y z`` lines, triangles of positive indices (``f a b c``,
-    ``f a/t/n …``), other statements ignored — parsed by numpy in bulk (10× the line-by-line
-    parser on the shipped bunny). None for anything else (polygons, negative or out-of-range
-    indices, extra vertex columns, leading blanks, tabs after v/f, a line that is not a
-    statement): the checked parser then reads it and names the problem."""
-    if _OBJ_NOT_STATEMENT.search(text):
-        return None
-    v_lines = _OBJ_V.findall(text)
-    f_lines = _OBJ_F.findall(text)
-    if not v_lines or not f_lines:
-        return None
-    faces = " ".join(f_lines)
-    if "/" in faces:
-        faces = _OBJ_SLASHES.sub("", faces)
-    with warnings.catch_warnings():
-        # numpy's text parser warns (and stops) at the first token that is not a number
-        warnings.simplefilter("error", DeprecationWarning)
-        try:
-            V = np.fromstring(" ".join(v_lines), dtype=np.float64, sep=" ")
-            F = np.fromstring(faces, dtype=np.int64, sep=" ")
-        except (ValueError, DeprecationWarning):
-            return None
-    if V.size != 3 * len(v_lines) or F.size != 3 * len(f_lines) or F.min() < 1 or F.max() > len(v_lines):
-        return None
-    return V.reshape(-1, 3), F.reshape(-1, 3) - 1
+    ``f a/t/n …``), other statements ignored — read in one compiled pass
+    (``_core.read_plain_obj``, the GIL released: the shipped bunny in 7 ms, against 138 ms
+    for regular expressions and numpy's text parser; ``load_mesh`` 28 against 157 ms). None for anything else (polygons, negative or
+    out-of-range indices, extra vertex columns, numbers in other forms, leading blanks, tabs
+    after v/f, a line that is not a statement): the checked parser then reads it and names the
+    problem. Where both read a file they give the same arrays (tested)."""
+    from sdfbake.renderer import _core
+
+    return _core.read_plain_obj(data.encode("utf-8") if isinstance(data, str) else data)
 
 
 def _read_obj_checked(path: Path, text: str) -> tuple[np.ndarray, np.ndarray]:

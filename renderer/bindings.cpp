@@ -16,6 +16,7 @@
 
 #include "sdfbake/bake.h"
 #include "sdfbake/grid.h"
+#include "sdfbake/obj_read.h"
 #include "sdfbake/quantize.h"
 #include "sdfbake/reference.h"
 #include "sdfbake/winding.h"
@@ -582,6 +583,23 @@ void add_bake_bindings(nb::module_& m) {
         "Generalized winding number of mesh (V, F) at points P (winding.h): the bake's sign oracle.\n"
         "V  #V by 3 float64, F  #F by 3 int64, P  #P by 3 float64 → #P float64. beta: opening\n"
         "angle of the dipole far field (2: the bake's; inf: every face summed exactly).");
+    m.def(
+        "read_plain_obj",
+        [](nb::bytes data) -> nb::object {
+            std::vector<double> V;
+            std::vector<int64_t> F;
+            bool ok;
+            {
+                nb::gil_scoped_release release;  // the bytes object is immutable and held by the caller
+                ok = sdfbake::read_plain_obj(data.c_str(), data.size(), V, F);
+            }
+            if (!ok) return nb::none();
+            const size_t nv = V.size() / 3, nf = F.size() / 3;
+            return nb::make_tuple(to_numpy(std::move(V), {nv, 3}), to_numpy(std::move(F), {nf, 3}));
+        },
+        "data"_a,
+        "The plain OBJ (obj_read.h) in one pass: (V #V by 3 float64, F #F by 3 int64, zero-based),\n"
+        "or None for any other file (the line-by-line parser of pipeline/meshio.py then reads it).");
     nb::class_<sdfbake::ReferenceScene>(
         m, "ReferenceScene",
         "Validation's reference: Embree's scene of one triangle mesh (reference.h), built once,\n"

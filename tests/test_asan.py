@@ -1,5 +1,9 @@
 """The C++ grid ingestion under AddressSanitizer + UBSan (tests/cpp/grid_ingest_fuzz.cpp).
 
+The plain OBJ reader (renderer/src/obj_read.cpp) gets the same treatment from
+tests/cpp/obj_read_fuzz.cpp: seeded mutations of a small OBJ and the shipped ones, each in a heap
+block of exactly its size.
+
 The driver is built out of tree from tests/cpp/CMakeLists.txt (cmake, or g++ directly when
 cmake is missing) with ``-fsanitize=address,undefined -fno-sanitize-recover=all``. It reads
 raw tensors written here, runs ``GridView::validate()`` and, on a valid view, samples many
@@ -56,6 +60,12 @@ def driver(tmp_path_factory) -> Path:
             [shutil.which("g++") or "c++", "-std=c++17", "-g", "-O1", *SANITIZE,
              f"-I{ROOT / 'renderer' / 'include'}", str(CPP / "grid_ingest_fuzz.cpp"),
              str(ROOT / "renderer" / "src" / "grid.cpp"), "-o", str(build / "grid_ingest_fuzz")],
+            check=True, capture_output=True,
+        )  # fmt: skip
+        subprocess.run(
+            [shutil.which("g++") or "c++", "-std=c++17", "-g", "-O1", *SANITIZE,
+             f"-I{ROOT / 'renderer' / 'include'}", str(CPP / "obj_read_fuzz.cpp"),
+             str(ROOT / "renderer" / "src" / "obj_read.cpp"), "-o", str(build / "obj_read_fuzz")],
             check=True, capture_output=True,
         )  # fmt: skip
     return build / "grid_ingest_fuzz"
@@ -222,3 +232,26 @@ def test_mutated_grids_are_refused_or_sampled_clean(driver, bases, tmp_path):
 def test_nan_points_sample_clean(driver, bases, tmp_path):
     folders = [write_case(tmp_path / f"base{i}", b, seed=i) for i, b in enumerate(bases)]
     assert_clean(run_driver(driver, folders, "--nan-points"), folders)
+
+
+def test_plain_obj_reader_is_clean_on_mutants(driver, tmp_path):
+    """The compiled OBJ reader on 400 seeded mutants (test_bad_input's differential fuzz set),
+    every cut of one small file, and the shipped OBJs: no sanitizer report, and both outcomes."""
+    import importlib.util
+
+    from test_bad_input import _obj_mutants
+
+    files = []
+    for i, data in enumerate(_obj_mutants(400, seed=5)):
+        files.append(tmp_path / f"m{i}.obj")
+        files[-1].write_bytes(data)
+    whole = _obj_mutants(1, seed=0)[0]
+    for k in range(0, len(whole), 7):
+        files.append(tmp_path / f"cut{k}.obj")
+        files[-1].write_bytes(whole[:k])
+    spec = importlib.util.find_spec("pymeshlab")
+    if spec is not None and spec.submodule_search_locations:
+        files += sorted((Path(next(iter(spec.submodule_search_locations))) / "tests" / "sample_meshes").glob("*.obj"))
+    lines = assert_clean(run_driver(driver.parent / "obj_read_fuzz", files), files)
+    outcomes = [v.split()[0] for v in lines.values()]
+    assert outcomes.count("read") > 40 and outcomes.count("refused") > 40, outcomes.count("read")

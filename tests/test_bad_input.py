@@ -228,6 +228,19 @@ def test_plain_obj_fast_path_matches_the_checked_parser(text):
     "  v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # a leading blank
     "v\t0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # a tab after v
     "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n3 4 5\n",  # a line that is not a statement
+    "v 0 0\nv 1 0 0 0\nv 0 1 0\nf 1 2 3\n",  # 2 and 4 columns (9 numbers in all)
+    "v 0 0 0 # origin\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # a comment after the coordinates
+    "v inf 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # not a finite decimal
+    "v 0x1p0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # hexadecimal
+    "v 1_0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # Python's digit separator
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1a 2 3\n",  # junk after an index
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf +1 2 3\n",  # a signed index
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n",  # index 0
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2\n",  # two indices
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 99999999999999999999\n",  # an index beyond int64
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nv\nf 1 2 3\n",  # a v with nothing after it
+    "v 0 0 0\n\r\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # a blank CRLF line
+    "vn 0 0 1\n",  # no v, no f
 ])
 def test_irregular_obj_goes_to_the_checked_parser(text):
     from sdfbake.pipeline.meshio import _read_obj_plain
@@ -254,3 +267,51 @@ def test_shipped_objs_parse_alike_both_ways():
         slow = _read_obj_checked(path, text)
         assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1]), path.name
     assert plain >= 3  # bunny, cow, airplane, cube are plain OBJs
+
+
+def _obj_mutants(count: int, seed: int) -> list[bytes]:
+    """Seeded edits of a small OBJ (comments, normals, slashed faces, CRLF lines): bytes
+    replaced, inserted or deleted from the characters its grammar turns on, and cuts."""
+    base = ("# a comment\r\nmtllib m.mtl\n" + "".join(f"v {0.5 * i:g} {i % 3 - 1}.25 {i * 1e-3:.3e}\n" for i in range(6))
+            + "vn 0 0 1\nvt 0.5 0.5\ng part\n" + "f 1/1/1 2/1/1 3/1/1\nf 4//1 5//1 6//1\r\nf 1 3 5\ns off\nf 2 4 6")
+    alphabet = b" \t\r\n\x0b\x0c\x1c/-+.eE0123456789vf#xn\xc2\x85_"
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        b = bytearray(base.encode())
+        for _ in range(rng.integers(1, 4)):
+            i = int(rng.integers(len(b) + 1))
+            op = rng.integers(4)
+            if op == 0 and i < len(b):
+                b[i] = alphabet[rng.integers(len(alphabet))]
+            elif op == 1:
+                b.insert(i, alphabet[rng.integers(len(alphabet))])
+            elif op == 2 and i < len(b):
+                del b[i]
+            else:
+                del b[i:]
+        out.append(bytes(b))
+    return out
+
+
+def test_plain_obj_fast_path_agrees_with_the_checked_parser_on_mutants():
+    """Differential fuzz: wherever the compiled fast path reads a mutated OBJ (valid UTF-8, as
+    load_mesh requires), the line-by-line
+    parser reads the same arrays from it (never an error, never other numbers); both outcomes
+    occur often enough that the test means something."""
+    from sdfbake.pipeline.meshio import _read_obj_checked, _read_obj_plain
+
+    accepted = refused = 0
+    for data in _obj_mutants(3000, seed=17):
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            continue  # load_mesh refuses it before either parser (_text)
+        fast = _read_obj_plain(data)
+        if fast is None:
+            refused += 1
+            continue
+        accepted += 1
+        slow = _read_obj_checked(Path("m.obj"), text)
+        assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1]), data
+    assert accepted > 300 and refused > 300, (accepted, refused)

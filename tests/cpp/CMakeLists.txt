@@ -1,7 +1,8 @@
 # Sanitizer builds of C++ tests, out of tree and separate from the extension build:
 #   cmake -S tests/cpp -B build/asan && cmake --build build/asan
 # builds grid_ingest_fuzz, the grid ingestion's driver (GridView::validate + the header-only
-# Sampler; tests/test_asan.py does exactly this in a temporary folder), and
+# Sampler; tests/test_asan.py does exactly this in a temporary folder), obj_read_fuzz, the plain
+# OBJ reader's (test_asan.py too), and
 #   cmake --build build/asan --target tracer_units
 # the unit tests of the tracer's pure pieces (tests/test_tracer_units.py).
 cmake_minimum_required(VERSION 3.18)
@@ -18,6 +19,12 @@ target_include_directories(grid_ingest_fuzz PRIVATE "${SDFBAKE_ROOT}/renderer/in
 target_compile_options(grid_ingest_fuzz PRIVATE -g -O1 -fno-omit-frame-pointer
                        -fsanitize=${SDFBAKE_SANITIZERS} -fno-sanitize-recover=all)
 target_link_options(grid_ingest_fuzz PRIVATE -fsanitize=${SDFBAKE_SANITIZERS})
+
+add_executable(obj_read_fuzz obj_read_fuzz.cpp "${SDFBAKE_ROOT}/renderer/src/obj_read.cpp")
+target_include_directories(obj_read_fuzz PRIVATE "${SDFBAKE_ROOT}/renderer/include")
+target_compile_options(obj_read_fuzz PRIVATE -g -O1 -fno-omit-frame-pointer
+                       -fsanitize=${SDFBAKE_SANITIZERS} -fno-sanitize-recover=all)
+target_link_options(obj_read_fuzz PRIVATE -fsanitize=${SDFBAKE_SANITIZERS})
 
 # The tracer's pure pieces: the cell solve (a private header), the distance transforms (TBB),
 # the image pool, the sampler. Not in `all`: the grid ingestion's build does not need TBB.
