@@ -91,7 +91,7 @@ public:
     /// lerps four lanes at a time, lane j of an edge vector the x-edge (y, z) = (j >> 1, j & 1).
     /// The operations and their order are the scalar form's, so the coefficients are the same
     /// floats (but for the sign of a zero, where a lane adds a product with 0).
-    bool solve_cell(const float o[3], const float d[3], const int cell[3], __m128 lo, __m128 hi, float t_in,
+    __attribute__((always_inline)) bool solve_cell(const float o[3], const float d[3], const int cell[3], __m128 lo, __m128 hi, float t_in,
                     float t_out, Hit& hit) const {
         CellSegment g;
         for (int a = 0; a < 3; ++a) g.x0[a] = o[a] + t_in * d[a] - float(cell[a]);

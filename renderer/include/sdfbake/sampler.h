@@ -191,7 +191,7 @@ public:
     /// 01, 10, 11 (c[0..3] and c[4..7]). The four x-pairs of codes are adjacent in memory: one
     /// 16- or 32-bit load each, widened to 2 × 4 lanes (exact integers, one multiply and one add
     /// each, as in the scalar form).
-    void corners_affine(int b, int lx, int ly, int lz, float off, float sc, __m128& lo, __m128& hi) const {
+    __attribute__((always_inline)) void corners_affine(int b, int lx, int ly, int lz, float off, float sc, __m128& lo, __m128& hi) const {
         const int64_t base = int64_t(b) * 729 + ((lx * 9 + ly) * 9 + lz);  // the brick's part apart: it waits on b
         static constexpr int kPair[4] = {0, 9, 81, 90};
         const __m128i zero = _mm_setzero_si128();
