@@ -31,6 +31,7 @@ add_library(sdfbake_core STATIC
   renderer/src/bake.cpp
   renderer/src/winding.cpp
   renderer/src/obj_read.cpp
+  renderer/src/framing.cpp
   renderer/src/quantize.cpp
   renderer/src/reference.cpp
 )

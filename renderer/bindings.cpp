@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "sdfbake/bake.h"
+#include "sdfbake/framing.h"
 #include "sdfbake/grid.h"
 #include "sdfbake/obj_read.h"
 #include "sdfbake/quantize.h"
@@ -583,6 +584,23 @@ void add_bake_bindings(nb::module_& m) {
         "Generalized winding number of mesh (V, F) at points P (winding.h): the bake's sign oracle.\n"
         "V  #V by 3 float64, F  #F by 3 int64, P  #P by 3 float64 → #P float64. beta: opening\n"
         "angle of the dipole far field (2: the bake's; inf: every face summed exactly).");
+    m.def(
+        "surface_column_extremes",
+        [](const nb::dict& tensors, int resolution, double voxel_size, const std::array<double, 3>& origin, double lo,
+           double hi) {
+            const BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin);
+            std::vector<int32_t> pts;
+            {
+                nb::gil_scoped_release release;
+                pts = sdfbake::surface_column_extremes(g.view, lo, hi);
+            }
+            const size_t n = pts.size() / 3;
+            return to_numpy(std::move(pts), {n, 3});
+        },
+        "tensors"_a, "resolution"_a, "voxel_size"_a, "origin"_a, "lo"_a, "hi"_a,
+        "The framing's input (framing.h): lattice points (k by 3 int32, voxel units, sorted) of the\n"
+        "stored samples with values in [lo, hi] (world units), reduced to their columns' extremes\n"
+        "along z, then x, then y (the convex hull is kept).");
     m.def(
         "read_plain_obj",
         [](nb::bytes data) -> nb::object {

@@ -146,55 +146,23 @@ def stored_bounds(grid: Any) -> tuple[np.ndarray, np.ndarray]:
 
 def surface_hull(grid: Any) -> np.ndarray:
     """(k, 3) world points whose convex hull holds the grid's surface to within a voxel: the
-    convex hull's vertices of the lattice samples within one voxel of it (|v| ≤ h, every
-    stored brick). The stored bricks' box corners when there are too few such samples."""
+    convex hull's vertices (in lattice order) of the lattice samples within one voxel of it
+    (|v| ≤ h, every stored brick that varies). ``_core.surface_column_extremes`` hands over only
+    the lowest and highest of them along each lattice column, axis after axis — a point between
+    two others of its column is no hull vertex — so Qhull takes a few thousand points. The
+    stored bricks' box corners when fewer than four are left."""
     from scipy.spatial import ConvexHull, QhullError
 
-    from sdfbake.pipeline.grid import brick_coords_of, codes_in_range
-
     h, origin = float(grid.voxel_size), np.asarray(grid.origin, np.float64)
-    t = grid.tensors
-    scale = np.asarray(t["brick_scale"], np.float64)
-    offset = np.asarray(t["brick_offset"], np.float64)
-    data = np.asarray(t["brick_data"]).reshape(len(scale), -1)  # (b, 729), x slowest
-    # the samples with |offset + scale q| ≤ h of the bricks that vary (scale > 0)
-    bi, si = np.nonzero(codes_in_range(data, offset, scale, -h, h) & (scale > 0)[:, None])
-    if len(bi) < 4:
+    lattice = _core.surface_column_extremes(grid.tensors, int(grid.resolution), h, tuple(map(float, origin)), -h, h)
+    if len(lattice) < 4:
         lo, hi = stored_bounds(grid)
         return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    local = np.stack(np.unravel_index(si, (9, 9, 9)), axis=1)
-    coords = brick_coords_of(t["node_coord"], t["node_child"], len(scale)).astype(np.int64)
-    lattice = _column_extremes(_column_extremes(8 * coords[bi] + local, 2), 0)
     pts = origin + h * lattice.astype(np.float64)
     try:
-        return pts[ConvexHull(pts).vertices]
+        return pts[np.sort(ConvexHull(pts).vertices)]
     except QhullError:  # flat (a single plane of samples): every point may be extreme
         return pts
-
-
-def _column_extremes(lattice: np.ndarray, axis: int) -> np.ndarray:
-    """The points of ``lattice`` (n, 3) int, coordinates in [−2^20, 2^20), that are the lowest
-    or highest along ``axis`` in their column (the same other two coordinates), in the order of
-    (column, ``axis``). A point between two others of its column lies on the segment between
-    them, so it is no vertex of the convex hull: the hull of what is kept is the hull of all
-    (Qhull then takes ~10× fewer points). Each point is one key, (column, then ``axis``) in
-    21-bit signed digits, sorted and decoded: no argsort and gather."""
-    a, b = (x for x in range(3) if x != axis)
-    lat = lattice.astype(np.int64, copy=False)
-    key = np.sort((lat[:, a] * (1 << 21) + lat[:, b]) * (1 << 21) + lat[:, axis])
-
-    def low_digit(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # (k's last signed digit, the rest)
-        d = ((k + (1 << 20)) & ((1 << 21) - 1)) - (1 << 20)
-        return d, (k - d) >> 21
-
-    along, column = low_digit(key)
-    change = column[1:] != column[:-1]
-    first_or_last = np.r_[True, change] | np.r_[change, True]
-    along, column = along[first_or_last], column[first_or_last]
-    out = np.empty((len(along), 3), lattice.dtype)
-    out[:, axis] = along
-    out[:, b], out[:, a] = low_digit(column)
-    return out
 
 
 OUTPUTS = ("png", "exr", "sheet", "gif", "heatmap")

@@ -137,20 +137,33 @@ def test_surface_hull_is_tight(convex_grids):
     assert np.abs(hull.max(axis=0) - V.max(axis=0)).max() <= 1.01 * h
 
 
-def test_column_extremes_keep_every_hull_vertex():
-    """Only the lowest and highest point of each lattice column can be a hull vertex: the
-    filtered set has the same convex hull vertices as all points (a blob, and a thin slab)."""
+@pytest.mark.parametrize("shape,bits", [("sphere", 8), ("notch", 8), ("slab", 16)])
+def test_surface_column_extremes_keep_every_hull_vertex(tmp_path, shape, bits):
+    """The compiled framing input against numpy on baked grids: every point it returns is a
+    sample with |v| ≤ h (codes_in_range, bricks that vary), at most two a lattice column along
+    each axis, far fewer than all such samples, and with the same convex hull vertices."""
     from scipy.spatial import ConvexHull
 
-    from sdfbake.renderer.turntable import _column_extremes
+    from sdfbake.pipeline.grid import brick_coords_of, codes_in_range
+    from sdfbake.renderer import _core
 
-    rng = np.random.default_rng(3)
-    for spread in ((12, 9, 7), (30, 30, 2)):
-        pts = np.unique(np.round(rng.normal(size=(20000, 3)) * spread).astype(np.int64) + 64, axis=0)
-        kept = _column_extremes(_column_extremes(pts, 2), 0)
-        assert len(kept) < len(pts) / 3
-        vertices = {tuple(p) for p in pts[ConvexHull(pts).vertices]}
-        assert vertices == {tuple(p) for p in kept[ConvexHull(kept).vertices]}
+    mesh = {"sphere": icosphere(4), "notch": notched_box(), "slab": box_mesh((-1, -1, -0.04), (1, 0.7, 0.04))}[shape]
+    grid = bake_grid(*mesh, 64, tmp_path / "g.safetensors", bits=bits)
+    h, t = grid.voxel_size, grid.tensors
+    scale, offset = np.asarray(t["brick_scale"], np.float64), np.asarray(t["brick_offset"], np.float64)
+    data = np.asarray(t["brick_data"]).reshape(len(scale), -1)
+    bi, si = np.nonzero(codes_in_range(data, offset, scale, -h, h) & (scale > 0)[:, None])
+    coords = brick_coords_of(t["node_coord"], t["node_child"], len(scale))
+    every = np.unique(8 * coords[bi] + np.stack(np.unravel_index(si, (9, 9, 9)), axis=1), axis=0)
+    kept = _core.surface_column_extremes(t, grid.resolution, h, tuple(grid.origin), -h, h).astype(np.int64)
+    assert len(kept) < len(every) / 3
+    assert {tuple(p) for p in kept} <= {tuple(p) for p in every}
+    assert len(np.unique(kept, axis=0)) == len(kept) and np.array_equal(kept, np.unique(kept, axis=0))  # sorted
+    for axis in range(3):
+        others = np.delete(kept, axis, axis=1)
+        assert np.unique(others, axis=0, return_counts=True)[1].max() <= 2
+    vertices = {tuple(p) for p in every[ConvexHull(every).vertices]}
+    assert vertices == {tuple(p) for p in kept[ConvexHull(kept).vertices]}
 
 
 def test_framing_fits_points_exactly():
