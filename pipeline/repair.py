@@ -617,9 +617,12 @@ def repair_file(
     written."""
     src = Path(src)
     log.info("repair %s", src)
+    t = time.perf_counter()
     V, F = load_mesh(src)
+    load_s = time.perf_counter() - t
     source_sha256 = sha256_file(src)
     V2, F2, report = repair(V, F, cfg, path=str(src), open_surfaces=open_surfaces)
+    report.timings["load_s"] = load_s  # reading the file; total_s is the repair itself
     save_ply(out_ply, V2, F2)
     write_json(
         out_json,

@@ -62,6 +62,7 @@ def test_winding_path_keeps_every_face_of_a_holey_sphere(tmp_path):
     out = repair_file(write_obj(tmp_path / "holey.obj", V, F), tmp_path / "r.ply", tmp_path / "r.json", OPEN)
     meta = json.loads((tmp_path / "r.json").read_text())["report"]
     assert out.path == meta["path"] == "winding" and meta["winding"]["probes"] == OPEN.winding_probes
+    assert 0 < meta["timings"]["load_s"] and "load_s" not in rep.timings  # the file's read, by the adapter
 
 
 def test_ambiguous_open_mesh_still_goes_to_tetwild_or_is_refused():
