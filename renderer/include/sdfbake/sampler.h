@@ -261,6 +261,9 @@ public:
     /// the next, so the four chains' loads overlap instead of following one another; the others
     /// go through value().
     void value4(const float p[4][3], Interpolation interp, float v[4]) const {
+#if defined(__SSE2__)
+        if (interp == Interpolation::Trilinear && trilinear4_stored(p, v)) return;
+#endif
         bool inside[4];
         int cell[4][3];
         int64_t tile[4];
@@ -292,31 +295,6 @@ public:
                 f[a] = x - float(l[a]);
             }
         };
-#if defined(__SSE2__)
-        if (interp == Interpolation::Trilinear && inside[0] && inside[1] && inside[2] && inside[3] &&
-            brick[0] >= 0 && brick[1] >= 0 && brick[2] >= 0 && brick[3] >= 0) {
-            // all four in stored bricks: their trilinear blends in the four lanes of each
-            // register (the scalar form's operations, lane by lane)
-            __m128 lo[4], hi[4];
-            alignas(16) float f[3][4];
-            for (int k = 0; k < 4; ++k) {
-                int l[3];
-                float fk[3];
-                in_brick(k, l, fk);
-                for (int a = 0; a < 3; ++a) f[a][k] = fk[a];
-                corners_affine(brick[k], l[0], l[1], l[2], brick_offset_voxels(brick[k]), brick_scale_voxels(brick[k]),
-                               lo[k], hi[k]);
-            }
-            _MM_TRANSPOSE4_PS(lo[0], lo[1], lo[2], lo[3]);  // lo[i]: corner i of the four points
-            _MM_TRANSPOSE4_PS(hi[0], hi[1], hi[2], hi[3]);  // hi[i]: corner 4 + i
-            const __m128 x = _mm_load_ps(f[0]), y = _mm_load_ps(f[1]), z = _mm_load_ps(f[2]);
-            auto lerp = [](__m128 a, __m128 b, __m128 t) { return _mm_add_ps(a, _mm_mul_ps(_mm_sub_ps(b, a), t)); };
-            const __m128 c00 = lerp(lo[0], hi[0], x), c01 = lerp(lo[1], hi[1], x);
-            const __m128 c10 = lerp(lo[2], hi[2], x), c11 = lerp(lo[3], hi[3], x);
-            _mm_storeu_ps(v, lerp(lerp(c00, c10, y), lerp(c01, c11, y), z));
-            return;
-        }
-#endif
         for (int k = 0; k < 4; ++k) {
             if (!inside[k]) {
                 v[k] = value(p[k], interp);
@@ -335,6 +313,65 @@ public:
             }
         }
     }
+
+#if defined(__SSE2__)
+    /// value4's common case: trilinear, all four points in the domain box and in stored bricks.
+    /// Their cells and in-brick fractions are computed in the four lanes (the scalar form's
+    /// operations: floor is truncation for x ≥ 0, the clamps in float are exact on integers
+    /// below 2^24), the tile → node → brick lookups and the corner loads one point at a time,
+    /// then the blends in the lanes — value() bit for bit. False (v untouched) otherwise.
+    bool trilinear4_stored(const float p[4][3], float v[4]) const {
+        const __m128 x = _mm_setr_ps(p[0][0], p[1][0], p[2][0], p[3][0]);
+        const __m128 y = _mm_setr_ps(p[0][1], p[1][1], p[2][1], p[3][1]);
+        const __m128 z = _mm_setr_ps(p[0][2], p[1][2], p[2][2], p[3][2]);
+        const __m128 zero = _mm_setzero_ps(), n = _mm_set1_ps(float(n_));
+        // in [0, N]^3 (ordered compares: false for NaN)
+        const __m128 in = _mm_and_ps(_mm_and_ps(_mm_and_ps(_mm_cmpge_ps(x, zero), _mm_cmple_ps(x, n)),
+                                                _mm_and_ps(_mm_cmpge_ps(y, zero), _mm_cmple_ps(y, n))),
+                                     _mm_and_ps(_mm_cmpge_ps(z, zero), _mm_cmple_ps(z, n)));
+        if (_mm_movemask_ps(in) != 15) return false;
+        const __m128 top = _mm_set1_ps(float(n_ - 1));
+        auto cell_of = [&](__m128 c) { return _mm_cvttps_epi32(_mm_min_ps(_mm_cvtepi32_ps(_mm_cvttps_epi32(c)), top)); };
+        const __m128i cx = cell_of(x), cy = cell_of(y), cz = cell_of(z);
+        alignas(16) int32_t ix[4], iy[4], iz[4];
+        _mm_store_si128(reinterpret_cast<__m128i*>(ix), cx);
+        _mm_store_si128(reinterpret_cast<__m128i*>(iy), cy);
+        _mm_store_si128(reinterpret_cast<__m128i*>(iz), cz);
+        int node[4], brick[4];
+        for (int k = 0; k < 4; ++k) node[k] = g_.tile_child[(int64_t(ix[k] >> 6) * t_ + (iy[k] >> 6)) * t_ + (iz[k] >> 6)];
+        for (int k = 0; k < 4; ++k) {
+            if (node[k] < 0) return false;
+            brick[k] = g_.node_child[int64_t(node[k]) * 512 + (((ix[k] >> 3) & 7) * 8 + ((iy[k] >> 3) & 7)) * 8 + ((iz[k] >> 3) & 7)];
+            if (brick[k] < 0) return false;
+        }
+        // in_brick in the lanes: the point less its brick's corner, clamped to [0, 8]; its cell
+        // min(trunc, 7) and the fraction left
+        const __m128 eight = _mm_set1_ps(8.0f), seven = _mm_set1_ps(7.0f);
+        auto local = [&](__m128 c, __m128i cell, __m128& frac) {
+            const __m128 base = _mm_cvtepi32_ps(_mm_slli_epi32(_mm_srli_epi32(cell, 3), 3));
+            const __m128 u = _mm_min_ps(_mm_max_ps(_mm_sub_ps(c, base), zero), eight);
+            const __m128 l = _mm_min_ps(_mm_cvtepi32_ps(_mm_cvttps_epi32(u)), seven);
+            frac = _mm_sub_ps(u, l);
+            return _mm_cvttps_epi32(l);
+        };
+        __m128 fx, fy, fz;
+        alignas(16) int32_t lx[4], ly[4], lz[4];
+        _mm_store_si128(reinterpret_cast<__m128i*>(lx), local(x, cx, fx));
+        _mm_store_si128(reinterpret_cast<__m128i*>(ly), local(y, cy, fy));
+        _mm_store_si128(reinterpret_cast<__m128i*>(lz), local(z, cz, fz));
+        __m128 lo[4], hi[4];
+        for (int k = 0; k < 4; ++k)
+            corners_affine(brick[k], lx[k], ly[k], lz[k], brick_offset_voxels(brick[k]), brick_scale_voxels(brick[k]),
+                           lo[k], hi[k]);
+        _MM_TRANSPOSE4_PS(lo[0], lo[1], lo[2], lo[3]);  // lo[i]: corner i of the four points
+        _MM_TRANSPOSE4_PS(hi[0], hi[1], hi[2], hi[3]);  // hi[i]: corner 4 + i
+        auto lerp = [](__m128 a, __m128 b, __m128 t) { return _mm_add_ps(a, _mm_mul_ps(_mm_sub_ps(b, a), t)); };
+        const __m128 c00 = lerp(lo[0], hi[0], fx), c01 = lerp(lo[1], hi[1], fx);
+        const __m128 c10 = lerp(lo[2], hi[2], fx), c11 = lerp(lo[3], hi[3], fx);
+        _mm_storeu_ps(v, lerp(lerp(c00, c10, fy), lerp(c01, c11, fy), fz));
+        return true;
+    }
+#endif
 
     /// Cell (l, in [0, 8)) and fraction (f, in [0, 1]) of voxel point p inside brick region r.
     static void local(const Region& r, const float p[3], int l[3], float f[3]) {
