@@ -7,10 +7,11 @@ in four shadings — AO off/on × samples 1/4 — and, as the peer, the bounding
 turntable used before each frame was framed on the surface (``camera.orbit``: the object
 is smaller in the frame, so fewer pixels hit it). Configurations are timed in alternating
 rounds (best of --repeats), so a slow spell of the machine hits all of them. Then the whole
-stage, ``render_turntable`` on the grid file as the stage runs it (loaded, framed and traced with
-fresh per-brick tables each time; 2 tracer threads, 2 encoder threads), with no image output, each output alone, the default outputs and all of them: the cost of each
-output is its run's seconds less the no-output run's. Last, the EXR codecs on the bunny's frames
-(all channels float32, and RGB/N half + Z float + queries float): write time and bytes.
+stage, ``render_turntable`` on the grid file as the stage runs it (loaded, framed and traced
+with fresh per-brick tables each time; 2 tracer threads, 2 encoder threads), with no image
+output, each output alone, the default outputs and all of them: the cost of each output is its
+run's seconds less the no-output run's. Last, the EXR codecs on the bunny's frames (all channels
+float32, and RGB/N half + Z float + queries float): write time and bytes.
 Writes bench/results/turntable.json and bench/results/turntable.md.
 
     .venv/bin/python bench/bench_turntable.py [--resolution 256] [--repeats 3]
@@ -205,7 +206,8 @@ def markdown(result: dict) -> str:
         lines.append(f"| {row['mesh']} {row['resolution']}³ | " + " | ".join(cells)
                      + f" | {default['aa_pixels'] / max(default['hit_pixels'], 1):.1%}"
                      + f" | ×{default['seconds'] / base:.2f} |")
-    lines += ["", "The whole stage (`render_turntable` on the grid file, as the stage runs it; default shading: AO on, 4 samples), seconds, best of "
+    lines += ["", "The whole stage (`render_turntable` on the grid file, as the stage runs it; default "
+              "shading: AO on, 4 samples), seconds, best of "
               f"{result.get('stage_repeats', 1)} alternating rounds; each output's cost is its run less the "
               "run without images. Last column: the default outputs with AO off and one sample.", "",
               "| mesh | " + " | ".join(label for label, _ in STAGE_OUTPUTS) + f" | {PLAIN} |",

@@ -163,11 +163,12 @@ def _read_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
 def _read_obj_plain(data: bytes | str) -> tuple[np.ndarray, np.ndarray] | None:
     """The common OBJ — ``v x y z`` lines, triangles of positive indices (``f a b c``,
     ``f a/t/n …``), other statements ignored — read in one compiled pass
-    (``_core.read_plain_obj``, the GIL released: the shipped bunny in 7 ms, against 138 ms
-    for regular expressions and numpy's text parser; ``load_mesh`` 28 against 157 ms). None for anything else (polygons, negative or
-    out-of-range indices, extra vertex columns, numbers in other forms, leading blanks, tabs
-    after v/f, a line that is not a statement): the checked parser then reads it and names the
-    problem. Where both read a file they give the same arrays (tested)."""
+    (``_core.read_plain_obj``, the GIL released: the shipped bunny in 7 ms, against 138 ms for
+    regular expressions and numpy's text parser; ``load_mesh`` 28 against 157 ms). None for
+    anything else (polygons, negative or out-of-range indices, extra vertex columns, numbers in
+    other forms, leading blanks, tabs after v/f, a line that is not a statement): the checked
+    parser then reads it and names the problem. Where both read a file they give the same
+    arrays (tested, also on seeded mutants)."""
     from sdfbake.renderer import _core
 
     return _core.read_plain_obj(data.encode("utf-8") if isinstance(data, str) else data)

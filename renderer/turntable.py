@@ -154,7 +154,8 @@ def surface_hull(grid: Any) -> np.ndarray:
     from scipy.spatial import ConvexHull, QhullError
 
     h, origin = float(grid.voxel_size), np.asarray(grid.origin, np.float64)
-    lattice = _core.surface_column_extremes(grid.tensors, int(grid.resolution), h, tuple(map(float, origin)), -h, h)
+    lattice = _core.surface_column_extremes(grid.tensors, int(grid.resolution), h,
+                                            tuple(map(float, origin)), -h, h)
     if len(lattice) < 4:
         lo, hi = stored_bounds(grid)
         return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])

@@ -147,7 +147,8 @@ def test_surface_column_extremes_keep_every_hull_vertex(tmp_path, shape, bits):
     from sdfbake.pipeline.grid import brick_coords_of, codes_in_range
     from sdfbake.renderer import _core
 
-    mesh = {"sphere": icosphere(4), "notch": notched_box(), "slab": box_mesh((-1, -1, -0.04), (1, 0.7, 0.04))}[shape]
+    meshes = {"sphere": icosphere(4), "notch": notched_box(), "slab": box_mesh((-1, -1, -0.04), (1, 0.7, 0.04))}
+    mesh = meshes[shape]
     grid = bake_grid(*mesh, 64, tmp_path / "g.safetensors", bits=bits)
     h, t = grid.voxel_size, grid.tensors
     scale, offset = np.asarray(t["brick_scale"], np.float64), np.asarray(t["brick_offset"], np.float64)
@@ -158,7 +159,7 @@ def test_surface_column_extremes_keep_every_hull_vertex(tmp_path, shape, bits):
     kept = _core.surface_column_extremes(t, grid.resolution, h, tuple(grid.origin), -h, h).astype(np.int64)
     assert len(kept) < len(every) / 3
     assert {tuple(p) for p in kept} <= {tuple(p) for p in every}
-    assert len(np.unique(kept, axis=0)) == len(kept) and np.array_equal(kept, np.unique(kept, axis=0))  # sorted
+    assert np.array_equal(kept, np.unique(kept, axis=0))  # sorted, no point twice
     for axis in range(3):
         others = np.delete(kept, axis, axis=1)
         assert np.unique(others, axis=0, return_counts=True)[1].max() <= 2
