@@ -56,18 +56,13 @@ def driver(tmp_path_factory) -> Path:
         subprocess.run(["cmake", "--build", str(build)], check=True, capture_output=True)
     else:
         build.mkdir()
-        subprocess.run(
-            [shutil.which("g++") or "c++", "-std=c++17", "-g", "-O1", *SANITIZE,
-             f"-I{ROOT / 'renderer' / 'include'}", str(CPP / "grid_ingest_fuzz.cpp"),
-             str(ROOT / "renderer" / "src" / "grid.cpp"), "-o", str(build / "grid_ingest_fuzz")],
-            check=True, capture_output=True,
-        )  # fmt: skip
-        subprocess.run(
-            [shutil.which("g++") or "c++", "-std=c++17", "-g", "-O1", *SANITIZE,
-             f"-I{ROOT / 'renderer' / 'include'}", str(CPP / "obj_read_fuzz.cpp"),
-             str(ROOT / "renderer" / "src" / "obj_read.cpp"), "-o", str(build / "obj_read_fuzz")],
-            check=True, capture_output=True,
-        )  # fmt: skip
+        for driver_name, source in (("grid_ingest_fuzz", "grid.cpp"), ("obj_read_fuzz", "obj_read.cpp")):
+            subprocess.run(
+                [shutil.which("g++") or "c++", "-std=c++17", "-g", "-O1", *SANITIZE,
+                 f"-I{ROOT / 'renderer' / 'include'}", str(CPP / f"{driver_name}.cpp"),
+                 str(ROOT / "renderer" / "src" / source), "-o", str(build / driver_name)],
+                check=True, capture_output=True,
+            )  # fmt: skip
     return build / "grid_ingest_fuzz"
 
 
