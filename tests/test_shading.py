@@ -167,6 +167,35 @@ def test_surface_column_extremes_keep_every_hull_vertex(tmp_path, shape, bits):
     assert vertices == {tuple(p) for p in kept[ConvexHull(kept).vertices]}
 
 
+def test_surface_column_extremes_memory_follows_the_points():
+    """A sparse grid of N = 8192 (one brick far out in a corner): the framing input stays
+    within the points' memory — dense (N + 1)² column tables would take 0.5 GB each — and finds
+    the brick's samples. Run in a fresh process, so its peak resident size is this call's."""
+    import subprocess
+    import sys
+
+    code = """
+import resource, numpy as np
+from sdfbake.renderer import _core
+n, t = 8192, 8192 // 64
+tc = np.full((t, t, t), -1, np.int32); tc[t - 1, t - 1, t - 1] = 0
+nc = np.full((1, 8, 8, 8), -1, np.int32); nc[0, 7, 7, 7] = 0
+i, j, k = np.meshgrid(*[np.arange(9)] * 3, indexing="ij")
+codes = np.clip(np.sqrt((i - 4.0) ** 2 + (j - 4.0) ** 2 + (k - 4.0) ** 2) * 40, 0, 255).astype(np.uint8)
+tensors = {"tile_child": tc, "tile_value": np.full((t, t, t), 10.0, np.float32), "node_child": nc,
+           "node_value": np.full((1, 8, 8, 8), 10.0, np.float16), "brick_data": codes[None],
+           "brick_offset": np.array([-3.0], np.float32), "brick_scale": np.array([3.0 / 40], np.float32)}
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+pts = _core.surface_column_extremes(tensors, n, 1.0, (0.0, 0.0, 0.0), -1.0, 1.0)
+grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+assert len(pts) > 0 and pts.min() >= n - 8 and pts.max() <= n, (len(pts), pts.min(), pts.max())
+print(grown)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert int(out.stdout.split()[-1]) < 100_000  # KiB: well under one dense table
+
+
 def test_framing_fits_points_exactly():
     """framed_orbit on a point set: the farthest point's image lands on fill exactly
     (perspective, square image), and the image is centred."""

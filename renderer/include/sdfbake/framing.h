@@ -15,7 +15,8 @@ namespace sdfbake {
 /// bounds as pipeline/grid.py `codes_in_range` — reduced to the lowest and highest along z of
 /// each (x, y) column, then along x of each (y, z) column, then along y of each (z, x) column.
 /// A point between two others of its column lies on the segment between them, so each pass
-/// keeps the convex hull. Returned as 3 ints a point, ordered by (x, y, z). The view must be
+/// keeps the convex hull. Returned as 3 ints a point, ordered by (x, y, z). Memory follows the
+/// points kept, not the resolution (a sparse grid of any N the view allows). The view must be
 /// valid (GridView::validate).
 std::vector<int32_t> surface_column_extremes(const GridView& g, double lo, double hi);
 
