@@ -43,8 +43,11 @@ void tile_column_extremes(const GridView& g, double lo, double hi, std::vector<P
                     const double code_max = double(std::numeric_limits<Code>::max());
                     if (!(last >= 0 && first <= code_max)) continue;
                     const int c0 = int(std::max(first, 0.0)), c1 = int(std::min(last, code_max));
-                    if (!any) std::fill(zlo.begin(), zlo.end(), std::numeric_limits<int32_t>::max()),
-                              std::fill(zhi.begin(), zhi.end(), std::numeric_limits<int32_t>::min()), any = true;
+                    if (!any) {  // the tile column's first brick with such codes: fresh tables
+                        std::fill(zlo.begin(), zlo.end(), std::numeric_limits<int32_t>::max());
+                        std::fill(zhi.begin(), zhi.end(), std::numeric_limits<int32_t>::min());
+                        any = true;
+                    }
                     const int x0 = 8 * (l >> 6), y0 = 8 * ((l >> 3) & 7);
                     const int z0 = tz * kTileLattice + 8 * (l & 7);
                     const Code* q = data + size_t(b) * 729;
