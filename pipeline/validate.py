@@ -844,15 +844,10 @@ class TracedFrames(Sequence):
         return Frame(hit, np.where(hit, r.depth, np.inf), r.normal, r.rgb)
 
     def shaded(self, i: int, ao: bool, samples: int) -> np.ndarray:
-        """Frame i's colours as the turntable shades them (AO, anti-aliasing)."""
+        """Frame i's 8-bit colours as the turntable shades (AO, anti-aliasing) and writes them."""
         from sdfbake.renderer.turntable import render
 
-        return render(self.grid, self.cameras[i], mode=self.mode, ao=ao, samples=samples).rgb
-
-
-def _to_uint8(rgb: np.ndarray) -> np.ndarray:
-    """Display RGB in [0, 1] (what the tracer writes) → 8 bits."""
-    return (np.clip(np.nan_to_num(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+        return render(self.grid, self.cameras[i], mode=self.mode, ao=ao, samples=samples).rgb8
 
 
 PANEL_TITLES = ("ours (sphere tracer)", "mesh reference (Embree)", "difference: depth error, voxels")
@@ -1027,7 +1022,7 @@ def _shaded_frame(turntable_dir: Path, frame_id: int, frames: TracedFrames, i: i
                 return np.asarray(im.convert("RGB"))
         except OSError:
             log.warning("%s: unreadable, the panel traces the frame again", png)
-    return _to_uint8(frames.shaded(i, **shading))
+    return frames.shaded(i, **shading)
 
 
 def compared_frames(n_frames: int, wanted: int) -> list[int]:

@@ -257,6 +257,7 @@ void add_tracer_bindings(nb::module_& m) {
             const size_t h = size_t(height), w = size_t(width);
             nb::dict d;
             d["rgb"] = image_to_numpy(std::move(img.rgb), {h, w, 3});
+            d["rgb8"] = image_to_numpy(std::move(img.rgb8), {h, w, 3});
             d["depth"] = image_to_numpy(std::move(img.depth), {h, w});
             d["normal"] = image_to_numpy(std::move(img.normal), {h, w, 3});
             d["mask"] = image_to_numpy(std::move(img.mask), {h, w});
@@ -290,7 +291,7 @@ void add_tracer_bindings(nb::module_& m) {
         "cache: a TraceCache for a grid whose arrays never change (tables and validation kept across renders).\n"
         "aa_from_frustums: test hook; False traces the anti-aliasing samples from the eye, the reference\n"
         "for their start where the pixel's frustums proved them free (docs/TRACING.md).\n"
-        "Returns rgb (H,W,3) float32, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
+        "Returns rgb (H,W,3) float32, rgb8 (H,W,3) uint8 (rgb rounded to 8 bits), depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
         "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries, cell_steps,\n"
         "ao_queries, aa_pixels, aa_queries, frustums, hits, wall_s.");

@@ -57,6 +57,7 @@ class RenderResult:
     normal: np.ndarray  # (H, W, 3) float32 world unit normals; 0 where missed
     mask: np.ndarray  # (H, W) uint8, 1 where hit
     queries: np.ndarray  # (H, W) uint32 pixel-level distance queries
+    rgb8: np.ndarray  # (H, W, 3) uint8: rgb rounded to 8 bits, (clip(rgb, 0, 1) * 255 + 0.5) in float32
     stats: dict[str, Any] = field(default_factory=dict)
 
 
@@ -126,7 +127,7 @@ def render(
         "wall_s": wall,
         "mrays_per_s": pixels / wall / 1e6 if wall > 0 else math.inf,
     }
-    return RenderResult(out["rgb"], out["depth"], out["normal"], out["mask"], out["queries"], stats)
+    return RenderResult(out["rgb"], out["depth"], out["normal"], out["mask"], out["queries"], out["rgb8"], stats)
 
 
 def stored_bounds(grid: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -168,10 +169,6 @@ def surface_hull(grid: Any) -> np.ndarray:
 
 OUTPUTS = ("png", "exr", "sheet", "gif", "heatmap")
 EXR_CHANNELS = ("R", "G", "B", "Z", "N.x", "N.y", "N.z", "queries")
-
-
-def _to_u8(rgb: np.ndarray) -> np.ndarray:
-    return (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
 PNG_FILTER_UP = 32  # libpng's PNG_FILTER_UP: each row less the one above
@@ -293,9 +290,9 @@ def render_turntable(
         Overrides ``cfg.mode``.
     threads : int
         Tracer threads, 0 = all cores. Frames are encoded on two more threads (Pillow and
-        OpenImageIO release the GIL): EXR frames while the next frame is traced; PNG frames too,
-        unless the GIF is written, when they wait for the end of tracing and fill the other
-        thread beside the GIF's palette search (they are kept for the GIF anyway).
+        OpenImageIO release the GIL): EXR frames and the thumbnails while the next frame is
+        traced; PNG frames too, unless the GIF is written, when they wait for the end of tracing
+        and fill the other thread beside the GIF's palette search.
     progress : callable(done, total), optional
         Called after each frame.
 
@@ -323,7 +320,7 @@ def render_turntable(
     radius = float(np.sqrt(((hull - center) ** 2).sum(axis=1).max()))
     cams = framed_orbit(hull, int(cfg.frames), cfg.elevation, cfg.fov, int(cfg.size), FRAME_FILL)
     t_framed = time.perf_counter()
-    frames, thumbs, pending = [], [], []
+    frames, thumbs, held, pending = [], [], [], []
     heat = None
     encode_s = 0.0
     hold_png = "png" in outputs and "gif" in outputs
@@ -331,13 +328,15 @@ def render_turntable(
         for i, cam in enumerate(cams):
             r = render(grid, cam, mode=mode, threads=threads, ao=bool(cfg.ambient_occlusion),
                        samples=int(cfg.samples))
-            rgb = _to_u8(r.rgb)
+            rgb = r.rgb8
             if "png" in outputs and not hold_png:
                 pending.append(pool.submit(write_png, out_dir / f"frame_{i:03d}.png", rgb))
             if "exr" in outputs:
                 pending.append(pool.submit(_exr, out_dir / f"frame_{i:03d}.exr", r, compression))
+            if hold_png:
+                held.append(rgb)
             if "sheet" in outputs or "gif" in outputs:
-                thumbs.append(rgb)
+                thumbs.append(pool.submit(_thumbnail, rgb))
             if heat is None:
                 heat = r.queries
             frames.append({"frame": i, "camera": {"eye": list(cam.eye), "target": list(cam.target),
@@ -352,7 +351,8 @@ def render_turntable(
         t_traced = time.perf_counter()
         if thumbs:
             # the GIF's palette search is the longest task: the sheet's PNG goes to the other thread
-            th, sheet = _contact_sheet(thumbs)
+            th = [f.result() for f in thumbs]
+            sheet = _contact_sheet(th)
             if "gif" in outputs:
                 pending.append(pool.submit(_gif, out_dir / "turntable.gif", th, sheet))
             if "sheet" in outputs:
@@ -360,8 +360,7 @@ def render_turntable(
         if heat is not None and "heatmap" in outputs:
             pending.append(pool.submit(_heatmap, out_dir / "queries_heatmap.png", heat,
                                        f"pixel-level queries, frame 0 ({mode})"))
-        if hold_png:
-            pending += [pool.submit(write_png, out_dir / f"frame_{i:03d}.png", rgb) for i, rgb in enumerate(thumbs)]
+        pending += [pool.submit(write_png, out_dir / f"frame_{i:03d}.png", rgb) for i, rgb in enumerate(held)]
         for f in pending:
             f.result()  # re-raises an encoder's error
         encode_s = time.perf_counter() - t_traced
@@ -412,18 +411,24 @@ def _remove_stale(out_dir: Path, frames: int, outputs: tuple[str, ...]) -> None:
             (out_dir / name).unlink()
 
 
-def _contact_sheet(thumbs: list[np.ndarray]) -> tuple[list[Any], Any]:
-    """The half-size frames (Pillow images) and the contact sheet of them, ⌈√n⌉ columns."""
+def _thumbnail(rgb: np.ndarray) -> Any:
+    """A frame at half size (a Pillow image; Pillow releases the GIL while it reduces)."""
     from PIL import Image
 
-    cols = math.ceil(math.sqrt(len(thumbs)))
-    rows = math.ceil(len(thumbs) / cols)
-    th = [Image.fromarray(t).reduce(2) if min(t.shape[:2]) >= 2 else Image.fromarray(t) for t in thumbs]
+    return Image.fromarray(rgb).reduce(2) if min(rgb.shape[:2]) >= 2 else Image.fromarray(rgb)
+
+
+def _contact_sheet(th: list[Any]) -> Any:
+    """The contact sheet of the thumbnails ``th`` (Pillow images), ⌈√n⌉ columns."""
+    from PIL import Image
+
+    cols = math.ceil(math.sqrt(len(th)))
+    rows = math.ceil(len(th) / cols)
     w, h = th[0].size
     sheet = Image.new("RGB", (cols * w, rows * h))
     for i, im in enumerate(th):
         sheet.paste(im, ((i % cols) * w, (i // cols) * h))
-    return th, sheet
+    return sheet
 
 
 def _gif(path: Path, th: list[Any], sheet: Any) -> None:

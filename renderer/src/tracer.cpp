@@ -1324,6 +1324,16 @@ void edge_row(const RenderImages& img, int y, uint8_t* out) {
         out[x] = shade;
     }
 }
+/// Row y of rgb as 8 bits (RenderImages::rgb8), in float as numpy's
+/// (clip(rgb, 0, 1) * 255 + 0.5).astype(uint8) computes it.
+void rgb8_row(const RenderImages& img, int y, uint8_t* out) {
+    const size_t n = 3 * size_t(img.width);
+    const float* c = img.rgb.data() + n * size_t(y);
+    for (size_t i = 0; i < n; ++i) {
+        const float v = c[i] > 0.0f ? (c[i] < 1.0f ? c[i] : 1.0f) : 0.0f;  // NaN: 0
+        out[i] = uint8_t(v * 255.0f + 0.5f);
+    }
+}
 }  // namespace
 
 std::string render(const GridView& grid, const Camera& cam, const RenderOptions& opt, RenderImages& img,
@@ -1343,6 +1353,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     // Allocated once, not zero-filled: every pixel is written exactly once (trace_and_shade or
     // miss), by the tile that owns it.
     img.rgb.allocate(3 * np);
+    img.rgb8.allocate(3 * np);
     img.depth.allocate(np);
     img.normal.allocate(3 * np);
     img.mask.allocate(np);
@@ -1391,6 +1402,10 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
                 tracer.antialias(x, y, stops.size() ? stops.data() : nullptr, img.rgb.data() + 3 * i, tc);
             }
     };
+    auto to_8_bits = [&](const tbb::blocked_range<int>& rows) {
+        for (int y = rows.begin(); y != rows.end(); ++y)
+            rgb8_row(img, y, img.rgb8.data() + 3 * size_t(y) * cam.width);
+    };
     auto run = [&] {
         tbb::parallel_for(tbb::blocked_range<int>(0, ntx * nty, 1), body);
         if (opt.samples > 1) {
@@ -1398,6 +1413,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
             tbb::parallel_for(tbb::blocked_range<int>(0, cam.height, 8), find_edges);
             tbb::parallel_for(tbb::blocked_range<int>(0, cam.height, 4), resample);
         }
+        tbb::parallel_for(tbb::blocked_range<int>(0, cam.height, 32), to_8_bits);
     };
     if (opt.threads > 0) {
         tbb::task_arena arena(opt.threads);

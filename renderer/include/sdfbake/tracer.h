@@ -65,13 +65,14 @@ struct RenderStats {
     uint64_t frustums = 0;         ///< frustums marched (all levels)
     uint64_t cell_steps = 0;       ///< fast modes: cells the per-pixel DDA crossed (a bit test
                                    ///< each; those that may hold the surface are also queries)
-    double wall_s = 0;             ///< tracing + shading, seconds
+    double wall_s = 0;             ///< tracing, shading and the 8-bit image, seconds
     std::vector<uint64_t> histogram = std::vector<uint64_t>(kQueryHistogramBins, 0);  ///< pixel-level queries per pixel
 };
 
 struct RenderImages {
     int width = 0, height = 0;
     ImageBuffer<float> rgb;          ///< (H, W, 3) headlight Lambert (× AO), display [0, 1]
+    ImageBuffer<uint8_t> rgb8;       ///< (H, W, 3) rgb in 8 bits: ⌊255 clamp(rgb, 0, 1) + ½⌋ (NaN: 0)
     ImageBuffer<float> depth;        ///< (H, W) t along the unit ray, world units; +inf missed
     ImageBuffer<float> normal;       ///< (H, W, 3) world unit normal; 0 where missed
     ImageBuffer<uint8_t> mask;       ///< (H, W) 1 where hit
