@@ -1257,6 +1257,29 @@ void stream_fence() {
     _mm_sfence();
 #endif
 }
+/// n colour values as 8 bits (RenderImages::rgb8), in float as numpy's
+/// (clip(rgb, 0, 1) * 255 + 0.5).astype(uint8) computes them; NaN gives 0. With SSE2 sixteen at
+/// a time (the same float operations; GCC leaves the scalar loop unvectorised, 1.3 ns a value).
+void to_8_bits(const float* c, size_t n, uint8_t* out) {
+    size_t i = 0;
+#if defined(__SSE2__)
+    const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.0f), k = _mm_set1_ps(255.0f), half = _mm_set1_ps(0.5f);
+    auto four = [&](const float* p) {
+        const __m128 v = _mm_min_ps(_mm_max_ps(_mm_loadu_ps(p), zero), one);  // max(NaN, 0) is 0
+        return _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(v, k), half));
+    };
+    for (; i + 16 <= n; i += 16) {
+        const __m128i lo = _mm_packs_epi32(four(c + i), four(c + i + 4));
+        const __m128i hi = _mm_packs_epi32(four(c + i + 8), four(c + i + 12));
+        _mm_storeu_si128(reinterpret_cast<__m128i*>(out + i), _mm_packus_epi16(lo, hi));
+    }
+#endif
+    for (; i < n; ++i) {
+        const float v = c[i] > 0.0f ? (c[i] < 1.0f ? c[i] : 1.0f) : 0.0f;
+        out[i] = uint8_t(v * 255.0f + 0.5f);
+    }
+}
+/// The staged tile into the images (its 8-bit colours from the staged ones, still in L1).
 void flush(Staging& t, RenderImages& img, const float background[3]) {
     const size_t w = size_t(t.w);
     // a tile that missed whole: every row from the background row (source stride 0)
@@ -1269,6 +1292,7 @@ void flush(Staging& t, RenderImages& img, const float background[3]) {
         copy_out(img.rgb.data() + 3 * dst, src_px.rgb.data() + 3 * src, 3 * w * sizeof(float));
         copy_out(img.normal.data() + 3 * dst, src_px.normal.data() + 3 * src, 3 * w * sizeof(float));
         std::memcpy(img.mask.data() + dst, src_px.mask.data() + src, w);
+        to_8_bits(src_px.rgb.data() + 3 * src, 3 * w, img.rgb8.data() + 3 * dst);
     }
 }
 /// Pixel (x, y) of the one-sample image is on an edge: a neighbour (of 8) differs in coverage,
@@ -1322,16 +1346,6 @@ void edge_row(const RenderImages& img, int y, uint8_t* out) {
                      (std::fabs(c[i + 3] - v) > kEdgeContrast) | (std::fabs(down[i] - v) > kEdgeContrast);
         }
         out[x] = shade;
-    }
-}
-/// Row y of rgb as 8 bits (RenderImages::rgb8), in float as numpy's
-/// (clip(rgb, 0, 1) * 255 + 0.5).astype(uint8) computes it.
-void rgb8_row(const RenderImages& img, int y, uint8_t* out) {
-    const size_t n = 3 * size_t(img.width);
-    const float* c = img.rgb.data() + n * size_t(y);
-    for (size_t i = 0; i < n; ++i) {
-        const float v = c[i] > 0.0f ? (c[i] < 1.0f ? c[i] : 1.0f) : 0.0f;  // NaN: 0
-        out[i] = uint8_t(v * 255.0f + 0.5f);
     }
 }
 }  // namespace
@@ -1400,11 +1414,8 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
                 if (!edge[i]) continue;
                 ++tc.aa_pixels;
                 tracer.antialias(x, y, stops.size() ? stops.data() : nullptr, img.rgb.data() + 3 * i, tc);
+                to_8_bits(img.rgb.data() + 3 * i, 3, img.rgb8.data() + 3 * i);
             }
-    };
-    auto to_8_bits = [&](const tbb::blocked_range<int>& rows) {
-        for (int y = rows.begin(); y != rows.end(); ++y)
-            rgb8_row(img, y, img.rgb8.data() + 3 * size_t(y) * cam.width);
     };
     auto run = [&] {
         tbb::parallel_for(tbb::blocked_range<int>(0, ntx * nty, 1), body);
@@ -1413,7 +1424,6 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
             tbb::parallel_for(tbb::blocked_range<int>(0, cam.height, 8), find_edges);
             tbb::parallel_for(tbb::blocked_range<int>(0, cam.height, 4), resample);
         }
-        tbb::parallel_for(tbb::blocked_range<int>(0, cam.height, 32), to_8_bits);
     };
     if (opt.threads > 0) {
         tbb::task_arena arena(opt.threads);

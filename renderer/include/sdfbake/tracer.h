@@ -65,7 +65,7 @@ struct RenderStats {
     uint64_t frustums = 0;         ///< frustums marched (all levels)
     uint64_t cell_steps = 0;       ///< fast modes: cells the per-pixel DDA crossed (a bit test
                                    ///< each; those that may hold the surface are also queries)
-    double wall_s = 0;             ///< tracing, shading and the 8-bit image, seconds
+    double wall_s = 0;             ///< tracing + shading, seconds
     std::vector<uint64_t> histogram = std::vector<uint64_t>(kQueryHistogramBins, 0);  ///< pixel-level queries per pixel
 };
 
