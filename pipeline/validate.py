@@ -847,7 +847,7 @@ class TracedFrames(Sequence):
         """Frame i's 8-bit colours as the turntable shades (AO, anti-aliasing) and writes them."""
         from sdfbake.renderer.turntable import render
 
-        return render(self.grid, self.cameras[i], mode=self.mode, ao=ao, samples=samples).rgb8
+        return render(self.grid, self.cameras[i], mode=self.mode, ao=ao, samples=samples, rgb8=True).rgb8
 
 
 PANEL_TITLES = ("ours (sphere tracer)", "mesh reference (Embree)", "difference: depth error, voxels")

@@ -227,7 +227,8 @@ void add_tracer_bindings(nb::module_& m) {
            std::array<double, 3> eye, std::array<double, 3> target, std::array<double, 3> up, double fov_deg,
            int width, int height, bool orthographic, double ortho_height, const std::string& mode,
            const std::string& interpolation, int threads, double offset, bool ao, double ao_range_voxels,
-           int samples, int tile_size, double over_relaxation, sdfbake::TraceCache* cache, bool aa_from_frustums) {
+           int samples, int tile_size, double over_relaxation, sdfbake::TraceCache* cache, bool aa_from_frustums,
+           bool rgb8) {
             BorrowedGrid g = grid_view_from_arrays(tensors, resolution, voxel_size, origin, /*validate=*/false);
             if (bits != 0 && bits != g.view.bits)
                 throw nb::value_error(("bits=" + std::to_string(bits) + " but brick_data holds " +
@@ -245,7 +246,7 @@ void add_tracer_bindings(nb::module_& m) {
             if (samples != 1 && samples != 4) throw nb::value_error("samples must be 1 or 4");
             if (!(ao_range_voxels > 0)) throw nb::value_error("ao_range_voxels must be positive");
             opt.samples = samples, opt.ao_range_voxels = ao_range_voxels;
-            opt.aa_from_frustums = aa_from_frustums;
+            opt.aa_from_frustums = aa_from_frustums, opt.rgb8 = rgb8;
             sdfbake::RenderImages img;
             sdfbake::RenderStats st;
             std::string err;
@@ -257,7 +258,8 @@ void add_tracer_bindings(nb::module_& m) {
             const size_t h = size_t(height), w = size_t(width);
             nb::dict d;
             d["rgb"] = image_to_numpy(std::move(img.rgb), {h, w, 3});
-            d["rgb8"] = image_to_numpy(std::move(img.rgb8), {h, w, 3});
+            if (rgb8) d["rgb8"] = image_to_numpy(std::move(img.rgb8), {h, w, 3});
+            else d["rgb8"] = nb::none();
             d["depth"] = image_to_numpy(std::move(img.depth), {h, w});
             d["normal"] = image_to_numpy(std::move(img.normal), {h, w, 3});
             d["mask"] = image_to_numpy(std::move(img.mask), {h, w});
@@ -280,7 +282,7 @@ void add_tracer_bindings(nb::module_& m) {
         "orthographic"_a = false, "ortho_height"_a = 1.0, "mode"_a = "frustum", "interpolation"_a = "trilinear",
         "threads"_a = 0, "offset"_a = 0.0, "ao"_a = false, "ao_range_voxels"_a = 3.0, "samples"_a = 1,
         "tile_size"_a = 16,
-        "over_relaxation"_a = 1.3, "cache"_a.none() = nb::none(), "aa_from_frustums"_a = true,
+        "over_relaxation"_a = 1.3, "cache"_a.none() = nb::none(), "aa_from_frustums"_a = true, "rgb8"_a = false,
         "Sphere-trace a grid (dict of FORMAT.md tensors, borrowed zero-copy; resolution N,\n"
         "voxel_size, origin world units; bits 0 = from brick_data's dtype) with the camera of\n"
         "renderer/camera.py. mode 'frustum' | 'pixel' | 'sphere' (plain sphere tracing, the baseline),\n"
@@ -291,7 +293,8 @@ void add_tracer_bindings(nb::module_& m) {
         "cache: a TraceCache for a grid whose arrays never change (tables and validation kept across renders).\n"
         "aa_from_frustums: test hook; False traces the anti-aliasing samples from the eye, the reference\n"
         "for their start where the pixel's frustums proved them free (docs/TRACING.md).\n"
-        "Returns rgb (H,W,3) float32, rgb8 (H,W,3) uint8 (rgb rounded to 8 bits), depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
+        "rgb8: also return rgb rounded to 8 bits (else None).\n"
+        "Returns rgb (H,W,3) float32, rgb8 (H,W,3) uint8 or None, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
         "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
         "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries, cell_steps,\n"
         "ao_queries, aa_pixels, aa_queries, frustums, hits, wall_s.");

@@ -57,7 +57,7 @@ class RenderResult:
     normal: np.ndarray  # (H, W, 3) float32 world unit normals; 0 where missed
     mask: np.ndarray  # (H, W) uint8, 1 where hit
     queries: np.ndarray  # (H, W) uint32 pixel-level distance queries
-    rgb8: np.ndarray  # (H, W, 3) uint8: rgb rounded to 8 bits, (clip(rgb, 0, 1) * 255 + 0.5) in float32
+    rgb8: np.ndarray | None  # (H, W, 3) uint8 rgb, (clip(rgb, 0, 1) * 255 + 0.5) in float32; None unless asked
     stats: dict[str, Any] = field(default_factory=dict)
 
 
@@ -72,6 +72,7 @@ def render(
     tile_size: int = 16,
     over_relaxation: float = 1.3,
     samples: int = 1,
+    rgb8: bool = False,
 ) -> RenderResult:
     """Sphere-trace ``grid`` (a :class:`sdfbake.pipeline.grid.Grid`, or anything with
     ``tensors``, ``resolution``, ``voxel_size``, ``origin``) from ``camera``.
@@ -83,7 +84,8 @@ def render(
     grid's band (``band_voxels`` of its metadata, 3 when it has none): beyond it the stored
     values are lower bounds. ``samples`` 4 anti-aliases: pixels on a coverage or shading edge
     of the one-sample image get four rotated-grid samples (``rgb`` only; depth, normal, mask
-    and queries stay the pixel centre's). The image is bitwise independent of ``threads``.
+    and queries stay the pixel centre's). ``rgb8`` also returns the colours rounded to 8 bits
+    (what the PNG frames hold). The image is bitwise independent of ``threads``.
     Loader grids keep the tracer's per-brick tables across renders (``_core.TraceCache``).
 
     Example
@@ -103,7 +105,7 @@ def render(
         ortho_height=float(camera.ortho_height), mode=mode, interpolation=interpolation,
         threads=int(threads), offset=float(offset), ao=bool(ao),
         ao_range_voxels=band_voxels(grid), samples=int(samples), tile_size=int(tile_size),
-        over_relaxation=float(over_relaxation), cache=_trace_cache(grid),
+        over_relaxation=float(over_relaxation), cache=_trace_cache(grid), rgb8=bool(rgb8),
     )
     pixels = camera.width * camera.height
     wall = float(out["wall_s"])
@@ -327,7 +329,7 @@ def render_turntable(
     with ThreadPoolExecutor(2) as pool:
         for i, cam in enumerate(cams):
             r = render(grid, cam, mode=mode, threads=threads, ao=bool(cfg.ambient_occlusion),
-                       samples=int(cfg.samples))
+                       samples=int(cfg.samples), rgb8=True)
             rgb = r.rgb8
             if "png" in outputs and not hold_png:
                 pending.append(pool.submit(write_png, out_dir / f"frame_{i:03d}.png", rgb))

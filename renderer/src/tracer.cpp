@@ -1292,7 +1292,7 @@ void flush(Staging& t, RenderImages& img, const float background[3]) {
         copy_out(img.rgb.data() + 3 * dst, src_px.rgb.data() + 3 * src, 3 * w * sizeof(float));
         copy_out(img.normal.data() + 3 * dst, src_px.normal.data() + 3 * src, 3 * w * sizeof(float));
         std::memcpy(img.mask.data() + dst, src_px.mask.data() + src, w);
-        to_8_bits(src_px.rgb.data() + 3 * src, 3 * w, img.rgb8.data() + 3 * dst);
+        if (img.rgb8.size()) to_8_bits(src_px.rgb.data() + 3 * src, 3 * w, img.rgb8.data() + 3 * dst);
     }
 }
 /// Pixel (x, y) of the one-sample image is on an edge: a neighbour (of 8) differs in coverage,
@@ -1367,7 +1367,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
     // Allocated once, not zero-filled: every pixel is written exactly once (trace_and_shade or
     // miss), by the tile that owns it.
     img.rgb.allocate(3 * np);
-    img.rgb8.allocate(3 * np);
+    if (opt.rgb8) img.rgb8.allocate(3 * np);
     img.depth.allocate(np);
     img.normal.allocate(3 * np);
     img.mask.allocate(np);
@@ -1414,7 +1414,7 @@ std::string render(const GridView& grid, const Camera& cam, const RenderOptions&
                 if (!edge[i]) continue;
                 ++tc.aa_pixels;
                 tracer.antialias(x, y, stops.size() ? stops.data() : nullptr, img.rgb.data() + 3 * i, tc);
-                to_8_bits(img.rgb.data() + 3 * i, 3, img.rgb8.data() + 3 * i);
+                if (img.rgb8.size()) to_8_bits(img.rgb.data() + 3 * i, 3, img.rgb8.data() + 3 * i);
             }
     };
     auto run = [&] {

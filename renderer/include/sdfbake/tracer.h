@@ -48,6 +48,8 @@ struct RenderOptions {
     /// Anti-aliasing samples start where the frustums of their pixel proved their rays free
     /// (false: traced from the eye; a test hook, the reference for that head start).
     bool aa_from_frustums = true;
+    /// Also write RenderImages::rgb8 (the turntable's PNG frames); false leaves it empty.
+    bool rgb8 = false;
     int tile_size = 16;        ///< screen tile edge (pixels): the unit of threading and top frustum
     float split_margin = 0.25f;  ///< split when R ≤ ρ (1 + margin) + min_advance
     float over_relaxation = 1.3f;  ///< frustum steps: query ω × the safe step ahead (1: plain)
@@ -72,7 +74,8 @@ struct RenderStats {
 struct RenderImages {
     int width = 0, height = 0;
     ImageBuffer<float> rgb;          ///< (H, W, 3) headlight Lambert (× AO), display [0, 1]
-    ImageBuffer<uint8_t> rgb8;       ///< (H, W, 3) rgb in 8 bits: ⌊255 clamp(rgb, 0, 1) + ½⌋ (NaN: 0)
+    ImageBuffer<uint8_t> rgb8;       ///< (H, W, 3) rgb in 8 bits, ⌊255 clamp(rgb, 0, 1) + ½⌋ (NaN: 0),
+                                     ///< with RenderOptions::rgb8; else empty
     ImageBuffer<float> depth;        ///< (H, W) t along the unit ray, world units; +inf missed
     ImageBuffer<float> normal;       ///< (H, W, 3) world unit normal; 0 where missed
     ImageBuffer<uint8_t> mask;       ///< (H, W) 1 where hit
