@@ -296,8 +296,9 @@ def test_antialiasing_samples_start_where_the_frustums_proved_them_free(tmp_path
 
 def test_rgb8_is_rgb_rounded_as_numpy_rounds_it(box_grid):
     """The tracer's 8-bit image (asked for) is (clip(rgb, 0, 1) * 255 + 0.5).astype(uint8) of its
-    float image, bit for bit, with and without anti-aliasing and for 1 and 2 threads."""
-    cam = Camera(eye=(3.0, 2.2, 4.1), target=(0, 0, 0), fov_deg=35.0, width=96, height=80)
+    float image, bit for bit, with and without anti-aliasing and for 1 and 2 threads. 90 pixels
+    wide: the last 16-pixel tile's rows end in values the sixteen-at-a-time loop leaves over."""
+    cam = Camera(eye=(3.0, 2.2, 4.1), target=(0, 0, 0), fov_deg=35.0, width=90, height=70)
     for samples in (1, 4):
         for threads in (1, 2):
             r = render(box_grid, cam, samples=samples, ao=True, threads=threads, rgb8=True)
