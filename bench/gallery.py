@@ -91,14 +91,10 @@ def turntable_pair(mesh_dir: Path) -> tuple[Image.Image, Image.Image, float]:
     cams = cameras_from_render_json(json.loads((mesh_dir / "turntable" / "render.json").read_text()))
     cam = dataclasses.replace(cams[len(cams) // 8], width=ROW_PX, height=ROW_PX)
     grid = load_grid(mesh_dir / "sdf.safetensors")
-    off, on = render(grid, cam, ao=False), render(grid, cam, ao=True)
+    off, on = render(grid, cam, ao=False, rgb8=True), render(grid, cam, ao=True, rgb8=True)
     hit = off.mask.astype(bool)
     change = float(np.abs(on.rgb[hit] - off.rgb[hit]).max()) if hit.any() else 0.0
-
-    def u8(rgb: np.ndarray) -> Image.Image:
-        return Image.fromarray((np.clip(np.nan_to_num(rgb), 0.0, 1.0) * 255 + 0.5).astype(np.uint8))
-
-    return u8(off.rgb), u8(on.rgb), change
+    return Image.fromarray(off.rgb8), Image.fromarray(on.rgb8), change
 
 
 def panel_first_view(path: Path) -> Image.Image:
