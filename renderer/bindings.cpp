@@ -294,10 +294,10 @@ void add_tracer_bindings(nb::module_& m) {
         "aa_from_frustums: test hook; False traces the anti-aliasing samples from the eye, the reference\n"
         "for their start where the pixel's frustums proved them free (docs/TRACING.md).\n"
         "rgb8: also return rgb rounded to 8 bits (else None).\n"
-        "Returns rgb (H,W,3) float32, rgb8 (H,W,3) uint8 or None, depth (H,W) float32 world t (inf: missed), normal (H,W,3)\n"
-        "float32 world unit, mask (H,W) uint8, queries (H,W) uint32 pixel-level queries,\n"
-        "histogram (64,) uint64 of those (last bin: >= 63), frustum_queries, pixel_queries, cell_steps,\n"
-        "ao_queries, aa_pixels, aa_queries, frustums, hits, wall_s.");
+        "Returns rgb (H,W,3) float32, rgb8 (H,W,3) uint8 or None, depth (H,W) float32 world t\n"
+        "(inf: missed), normal (H,W,3) float32 world unit, mask (H,W) uint8, queries (H,W) uint32\n"
+        "pixel-level queries, histogram (64,) uint64 of those (last bin: >= 63),\n"
+        "frustum_queries, pixel_queries, cell_steps, ao_queries, aa_pixels, aa_queries, frustums, hits, wall_s.");
 
     m.def(
         "sample",
