@@ -353,12 +353,10 @@ def stage_turntable(src: str, d: Path, section: dict, threads: int) -> None:
 
 
 def stage_validate(src: str, d: Path, section: dict, threads: int) -> None:
-    import shutil
-
     from sdfbake.pipeline.config import ValidateConfig
     from sdfbake.pipeline.validate import validate_result_dir
 
-    shutil.rmtree(d / "validation", ignore_errors=True)  # no diff images of an older turntable
+    # validate_result_dir replaces the validation folder whole: no diffs of an older turntable
     validate_result_dir(d, ValidateConfig(**section), source=src, threads=threads)
 
 

@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from sdfbake.pipeline.atomic import write_json
+from sdfbake.pipeline.atomic import atomic_dir, write_json
 from sdfbake.pipeline.config import ValidateConfig
 from sdfbake.pipeline.errors import BakeError
 from sdfbake.pipeline.frames import read_world_from_canonical, to_world
@@ -933,8 +933,9 @@ def validate_result_dir(result_dir: str | Path, cfg: ValidateConfig | None = Non
                   source: str | Path | None = None, threads: int = 1) -> dict[str, Any]:
     """Validate ``result_dir`` (= ``results/<name>``): read the grid, the repaired mesh, the
     original (``source``, default: the one repair.json names) and the turntable; write
-    ``validation.json``, ``validation/diff_%03d.png`` and ``validation/panel.png``; return what
-    ``validation.json`` holds (``passed``, ``reasons``, ``seconds`` and every number)."""
+    ``validation.json``, ``validation/diff_%03d.png`` and ``validation/panel.png`` (the folder
+    replaced whole); return what ``validation.json`` holds (``passed``, ``reasons``,
+    ``seconds`` and every number)."""
     from sdfbake.pipeline.grid import load_grid
     from sdfbake.pipeline.meshio import load_mesh
 
@@ -970,11 +971,13 @@ def validate_result_dir(result_dir: str | Path, cfg: ValidateConfig | None = Non
                                     render_reference=reference)
 
     t_images = time.perf_counter()
-    vdir = d / "validation"
     shading = {"ao": bool(render.get("ambient_occlusion", True)), "samples": int(render.get("samples", 1))}
     from sdfbake.renderer.turntable import write_png
 
-    with ThreadPoolExecutor(max(1, threads)) as pool:  # zlib and the tracer release the GIL
+    # the folder replaces the old one whole once every image is written: it never mixes two
+    # validations (fewer frames leave no old diffs), and a failure leaves the old one as it was
+    with atomic_dir(d / "validation") as vdir, ThreadPoolExecutor(max(1, threads)) as pool:
+        # zlib and the tracer release the GIL
         writes = [pool.submit(write_png, vdir / f"diff_{fi:03d}.png", img)
                   for fi, img in zip(ids, diffs, strict=True)]
         if cameras:

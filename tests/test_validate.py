@@ -480,3 +480,23 @@ def test_a_subset_of_frames_reports_turntable_frame_numbers(tmp_path):
     assert r["iou_min_frame"] in (0, 2, 4)
     assert sorted(p.name for p in (d / "validation").glob("diff_*.png")) == [
         "diff_000.png", "diff_002.png", "diff_004.png"]
+
+
+def test_the_validation_folder_is_replaced_whole(tmp_path, monkeypatch):
+    """A validation of fewer frames leaves none of an earlier one's diffs; one whose checks
+    raise leaves the earlier folder as it was, and no temporary folder."""
+    d = _bake_dir(tmp_path / "sphere", R, R)
+    val.validate_result_dir(d, ValidateConfig(samples=2000, frames=6))
+    assert len(list((d / "validation").glob("diff_*.png"))) == 6
+    val.validate_result_dir(d, ValidateConfig(samples=2000, frames=2))
+    assert sorted(p.name for p in (d / "validation").iterdir()) == ["diff_000.png", "diff_003.png", "panel.png"]
+    before = {p.name: p.read_bytes() for p in (d / "validation").iterdir()}
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a check failed")
+
+    monkeypatch.setattr(val, "field_check", broken)
+    with pytest.raises(RuntimeError, match="a check failed"):
+        val.validate_result_dir(d, ValidateConfig(samples=2000, frames=4), threads=2)
+    assert {p.name: p.read_bytes() for p in (d / "validation").iterdir()} == before
+    assert [p.name for p in d.iterdir() if p.name.startswith(".")] == []
