@@ -10,8 +10,11 @@ rounds (best of --repeats), so a slow spell of the machine hits all of them. The
 stage, ``render_turntable`` on the grid file as the stage runs it (loaded, framed and traced
 with fresh per-brick tables each time; 2 tracer threads, 2 encoder threads), with no image
 output, each output alone, the default outputs and all of them: the cost of each output is its
-run's seconds less the no-output run's. Last, the EXR codecs on the bunny's frames (all channels
-float32, and RGB/N half + Z float + queries float): write time and bytes.
+run's seconds less the no-output run's. Each stage run also reports the CPU seconds the process
+spent in it (all threads, ``getrusage``) and the core's clock probed just before it
+(clock_probe.py): at 2 cores, a stage of C CPU seconds takes at least C / 2 s of wall. Last, the
+EXR codecs on the bunny's frames (all channels float32, and RGB/N half + Z float + queries
+float): write time and bytes.
 Writes bench/results/turntable.json and bench/results/turntable.md.
 
     .venv/bin/python bench/bench_turntable.py [--resolution 256] [--repeats 3]
@@ -25,6 +28,7 @@ import json
 import math
 import os
 import platform
+import resource
 import shutil
 import sys
 import time
@@ -136,6 +140,8 @@ def main() -> None:
     ap.add_argument("--stage-repeats", type=int, default=2)
     args = ap.parse_args()
 
+    from clock_probe import ClockProbe  # bench/ is the script's folder, so on sys.path
+
     from sdfbake import load_grid
     from sdfbake.pipeline.config import RenderConfig
     from sdfbake.renderer.camera import framed_orbit, orbit
@@ -143,6 +149,11 @@ def main() -> None:
 
     cfg = RenderConfig()
     import scipy.spatial  # noqa: F401 (Qhull's import is a process's, not the framing's: a chain job has it)
+    probe = ClockProbe()
+
+    def cpu_seconds() -> float:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
 
     rows = []
     for package, rel in MESHES:
@@ -166,18 +177,24 @@ def main() -> None:
                 if label not in best or r["seconds"] < best[label]["seconds"]:
                     best[label] = r
         stage: dict[str, float] = {}
+        stage_cpu: dict[str, float] = {}  # of the best round
+        stage_ghz: dict[str, float | None] = {}
         stage_cfgs = [(label, replace(cfg, outputs=outputs)) for label, outputs in STAGE_OUTPUTS]
         stage_cfgs.append((PLAIN, replace(cfg, ambient_occlusion=False, samples=1)))
         for _ in range(args.stage_repeats):  # alternating rounds, best of each
             for label, stage_cfg in stage_cfgs:
                 out = TMP / f"turntable_{name}"
                 shutil.rmtree(out, ignore_errors=True)
-                t0 = time.perf_counter()
+                ghz = probe.ghz()
+                c0, t0 = cpu_seconds(), time.perf_counter()
                 render_turntable(grid_path, out, stage_cfg, threads=2)  # from the file, as the stage runs
-                stage[label] = min(stage.get(label, math.inf), time.perf_counter() - t0)
+                wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
+                if wall < stage.get(label, math.inf):
+                    stage[label], stage_cpu[label], stage_ghz[label] = wall, cpu, ghz
                 shutil.rmtree(out, ignore_errors=True)
         rows.append({"mesh": name, "resolution": args.resolution, "framing_seconds": framing_s,
-                     "configs": best, "stage_seconds": stage})
+                     "configs": best, "stage_seconds": stage, "stage_cpu_seconds": stage_cpu,
+                     "stage_ghz": stage_ghz})
         print(f"{name}: " + ", ".join(f"{k}: {v['seconds']:.2f} s" for k, v in best.items())
               + "; stage " + ", ".join(f"{k} {v:.2f} s" for k, v in stage.items()), flush=True)
 
@@ -218,6 +235,17 @@ def markdown(result: dict) -> str:
         cells = [f"{base:.2f}"] + [f"{st[k]:.2f} (+{st[k] - base:.2f})" for k, _ in STAGE_OUTPUTS[1:]]
         cells.append(f"{st[PLAIN]:.2f}" if PLAIN in st else "–")
         lines.append(f"| {row['mesh']} | " + " | ".join(cells) + " |")
+    if all("stage_cpu_seconds" in row for row in result["meshes"]):
+        lines += ["", "CPU seconds of those best runs (the process, all threads) and the core's clock just "
+                  "before each: at 2 cores a stage of C CPU seconds takes at least C / 2 s, so 1.0 s "
+                  "allows 2.0 CPU seconds.", "",
+                  "| mesh | no images | default | default outputs, AO off, 1 sample | cores busy (default) "
+                  "| clock GHz (default) |", "|---|---|---|---|---|---|"]
+        for row in result["meshes"]:
+            cpu, wall, ghz = row["stage_cpu_seconds"], row["stage_seconds"], row["stage_ghz"]
+            clock = f"{ghz['default']:.2f}" if ghz.get("default") else "–"
+            lines.append(f"| {row['mesh']} | {cpu['no images']:.2f} | {cpu['default']:.2f} | "
+                         f"{cpu[PLAIN]:.2f} | {cpu['default'] / wall['default']:.2f} of 2 | {clock} |")
     lines += ["", "Framing (surface hull + 36 fitted cameras) per mesh: "
               + ", ".join(f"{r['mesh']} {1e3 * r['framing_seconds']:.0f} ms" for r in result["meshes"]) + ".",
               "", f"EXR codecs, {result['size']}² frames of the bunny, eight channels, one thread:", "",

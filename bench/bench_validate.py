@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -85,9 +86,15 @@ def reference_floor(d: Path, frames: int) -> dict:
     return {"embree_s": embree_s, "embreex_s": embreex_s, "libigl_field_s": time.perf_counter() - t0}
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process so far, all threads."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def per_mesh(d: Path) -> dict:
     """The bake's figures, and validation run again here on 2 threads with nothing else
-    running (best of 2, its seconds by phase)."""
+    running (best of 2, its seconds by phase and the CPU seconds it took)."""
     from sdfbake.pipeline.config import ValidateConfig
     from sdfbake.pipeline.validate import validate_result_dir
 
@@ -96,8 +103,13 @@ def per_mesh(d: Path) -> dict:
     s = b["seconds"]
     bake_s = sum(x for x in (s["repair"], s["sdf"], s["tile"], s["vdb"]) if x)
     render_s = r["total_seconds"]
-    v = min((validate_result_dir(d, ValidateConfig(), threads=2) for _ in range(2)), key=lambda x: x["seconds"])
-    return {"name": d.name, "bake_s": bake_s, "render_s": render_s, "validate_s": v["seconds"],
+    def run() -> tuple[dict, float]:
+        c0 = cpu_seconds()
+        out = validate_result_dir(d, ValidateConfig(), threads=2)
+        return out, cpu_seconds() - c0
+
+    v, cpu = min((run() for _ in range(2)), key=lambda x: x[0]["seconds"])
+    return {"name": d.name, "bake_s": bake_s, "render_s": render_s, "validate_s": v["seconds"], "validate_cpu_s": cpu,
             "ratio": v["seconds"] / (bake_s + render_s), "passed": v["passed"],
             "iou_min": v["iou_min"], "depth_p99_voxels": v["depth_p99_voxels"],
             "phases": v["seconds_by_phase"], "checks": v["seconds_by_check"],
@@ -125,11 +137,12 @@ def main() -> None:
     lines = ["256³, 36 frames at 512², 2 cores. Validation = Embree reference renders of the compared "
              "frames (`validate.frames`: 12 of the 36) against our frames traced again, + field checks "
              "against libigl, + the zero set against the original triangles. Validation is rerun on each "
-             "baked mesh with nothing else running (2 threads, best of 2).", "",
-             "| mesh | bake s | render s | validate s | validate ÷ (bake+render) | passed |",
-             "|---|---|---|---|---|---|"]
+             "baked mesh with nothing else running (2 threads, best of 2); its CPU seconds are the "
+             "process's, all threads (at 2 cores, 1.0 s allows 2.0).", "",
+             "| mesh | bake s | render s | validate s | validate CPU s | validate ÷ (bake+render) | passed |",
+             "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['name']} | {r['bake_s']:.2f} | {r['render_s']:.2f} | {r['validate_s']:.2f} | "
-              f"{r['ratio']:.2f} | {r['passed']} |" for r in rows]
+              f"{r['validate_cpu_s']:.2f} | {r['ratio']:.2f} | {r['passed']} |" for r in rows]
     phases, checks = list(rows[0]["phases"]), list(rows[0]["checks"])
     lines += ["", "Where validation's seconds go (`seconds_by_phase` in validation.json: inputs, the checks, "
               "the images), each check's own wall seconds (`seconds_by_check`: the frames run beside the "

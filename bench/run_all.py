@@ -122,8 +122,10 @@ def targets_table() -> list[str]:
         st = {m["mesh"]: m["stage_seconds"]["default"] for m in tt["meshes"]}
         plain = [m["stage_seconds"][k] for m in tt["meshes"] for k in m["stage_seconds"] if "AO off" in k]
         worst = max(st, key=st.get)
+        cpu = [m["stage_cpu_seconds"]["default"] for m in tt["meshes"] if "stage_cpu_seconds" in m]
         rows.append(f"| turntable | the whole stage ({tt['frames']} × {tt['size']}², default shading and outputs) "
                     f"≤ 1.0 s on 2 cores | {min(st.values()):.2f}–{max(st.values()):.2f} s (worst: {worst})"
+                    + (f", {min(cpu):.2f}–{max(cpu):.2f} CPU s (1.0 s on 2 cores allows 2.0)" if cpu else "")
                     + (f"; AO off, 1 sample: {min(plain):.2f}–{max(plain):.2f} s" if plain else "")
                     + f" | {_verdict(max(st.values()) <= 1.0)} |")
     batch = _load("batch")
@@ -138,6 +140,8 @@ def targets_table() -> list[str]:
     if val:
         v = [r["validate_s"] for r in val["runs"]]
         each = ", ".join(f"{r['name']} {r['validate_s']:.2f} s" for r in val["runs"])
+        if all("validate_cpu_s" in r for r in val["runs"]):
+            each += " (CPU " + ", ".join(f"{r['validate_cpu_s']:.2f}" for r in val["runs"]) + " s; 2.0 allowed)"
         n_ok = sum(x <= 1.0 for x in v)
         verdict = _verdict(True) if n_ok == len(v) else f"**not met** (met on {n_ok} of {len(v)})"
         rows.append(f"| validation | ≤ 1.0 s per typical mesh (36 × 512², 12 compared) | {each} | {verdict} |")
