@@ -2,8 +2,10 @@
 
 Bakes three shipped meshes at 256³ through the real workflow (sdfbake bake), then reads the
 per-stage seconds from bake.json, turntable/render.json and validation.json. Then times the
-whole demo (configs/default.yaml) from an empty folder. Results: bench/results/validate.json
-and bench/results/validate.md.
+whole demo (configs/default.yaml) from an empty folder, and on its meshes validates again
+comparing fewer of the turntable's frames (``validate.frames``: all, then 12, 8, 6, 4, 2 of
+the demo's 24), to show how the frame metrics and the verdicts move as frames are left out.
+Results: bench/results/validate.json and bench/results/validate.md.
 
     .venv/bin/python bench/bench_validate.py [--skip-demo]
 """
@@ -19,6 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 HERE = Path(__file__).resolve().parent
@@ -116,9 +119,60 @@ def per_mesh(d: Path) -> dict:
             "floor": reference_floor(d, v["frames"])}
 
 
+SWEEP_FRAMES = (12, 8, 6, 4, 2)  # after all of them (0)
+
+
+def frames_sweep(demo: Path) -> list[dict]:
+    """Each demo mesh validated comparing all of its turntable's frames, then SWEEP_FRAMES of
+    them: the frame metrics (worst over the compared frames), the verdict and the seconds."""
+    from sdfbake.pipeline.config import ValidateConfig
+    from sdfbake.pipeline.validate import validate_result_dir
+
+    rows = []
+    for d in sorted(p for p in demo.iterdir() if (p / "validation.json").exists()):
+        for k in (0, *SWEEP_FRAMES):
+            v = validate_result_dir(d, ValidateConfig(frames=k), threads=2)
+            rows.append({"name": d.name, "asked": k, "frames": v["frames"], "passed": v["passed"],
+                         "reasons": v["reasons"], "iou_min": v["iou_min"],
+                         "depth_p99_voxels": v["depth_p99_voxels"], "normal_p95_deg": v["normal_p95_deg"],
+                         "seconds": v["seconds"]})
+    return rows
+
+
+def sweep_markdown(rows: list[dict]) -> list[str]:
+    """The sweep's summary: per number of compared frames, the verdicts kept and how far the
+    worst-frame metrics moved from all frames' (a subset's worst is never worse)."""
+    full = {r["name"]: r for r in rows if r["asked"] == 0}
+    n_all = sorted({r["frames"] for r in full.values()})
+    lines = ["", f"Frames compared (`validate.frames`) on the demo's meshes, each turntable "
+             f"{'/'.join(map(str, n_all))} frames (`bench_validate.py`, after the demo): the "
+             "frame metrics are the worst over the compared frames, so leaving frames out can only "
+             "make them milder (the columns of changes: over the meshes that pass with all frames); "
+             "the field and zero-set checks do not depend on it.", "",
+             "| frames compared | verdicts as with all frames | IoU min, largest rise | depth p99, largest fall "
+             "(voxels) | normal p95, largest fall (°) | validation s, median |", "|---|---|---|---|---|---|"]
+    for k in (0, *SWEEP_FRAMES):
+        sub = [r for r in rows if r["asked"] == k]
+        same = sum(r["passed"] == full[r["name"]]["passed"] for r in sub)
+
+        def moved(key: str, sign: float, digits: int, sub: list[dict] = sub) -> str:
+            d = [(sign * (r[key] - full[r["name"]][key]), r["name"]) for r in sub
+                 if full[r["name"]]["passed"] and r[key] is not None and full[r["name"]][key] is not None]
+            value, name = max(d) if d else (0.0, "")
+            return f"{value:.{digits}f} ({name})" if value > 0 else "0"
+
+        changed = [r["name"] for r in sub if r["passed"] != full[r["name"]]["passed"]]
+        cells = ["–"] * 3 if k == 0 else [moved("iou_min", 1, 4), moved("depth_p99_voxels", -1, 3),
+                                          moved("normal_p95_deg", -1, 2)]
+        lines.append(f"| {'all' if k == 0 else k} | {same} of {len(sub)}"
+                     + (f" ({', '.join(changed)} changed)" if changed else "") + " | " + " | ".join(cells)
+                     + f" | {np.median([r['seconds'] for r in sub]):.2f} |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--skip-demo", action="store_true", help="no demo, so no frames sweep")
     a = ap.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -132,6 +186,7 @@ def main() -> None:
             summary = (tmp / "demo" / "summary.csv").read_text().splitlines()[1:]
             demo["meshes"] = len(summary)
             demo["ok"] = sum(",ok," in line for line in summary)
+            demo["frames_sweep"] = frames_sweep(tmp / "demo")
     (RESULTS / "validate.json").write_text(json.dumps({"runs": rows, "demo": demo,
                                                        "target_ratio": 0.5}, indent=2) + "\n")
     lines = ["256³, 36 frames at 512², 2 cores. Validation = Embree reference renders of the compared "
@@ -159,6 +214,7 @@ def main() -> None:
     if demo:
         lines += ["", f"Default demo (`configs/default.yaml`, {demo['meshes']} meshes, from an empty "
                   f"folder): {demo['seconds']:.0f} s wall, {demo['ok']} of {demo['meshes']} pass validation."]
+        lines += sweep_markdown(demo["frames_sweep"])
     (RESULTS / "validate.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

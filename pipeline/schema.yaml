@@ -295,7 +295,7 @@ properties:
         minimum: 100
         default: 20000
       frames:
-        description: "Turntable frames compared with the reference renders, evenly spaced from frame 0 (0: all). On the demo set 12, 8, 6 or 4 of 24 give the same verdicts as all 24 (bench/results/validate.md)."
+        description: "Turntable frames compared with the reference renders, evenly spaced from frame 0 (0: all). On the demo set 12, 8, 6, 4 or 2 of 24 give the same verdicts as all 24, and move the worst-frame metrics of the meshes that pass by at most 0.0025 IoU and 0.13 voxel of depth p99 (BENCHMARKS.md, validation)."
         type: integer
         minimum: 0
         default: 12
