@@ -48,6 +48,7 @@ STAGE_OUTPUTS = [("no images", ()), ("png", ("png",)), ("exr", ("exr",)), ("shee
                  ("default", ("png", "sheet", "gif", "heatmap")),
                  ("all", ("png", "exr", "sheet", "gif", "heatmap"))]
 PLAIN = "default outputs, AO off, 1 sample"  # the stage without the default shading's AO and AA
+AO_ONLY = "default outputs, AO on, 1 sample"  # the stage without the default shading's AA
 SHADINGS = [("AO off, 1 sample", False, 1), ("AO on, 1 sample", True, 1),
             ("AO off, 4 samples", False, 4), ("AO on, 4 samples (default)", True, 4)]
 
@@ -181,6 +182,7 @@ def main() -> None:
         stage_ghz: dict[str, float | None] = {}
         stage_cfgs = [(label, replace(cfg, outputs=outputs)) for label, outputs in STAGE_OUTPUTS]
         stage_cfgs.append((PLAIN, replace(cfg, ambient_occlusion=False, samples=1)))
+        stage_cfgs.append((AO_ONLY, replace(cfg, samples=1)))
         for _ in range(args.stage_repeats):  # alternating rounds, best of each
             for label, stage_cfg in stage_cfgs:
                 out = TMP / f"turntable_{name}"
@@ -226,26 +228,28 @@ def markdown(result: dict) -> str:
     lines += ["", "The whole stage (`render_turntable` on the grid file, as the stage runs it; default "
               "shading: AO on, 4 samples), seconds, best of "
               f"{result.get('stage_repeats', 1)} alternating rounds; each output's cost is its run less the "
-              "run without images. Last column: the default outputs with AO off and one sample.", "",
-              "| mesh | " + " | ".join(label for label, _ in STAGE_OUTPUTS) + f" | {PLAIN} |",
-              "|---|" + "---|" * (len(STAGE_OUTPUTS) + 1)]
+              "run without images. Last two columns: the default outputs with AO off and one sample, and "
+              "with AO on and one sample (no anti-aliasing).", "",
+              "| mesh | " + " | ".join(label for label, _ in STAGE_OUTPUTS) + f" | {PLAIN} | {AO_ONLY} |",
+              "|---|" + "---|" * (len(STAGE_OUTPUTS) + 2)]
     for row in result["meshes"]:
         st = row["stage_seconds"]
         base = st["no images"]
         cells = [f"{base:.2f}"] + [f"{st[k]:.2f} (+{st[k] - base:.2f})" for k, _ in STAGE_OUTPUTS[1:]]
-        cells.append(f"{st[PLAIN]:.2f}" if PLAIN in st else "–")
+        cells += [f"{st[k]:.2f}" if k in st else "–" for k in (PLAIN, AO_ONLY)]
         lines.append(f"| {row['mesh']} | " + " | ".join(cells) + " |")
     if all("stage_cpu_seconds" in row for row in result["meshes"]):
         lines += ["", "CPU seconds of those best runs (the process, all threads) and the core's clock just "
                   "before each: at 2 cores a stage of C CPU seconds takes at least C / 2 s, so 1.0 s "
                   "allows 2.0 CPU seconds.", "",
-                  "| mesh | no images | default | default outputs, AO off, 1 sample | cores busy (default) "
-                  "| clock GHz (default) |", "|---|---|---|---|---|---|"]
+                  f"| mesh | no images | default | {PLAIN} | {AO_ONLY} | cores busy (default) "
+                  "| clock GHz (default) |", "|---|---|---|---|---|---|---|"]
         for row in result["meshes"]:
             cpu, wall, ghz = row["stage_cpu_seconds"], row["stage_seconds"], row["stage_ghz"]
             clock = f"{ghz['default']:.2f}" if ghz.get("default") else "–"
-            lines.append(f"| {row['mesh']} | {cpu['no images']:.2f} | {cpu['default']:.2f} | "
-                         f"{cpu[PLAIN]:.2f} | {cpu['default'] / wall['default']:.2f} of 2 | {clock} |")
+            others = " | ".join(f"{cpu[k]:.2f}" if k in cpu else "–" for k in (PLAIN, AO_ONLY))
+            lines.append(f"| {row['mesh']} | {cpu['no images']:.2f} | {cpu['default']:.2f} | {others} | "
+                         f"{cpu['default'] / wall['default']:.2f} of 2 | {clock} |")
     lines += ["", "Framing (surface hull + 36 fitted cameras) per mesh: "
               + ", ".join(f"{r['mesh']} {1e3 * r['framing_seconds']:.0f} ms" for r in result["meshes"]) + ".",
               "", f"EXR codecs, {result['size']}² frames of the bunny, eight channels, one thread:", "",

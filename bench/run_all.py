@@ -121,12 +121,14 @@ def targets_table() -> list[str]:
     if tt:
         st = {m["mesh"]: m["stage_seconds"]["default"] for m in tt["meshes"]}
         plain = [m["stage_seconds"][k] for m in tt["meshes"] for k in m["stage_seconds"] if "AO off" in k]
+        ao_only = [m["stage_seconds"][k] for m in tt["meshes"] for k in m["stage_seconds"] if "AO on, 1" in k]
         worst = max(st, key=st.get)
         cpu = [m["stage_cpu_seconds"]["default"] for m in tt["meshes"] if "stage_cpu_seconds" in m]
         rows.append(f"| turntable | the whole stage ({tt['frames']} × {tt['size']}², default shading and outputs) "
                     f"≤ 1.0 s on 2 cores | {min(st.values()):.2f}–{max(st.values()):.2f} s (worst: {worst})"
                     + (f", {min(cpu):.2f}–{max(cpu):.2f} CPU s (1.0 s on 2 cores allows 2.0)" if cpu else "")
                     + (f"; AO off, 1 sample: {min(plain):.2f}–{max(plain):.2f} s" if plain else "")
+                    + (f"; AO on, 1 sample: {min(ao_only):.2f}–{max(ao_only):.2f} s" if ao_only else "")
                     + f" | {_verdict(max(st.values()) <= 1.0)} |")
     batch = _load("batch")
     if batch:

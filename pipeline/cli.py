@@ -474,6 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sdfbake.pipeline.processes import single_threaded_blas
+
+    single_threaded_blas()  # before anything imports numpy; inherited by every stage process
     args = build_parser().parse_args(argv)
     args.verbose = getattr(args, "verbose", False)
     args.quiet = getattr(args, "quiet", False) and not args.verbose

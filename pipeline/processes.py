@@ -38,6 +38,17 @@ def become_subreaper() -> bool:
 PR_SET_PDEATHSIG = 1
 
 
+def single_threaded_blas() -> None:
+    """One OpenBLAS thread in this process and in every process it starts, unless the user set
+    ``OPENBLAS_NUM_THREADS``. A bake's parallelism is its own (TBB, thread pools, a job a
+    core) and its numpy products are small (n × 3 by 3 × 3), while OpenBLAS's idle workers (a
+    pool in numpy's copy and another in scipy's) spin for about 0.1 s after each threaded call,
+    on the cores the tracer and the distance kernel use. Takes effect only before numpy is
+    first imported: the entry points (``sdfbake``, ``python -m sdfbake.pipeline.stages``) call
+    it first."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def die_with_parent() -> None:
     """``preexec_fn`` of a stage process: SIGKILL it when its supervisor dies, even by SIGKILL
     (Linux only; elsewhere nothing happens)."""

@@ -443,6 +443,9 @@ def _progress(stage: str) -> Callable[[int, int, str], None]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sdfbake.pipeline.processes import single_threaded_blas
+
+    single_threaded_blas()  # before a stage imports numpy (a Snakemake job started here too)
     p = argparse.ArgumentParser(prog="python -m sdfbake.pipeline.stages", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     for name in ORDER:

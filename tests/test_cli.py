@@ -517,3 +517,38 @@ def test_info_on_the_vdb_shows_the_baked_domain_and_band(rebaked, tmp_path):
             [ln.split(", band")[1] for ln in text.splitlines() if ", band" in ln]
 
     assert lines(texts[0]) == lines(texts[1]) and "72³" in texts[1] and "±3 voxels" in texts[1]
+
+
+_BLAS_THREADS = """
+import os, sys
+entry = sys.argv[1]
+if entry != "none":
+    from sdfbake.pipeline import cli, stages
+    try:
+        (cli if entry == "cli" else stages).main(["--help"])
+    except SystemExit:
+        pass
+import numpy as np
+a = np.random.default_rng(0).random((600, 600))
+a @ a  # a product OpenBLAS threads when it has workers
+print(len(os.listdir("/proc/self/task")), os.environ.get("OPENBLAS_NUM_THREADS"))
+"""
+
+
+def _threads_after_blas(entry: str, env: dict) -> tuple[int, str]:
+    out = subprocess.run([sys.executable, "-c", _BLAS_THREADS, entry], capture_output=True, text=True,
+                         env=env, check=True).stdout.splitlines()[-1].split()  # after --help's usage
+    return int(out[0]), out[1]
+
+
+def test_entry_points_keep_openblas_to_one_thread():
+    """``sdfbake`` and ``python -m sdfbake.pipeline.stages`` set OPENBLAS_NUM_THREADS=1 before
+    numpy loads: a process they start has no OpenBLAS workers (they spin beside the tracer
+    after each threaded product). A value the user set is kept."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    control, _ = _threads_after_blas("none", env)
+    if control == 1:
+        pytest.skip("OpenBLAS starts no worker threads on this machine (one core)")
+    assert _threads_after_blas("cli", env) == (1, "1")
+    assert _threads_after_blas("stages", env) == (1, "1")
+    assert _threads_after_blas("cli", {**env, "OPENBLAS_NUM_THREADS": "2"}) == (2, "2")
