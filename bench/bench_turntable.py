@@ -235,7 +235,7 @@ def markdown(result: dict) -> str:
     for row in result["meshes"]:
         st = row["stage_seconds"]
         base = st["no images"]
-        cells = [f"{base:.2f}"] + [f"{st[k]:.2f} (+{st[k] - base:.2f})" for k, _ in STAGE_OUTPUTS[1:]]
+        cells = [f"{base:.2f}"] + [f"{st[k]:.2f} ({st[k] - base:+.2f})" for k, _ in STAGE_OUTPUTS[1:]]
         cells += [f"{st[k]:.2f}" if k in st else "–" for k in (PLAIN, AO_ONLY)]
         lines.append(f"| {row['mesh']} | " + " | ".join(cells) + " |")
     if all("stage_cpu_seconds" in row for row in result["meshes"]):
