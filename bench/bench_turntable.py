@@ -28,7 +28,6 @@ import json
 import math
 import os
 import platform
-import resource
 import shutil
 import sys
 import time
@@ -141,7 +140,7 @@ def main() -> None:
     ap.add_argument("--stage-repeats", type=int, default=2)
     args = ap.parse_args()
 
-    from clock_probe import ClockProbe  # bench/ is the script's folder, so on sys.path
+    from clock_probe import ClockProbe, cpu_seconds  # bench/ is the script's folder, so on sys.path
 
     from sdfbake import load_grid
     from sdfbake.pipeline.config import RenderConfig
@@ -151,10 +150,6 @@ def main() -> None:
     cfg = RenderConfig()
     import scipy.spatial  # noqa: F401 (Qhull's import is a process's, not the framing's: a chain job has it)
     probe = ClockProbe()
-
-    def cpu_seconds() -> float:
-        r = resource.getrusage(resource.RUSAGE_SELF)
-        return r.ru_utime + r.ru_stime
 
     rows = []
     for package, rel in MESHES:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -89,15 +88,11 @@ def reference_floor(d: Path, frames: int) -> dict:
     return {"embree_s": embree_s, "embreex_s": embreex_s, "libigl_field_s": time.perf_counter() - t0}
 
 
-def cpu_seconds() -> float:
-    """CPU seconds of this process so far, all threads."""
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
 def per_mesh(d: Path) -> dict:
     """The bake's figures, and validation run again here on 2 threads with nothing else
     running (best of 2, its seconds by phase and the CPU seconds it took)."""
+    from clock_probe import cpu_seconds  # bench/ is the script's folder, so on sys.path
+
     from sdfbake.pipeline.config import ValidateConfig
     from sdfbake.pipeline.validate import validate_result_dir
 
@@ -112,7 +107,8 @@ def per_mesh(d: Path) -> dict:
         return out, cpu_seconds() - c0
 
     v, cpu = min((run() for _ in range(2)), key=lambda x: x[0]["seconds"])
-    return {"name": d.name, "bake_s": bake_s, "render_s": render_s, "validate_s": v["seconds"], "validate_cpu_s": cpu,
+    return {"name": d.name, "bake_s": bake_s, "render_s": render_s, "validate_s": v["seconds"],
+            "validate_cpu_s": cpu,
             "ratio": v["seconds"] / (bake_s + render_s), "passed": v["passed"],
             "iou_min": v["iou_min"], "depth_p99_voxels": v["depth_p99_voxels"],
             "phases": v["seconds_by_phase"], "checks": v["seconds_by_check"],
@@ -139,6 +135,15 @@ def frames_sweep(demo: Path) -> list[dict]:
     return rows
 
 
+def _largest_change(sub: list[dict], full: dict[str, dict], key: str, sign: float, digits: int) -> str:
+    """The largest ``sign · (metric − its all-frames value)`` over the meshes of ``sub`` that pass
+    with all frames, and which mesh: "0" when none moved that way."""
+    moves = [(sign * (r[key] - full[r["name"]][key]), r["name"]) for r in sub
+             if full[r["name"]]["passed"] and r[key] is not None and full[r["name"]][key] is not None]
+    value, name = max(moves) if moves else (0.0, "")
+    return f"{value:.{digits}f} ({name})" if value > 0 else "0"
+
+
 def sweep_markdown(rows: list[dict]) -> list[str]:
     """The sweep's summary: per number of compared frames, the verdicts kept and how far the
     worst-frame metrics moved from all frames' (a subset's worst is never worse)."""
@@ -155,15 +160,10 @@ def sweep_markdown(rows: list[dict]) -> list[str]:
         sub = [r for r in rows if r["asked"] == k]
         same = sum(r["passed"] == full[r["name"]]["passed"] for r in sub)
 
-        def moved(key: str, sign: float, digits: int, sub: list[dict] = sub) -> str:
-            d = [(sign * (r[key] - full[r["name"]][key]), r["name"]) for r in sub
-                 if full[r["name"]]["passed"] and r[key] is not None and full[r["name"]][key] is not None]
-            value, name = max(d) if d else (0.0, "")
-            return f"{value:.{digits}f} ({name})" if value > 0 else "0"
-
         changed = [r["name"] for r in sub if r["passed"] != full[r["name"]]["passed"]]
-        cells = ["–"] * 3 if k == 0 else [moved("iou_min", 1, 4), moved("depth_p99_voxels", -1, 3),
-                                          moved("normal_p95_deg", -1, 2)]
+        cells = ["–"] * 3 if k == 0 else [_largest_change(sub, full, key, sign, digits) for key, sign, digits
+                                          in (("iou_min", 1, 4), ("depth_p99_voxels", -1, 3),
+                                              ("normal_p95_deg", -1, 2))]
         lines.append(f"| {'all' if k == 0 else k} | {same} of {len(sub)}"
                      + (f" ({', '.join(changed)} changed)" if changed else "") + " | " + " | ".join(cells)
                      + f" | {np.median([r['seconds'] for r in sub]):.2f} |")

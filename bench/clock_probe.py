@@ -6,8 +6,10 @@ rounds of one render case the probe read anywhere from 1.20 to 2.36 GHz on the 2
 BENCHMARKS.md. A time means little without the clock it ran at, so bench_render.py probes
 before every round and reports each configuration's clock beside its rays/s (and rays per
 clock cycle, which does not move with it), and bench_bake.py probes before and after each bake.
+``cpu_seconds()`` is the other figure that a moving clock leaves readable: what a run cost the
+process on all its threads (bench_turntable.py, bench_validate.py).
 
-    from clock_probe import ClockProbe
+    from clock_probe import ClockProbe, cpu_seconds
     probe = ClockProbe()      # None-safe: probe.ghz() returns None where no compiler is found
     ghz = probe.ghz()
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import resource
 import shutil
 import subprocess
 import time
@@ -80,3 +83,9 @@ class ClockProbe:
             self._fn(self.iterations)
             best = min(best, time.perf_counter_ns() - t0)
         return 4 * self.iterations / best
+
+
+def cpu_seconds() -> float:
+    """CPU seconds (user + system) this process has used so far, all its threads."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime

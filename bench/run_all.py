@@ -120,8 +120,11 @@ def targets_table() -> list[str]:
     tt = _load("turntable")
     if tt:
         st = {m["mesh"]: m["stage_seconds"]["default"] for m in tt["meshes"]}
-        plain = [m["stage_seconds"][k] for m in tt["meshes"] for k in m["stage_seconds"] if "AO off" in k]
-        ao_only = [m["stage_seconds"][k] for m in tt["meshes"] for k in m["stage_seconds"] if "AO on, 1" in k]
+        # bench_turntable.py's PLAIN and AO_ONLY stage runs
+        plain = [m["stage_seconds"][k] for m in tt["meshes"] for k in m["stage_seconds"]
+                 if k == "default outputs, AO off, 1 sample"]
+        ao_only = [m["stage_seconds"][k] for m in tt["meshes"] for k in m["stage_seconds"]
+                   if k == "default outputs, AO on, 1 sample"]
         worst = max(st, key=st.get)
         cpu = [m["stage_cpu_seconds"]["default"] for m in tt["meshes"] if "stage_cpu_seconds" in m]
         rows.append(f"| turntable | the whole stage ({tt['frames']} × {tt['size']}², default shading and outputs) "
